@@ -1,0 +1,212 @@
+"""Configuration: pydantic models per stage, YAML presets, `--set key=value` overrides.
+
+Resolution order: the packaged `default.yaml`, then a user YAML (`--config`), then each
+`--set` (value parsed as YAML). Unknown keys are errors that name the closest valid key.
+"""
+
+from __future__ import annotations
+
+import difflib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from fgnss.errors import ConfigError
+
+SystemLetter = Literal["G", "R", "E", "C", "J"]
+
+DEFAULT_CODES: dict[str, list[str]] = {
+    # priority per system; RINEX 2 names (C1, P1, ...) included for RINEX 2 files
+    "G": ["C1C", "C1", "C1W", "P1", "C1X", "C1P"],
+    "J": ["C1C", "C1", "C1X", "C1Z"],
+    "E": ["C1C", "C1X", "C1B", "C1", "C7Q", "C7X", "C5Q", "C5X"],
+    "C": ["C2I", "C1I", "C2X", "C2Q", "C2", "C7I", "C6I"],
+    "R": ["C1C", "C1", "C1P", "P1"],
+}
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class PaperWeightConfig(_Model):
+    """Eq. (8) of Wen et al. 2019 (the SNR/elevation model of Herrera et al. 2016).
+
+    T_dbhz is the C/N0 at and above which only the elevation term remains. It is not in the
+    paper's Table I; 50 dB-Hz is the value of the authors' own implementation (GraphGNSSLib)
+    and the top of a u-blox receiver's C/N0 range, so weights vary over all observed values.
+    """
+
+    T_dbhz: float = 50.0
+    a: float = 30.0
+    A: float = 32.0
+    F_dbhz: float = 10.0
+
+
+class RtklibWeightConfig(_Model):
+    """RTKLIB 2.4.3 SPP error model: err = (factor, base m, elevation m), EFACT per system."""
+
+    err: list[float] = Field(default_factory=lambda: [100.0, 0.003, 0.003])
+    efact_glonass: float = 1.5
+
+
+class GnssConfig(_Model):
+    systems: list[SystemLetter] = Field(default_factory=lambda: ["G", "C"])
+    elevation_mask_deg: float = 20.0
+    weighting: Literal["paper", "rtklib", "unit"] = "paper"
+    iono: Literal["klobuchar", "none"] = "klobuchar"
+    tropo: Literal["saastamoinen", "none"] = "saastamoinen"
+    snr_threshold_dbhz: float = 45.0
+    codes: dict[str, list[str]] = Field(default_factory=lambda: dict(DEFAULT_CODES))
+    compat: Literal["icd", "rtklib"] = "icd"
+    paper_weight: PaperWeightConfig = Field(default_factory=PaperWeightConfig)
+    rtklib_weight: RtklibWeightConfig = Field(default_factory=RtklibWeightConfig)
+    sigma0_m: float = 1.0
+    humidity: float = 0.7
+    use_unhealthy: bool = False
+    exclude: list[str] = Field(default_factory=list)
+    min_cn0_dbhz: float = 0.0
+
+
+class SolverConfig(_Model):
+    max_iter: int = 10
+    tol_m: float = 1e-4
+    lm_max_iter: int = 50
+    lm_rel_tol: float = 1e-12
+
+
+class GatingConfig(_Model):
+    detector: Literal["bus", "bus-ray", "panorama", "none"] = "none"
+    policy: Literal["drop", "robust", "inflate"] = "drop"
+    theta_thres_deg: float = 5.0
+    s_threshold: float = 10.0
+
+
+class GraphConfig(_Model):
+    robust_kernel: Literal["huber", "cauchy", "dcs", "gm", "tukey", "none"] = "huber"
+
+
+class OutputConfig(_Model):
+    methods: list[str] = Field(default_factory=lambda: ["ls", "ls-ef", "wls-ef"])
+    truth_max_gap_s: float = 1.5
+
+
+class Config(_Model):
+    gnss: GnssConfig = Field(default_factory=GnssConfig)
+    solver: SolverConfig = Field(default_factory=SolverConfig)
+    gating: GatingConfig = Field(default_factory=GatingConfig)
+    graph: GraphConfig = Field(default_factory=GraphConfig)
+    output: OutputConfig = Field(default_factory=OutputConfig)
+
+
+def preset_path(name: str) -> Path:
+    """Path of a packaged preset (`default`, `paper`, ...)."""
+    return Path(str(resources.files("fgnss") / "configs" / f"{name}.yaml"))
+
+
+def _valid_keys(model: type[BaseModel], prefix: str = "") -> list[str]:
+    out = []
+    for name, f in model.model_fields.items():
+        key = f"{prefix}{name}"
+        out.append(key)
+        ann = f.annotation
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            out += _valid_keys(ann, key + ".")
+    return out
+
+
+def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _check_keys(data: dict[str, Any], model: type[BaseModel], source: str, prefix: str = "") -> None:
+    valid = _valid_keys(Config)
+    for k, v in data.items():
+        key = f"{prefix}{k}"
+        if k not in model.model_fields:
+            close = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
+            hint = f"; did you mean '{close[0]}'?" if close else ""
+            raise ConfigError(f"{source}: unknown config key '{key}'{hint}")
+        ann = model.model_fields[k].annotation
+        if isinstance(v, dict) and isinstance(ann, type) and issubclass(ann, BaseModel):
+            _check_keys(v, ann, source, key + ".")
+
+
+def _load_yaml(path: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read config: {err.strerror}") from err
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from err
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a config file must be a mapping of sections")
+    return data
+
+
+def _apply_set(data: dict[str, Any], assignment: str) -> dict[str, Any]:
+    if "=" not in assignment:
+        raise ConfigError(f"--set {assignment!r}: expected key=value")
+    key, raw = assignment.split("=", 1)
+    key = key.strip()
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"--set {key}: value {raw!r} is not valid YAML") from err
+    parts = key.split(".")
+    nested: Any = value
+    for p in reversed(parts):
+        nested = {p: nested}
+    # keys inside a dict-valued field (gnss.codes.G) are accepted below it
+    _check_keys(_strip_dict_fields(nested), Config, f"--set {key}")
+    return _deep_merge(data, nested)
+
+
+def _strip_dict_fields(data: dict[str, Any], model: type[BaseModel] = Config) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in data.items():
+        f = model.model_fields.get(k)
+        ann = None if f is None else f.annotation
+        if isinstance(v, dict) and isinstance(ann, type) and issubclass(ann, BaseModel):
+            out[k] = _strip_dict_fields(v, ann)
+        elif isinstance(v, dict) and f is not None:
+            out[k] = None
+        else:
+            out[k] = v
+    return out
+
+
+def load_config(path: str | Path | None = None, sets: list[str] | None = None) -> Config:
+    """Resolve the configuration from the default preset, a user file and overrides."""
+    data = _load_yaml(preset_path("default"))
+    if path is not None:
+        p = Path(path)
+        if not p.exists() and not p.suffix and preset_path(str(path)).exists():
+            p = preset_path(str(path))
+        user = _load_yaml(p)
+        _check_keys(_strip_dict_fields(user), Config, str(p))
+        data = _deep_merge(data, user)
+    for s in sets or []:
+        data = _apply_set(data, s)
+    try:
+        return Config.model_validate(data)
+    except ValidationError as err:
+        first = err.errors()[0]
+        loc = ".".join(str(x) for x in first["loc"])
+        raise ConfigError(
+            f"config key '{loc}': {first['msg']} (got {first.get('input')!r})"
+        ) from err
+
+
+def dump_config(cfg: Config) -> str:
+    """The resolved configuration as YAML (written beside the results)."""
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)

@@ -1,0 +1,37 @@
+# fgnss default configuration. Every key is documented in docs/configuration.md.
+gnss:
+  systems: [G, C]            # RINEX letters: G GPS, R GLONASS, E Galileo, C BeiDou, J QZSS
+  elevation_mask_deg: 20.0   # elevation filter of the -EF methods (paper: ele_thres 20 deg)
+  weighting: paper           # paper = eq. (8) | rtklib = RTKLIB 2.4.3 SPP variance | unit
+  iono: klobuchar            # klobuchar | none
+  tropo: saastamoinen        # saastamoinen | none
+  snr_threshold_dbhz: 45.0   # SNR_threshold of the paper's exclusion criterion (Table I)
+  compat: icd                # icd = follow the ICDs | rtklib = reproduce RTKLIB 2.4.3's choices
+  paper_weight:              # eq. (8); T is not in Table I (50 = the authors' own code)
+    T_dbhz: 50.0
+    a: 30.0
+    A: 32.0
+    F_dbhz: 10.0
+  rtklib_weight:
+    err: [100.0, 0.003, 0.003]
+    efact_glonass: 1.5
+  sigma0_m: 1.0              # scale of unit/paper variances (m), used by the factor graph
+  humidity: 0.7              # Saastamoinen relative humidity
+  use_unhealthy: false
+  exclude: []                # satellites removed in every epoch, e.g. [G23, C07]
+  min_cn0_dbhz: 0.0          # C/N0 mask (0 = none)
+solver:
+  max_iter: 10               # Gauss-Newton iterations before the Levenberg-Marquardt fallback
+  tol_m: 1.0e-4              # Gauss-Newton convergence: |dx| below this (m)
+  lm_max_iter: 50
+  lm_rel_tol: 1.0e-12        # LM relative step criterion |h| <= eps (|x| + eps)
+gating:
+  detector: none             # bus | bus-ray | panorama | none
+  policy: drop               # drop | robust | inflate
+  theta_thres_deg: 5.0
+  s_threshold: 10.0
+graph:
+  robust_kernel: huber       # huber | cauchy | dcs | gm | tukey | none
+output:
+  methods: [ls, ls-ef, wls-ef]
+  truth_max_gap_s: 1.5       # truth is interpolated across gaps no longer than this (s)

@@ -1,0 +1,1 @@
+"""GNSS core: time, frames, RINEX, broadcast ephemerides, corrections, weighting, epoch solvers."""

@@ -1,0 +1,183 @@
+"""Containers for broadcast navigation data (struct-of-arrays, one row per record)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+# Kepler-type records (GPS, Galileo, BeiDou, QZSS): field name -> column in the RINEX record
+KEPLER_FIELDS: tuple[str, ...] = (
+    "af0", "af1", "af2", "iode", "crs", "deln", "m0", "cuc", "e", "cus", "sqrta",
+    "toes", "cic", "omg0", "cis", "i0", "crc", "omg", "omgd", "idot", "codes", "week",
+    "l2p", "sva_m", "svh", "tgd1_s", "tgd2_s", "ttr_s", "fit",
+)  # fmt: skip
+KEPLER_REQUIRED = frozenset(KEPLER_FIELDS[:20]) | {"week"}
+
+
+@dataclass
+class KeplerEphemerides:
+    """Kepler broadcast ephemerides. Times in GPST ns; `toes` in the system's own second of week.
+
+    `tgd1_s`/`tgd2_s` hold TGD (GPS/QZSS, tgd2 = IODC), TGD1/TGD2 (BeiDou B1I/B2I) or
+    BGD E5a/E1 and BGD E5b/E1 (Galileo). `codes` holds Galileo's data-source bits.
+    """
+
+    sys: npt.NDArray[np.str_]
+    prn: npt.NDArray[np.int16]
+    toc_ns: npt.NDArray[np.int64]
+    toe_ns: npt.NDArray[np.int64]
+    line: npt.NDArray[np.int32]  # first line of the record in its file (1-based)
+    values: dict[str, npt.NDArray[np.float64]] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.sys.shape[0])
+
+    def __getitem__(self, name: str) -> npt.NDArray[np.float64]:
+        return self.values[name]
+
+    @classmethod
+    def empty(cls) -> KeplerEphemerides:
+        return cls(
+            sys=np.zeros(0, dtype="<U1"),
+            prn=np.zeros(0, dtype=np.int16),
+            toc_ns=np.zeros(0, dtype=np.int64),
+            toe_ns=np.zeros(0, dtype=np.int64),
+            line=np.zeros(0, dtype=np.int32),
+            values={k: np.zeros(0) for k in KEPLER_FIELDS},
+        )
+
+    def take(self, idx: npt.NDArray[np.intp]) -> KeplerEphemerides:
+        return KeplerEphemerides(
+            sys=self.sys[idx], prn=self.prn[idx], toc_ns=self.toc_ns[idx],
+            toe_ns=self.toe_ns[idx], line=self.line[idx],
+            values={k: v[idx] for k, v in self.values.items()},
+        )  # fmt: skip
+
+    @staticmethod
+    def concat(parts: list[KeplerEphemerides]) -> KeplerEphemerides:
+        if not parts:
+            return KeplerEphemerides.empty()
+        return KeplerEphemerides(
+            sys=np.concatenate([p.sys for p in parts]),
+            prn=np.concatenate([p.prn for p in parts]),
+            toc_ns=np.concatenate([p.toc_ns for p in parts]),
+            toe_ns=np.concatenate([p.toe_ns for p in parts]),
+            line=np.concatenate([p.line for p in parts]),
+            values={k: np.concatenate([p.values[k] for p in parts]) for k in KEPLER_FIELDS},
+        )
+
+
+@dataclass
+class GlonassEphemerides:
+    """GLONASS broadcast state vectors in PZ-90 ECEF (m, m/s, m/s^2); toe in GPST ns.
+
+    Clock: dts = -tau_n + gamma_n * (t - toe), stored as `taun_s` (= tau_n) and `gamn`.
+    """
+
+    prn: npt.NDArray[np.int16]
+    toe_ns: npt.NDArray[np.int64]
+    line: npt.NDArray[np.int32]
+    taun_s: npt.NDArray[np.float64]
+    gamn: npt.NDArray[np.float64]
+    pos_m: npt.NDArray[np.float64]
+    vel_mps: npt.NDArray[np.float64]
+    acc_mps2: npt.NDArray[np.float64]
+    svh: npt.NDArray[np.float64]
+    freq_num: npt.NDArray[np.int16]
+    age_d: npt.NDArray[np.float64]
+
+    def __len__(self) -> int:
+        return int(self.prn.shape[0])
+
+    @classmethod
+    def empty(cls) -> GlonassEphemerides:
+        z = np.zeros(0)
+        return cls(
+            prn=np.zeros(0, np.int16), toe_ns=np.zeros(0, np.int64), line=np.zeros(0, np.int32),
+            taun_s=z, gamn=z, pos_m=np.zeros((0, 3)), vel_mps=np.zeros((0, 3)),
+            acc_mps2=np.zeros((0, 3)), svh=z, freq_num=np.zeros(0, np.int16), age_d=z,
+        )  # fmt: skip
+
+    def take(self, idx: npt.NDArray[np.intp]) -> GlonassEphemerides:
+        return GlonassEphemerides(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
+
+    @staticmethod
+    def concat(parts: list[GlonassEphemerides]) -> GlonassEphemerides:
+        if not parts:
+            return GlonassEphemerides.empty()
+        return GlonassEphemerides(
+            **{
+                f.name: np.concatenate([getattr(p, f.name) for p in parts])
+                for f in fields(GlonassEphemerides)
+            }
+        )
+
+
+@dataclass
+class NavData:
+    """Merged broadcast navigation data of one or more files.
+
+    `iono` maps a model name to its 8 Klobuchar coefficients: "GPS" (alpha0..3, beta0..3),
+    "BDS", "QZS"; "GAL" holds the 3 NeQuick ai coefficients.
+    """
+
+    kepler: KeplerEphemerides
+    glonass: GlonassEphemerides
+    iono: dict[str, npt.NDArray[np.float64]] = field(default_factory=dict)
+    leap_seconds: int | None = None
+    sources: list[Path] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    @classmethod
+    def empty(cls) -> NavData:
+        return cls(KeplerEphemerides.empty(), GlonassEphemerides.empty())
+
+    def systems(self) -> set[str]:
+        s = {str(x) for x in np.unique(self.kepler.sys)}
+        if len(self.glonass):
+            s.add("R")
+        return s
+
+    @staticmethod
+    def merge(parts: list[NavData]) -> NavData:
+        """Merge several files' data; duplicate records (same satellite, toe, IODE) kept once."""
+        kep = KeplerEphemerides.concat([p.kepler for p in parts])
+        glo = GlonassEphemerides.concat([p.glonass for p in parts])
+        if len(kep):
+            key = np.stack(
+                [
+                    np.frombuffer(kep.sys.astype("<U1").tobytes(), dtype=np.uint32).astype(
+                        np.int64
+                    ),
+                    kep.prn.astype(np.int64),
+                    kep.toe_ns,
+                    kep["iode"].astype(np.int64),
+                    kep["codes"].astype(np.int64) & 0x7,  # Galileo I/NAV vs F/NAV
+                ],
+                axis=1,
+            )
+            _, first = np.unique(key, axis=0, return_index=True)
+            kep = kep.take(np.sort(first))
+        if len(glo):
+            gkey = np.stack([glo.prn.astype(np.int64), glo.toe_ns], axis=1)
+            _, gfirst = np.unique(gkey, axis=0, return_index=True)
+            glo = glo.take(np.sort(gfirst))
+        iono: dict[str, npt.NDArray[np.float64]] = {}
+        leap = None
+        for p in parts:
+            for k, v in p.iono.items():
+                if k not in iono and np.any(v != 0):
+                    iono[k] = v
+            if leap is None:
+                leap = p.leap_seconds
+        return NavData(
+            kepler=kep,
+            glonass=glo,
+            iono=iono,
+            leap_seconds=leap,
+            sources=[s for p in parts for s in p.sources],
+            warnings=[w for p in parts for w in p.warnings],
+        )

@@ -1,0 +1,348 @@
+"""Single-epoch LS / WLS position solvers, batched over all epochs of a drive.
+
+State per epoch: ECEF position (m) and one receiver clock (m) per clock system. Each
+Gauss-Newton iteration evaluates the full measurement model for every still-active epoch at
+once (numpy), so a drive of thousands of epochs costs a few dozen vectorised passes.
+Epochs that do not converge within `max_iter` iterations are re-solved with
+Levenberg-Marquardt (Nielsen damping) stopped by the relative step criterion
+|h| <= eps (|x| + eps) used by Kumar et al.
+
+An epoch that cannot be solved is reported through `status`, never by an exception:
+`too_few_sats`, `singular_geometry`, `no_convergence` (and upstream `corrupt_record`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from fgnss.config import GnssConfig, SolverConfig
+from fgnss.gnss.constants import RE_WGS84_M
+from fgnss.gnss.corrections import klobuchar_bds_m, klobuchar_gps_m, saastamoinen_m, sagnac_m
+from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation, enu_to_azel
+from fgnss.gnss.observables import IONO_BDS, EpochBatch
+from fgnss.gnss.time import BDT_MINUS_GPST_S, SECONDS_PER_WEEK
+from fgnss.gnss.weighting import paper_cofactor, rtklib_variance_m2
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+IdxArray = npt.NDArray[np.intp]
+
+_CLOCK_PRIOR_VAR_M2 = 0.01  # pseudo-observation fixing the clock of an absent system (RTKLIB)
+_COARSE_STEP_M = 10.0
+_COARSE_MAX_ITER = 10
+
+
+@dataclass(frozen=True)
+class EpochSolverOptions:
+    """What distinguishes LS, LS-EF and WLS-EF (and the NLOS-gated variants)."""
+
+    elevation_mask_deg: float | None  # None: no mask
+    weighting: str  # "unit" | "paper" | "rtklib"
+
+
+@dataclass
+class Evaluation:
+    """The measurement model evaluated at given states (n epochs x S slots)."""
+
+    residual_m: FloatArray
+    jac: FloatArray  # (n, S, 3 + K)
+    var_m2: FloatArray
+    used: BoolArray
+    az_deg: FloatArray
+    el_deg: FloatArray
+    los_enu: FloatArray
+    iono_m: FloatArray
+    tropo_m: FloatArray
+
+
+@dataclass
+class EpochSolutions:
+    """Per-epoch results of one method."""
+
+    x_ecef_m: FloatArray  # (E, 3), NaN where status != ok
+    clock_m: FloatArray  # (E, K)
+    status: npt.NDArray[np.str_]
+    n_sats: npt.NDArray[np.int64]
+    n_iter: npt.NDArray[np.int64]
+    used: BoolArray  # (E, S)
+    residual_m: FloatArray  # (E, S) at the solution (NaN where not evaluated)
+    var_m2: FloatArray
+    az_deg: FloatArray
+    el_deg: FloatArray
+    dop: FloatArray  # (E, 4): gdop, pdop, hdop, vdop
+    cov_ecef_m2: FloatArray  # (E, 3, 3)
+    clock_systems: list[str]
+
+
+def evaluate(
+    batch: EpochBatch,
+    epochs: IdxArray,
+    x: FloatArray,
+    gnss: GnssConfig,
+    opts: EpochSolverOptions,
+    exclude: BoolArray | None = None,
+) -> Evaluation:
+    """Residuals, Jacobian and variances for `epochs` at states `x` (n, 3 + K)."""
+    n_clk = len(batch.clock_systems)
+    pos = x[:, :3]
+    sv = batch.x_sv_ecef_m[epochs]
+    valid = batch.valid[epochs]
+    if exclude is not None:
+        valid = valid & ~exclude
+    d = sv - pos[:, None, :]
+    rng = np.linalg.norm(d, axis=2)
+    e = d / rng[..., None]
+    rho = rng + sagnac_m(sv, pos[:, None, :])
+    near_surface = np.linalg.norm(pos, axis=1) > 0.5 * RE_WGS84_M
+    llh = np.zeros((len(epochs), 3))
+    llh[:, 2] = -RE_WGS84_M
+    if np.any(near_surface):
+        llh[near_surface] = ecef_to_geodetic(pos[near_surface])
+    rot = enu_rotation(llh[:, 0], llh[:, 1])
+    los = np.einsum("nij,nsj->nsi", rot, e)
+    az, el = enu_to_azel(los)
+    el = np.where(near_surface[:, None], el, 90.0)  # far from the Earth: no geometry yet
+
+    iono_l1 = np.zeros_like(rho)
+    iono = np.zeros_like(rho)
+    if gnss.iono == "klobuchar":
+        lat_b = np.broadcast_to(llh[:, 0:1], el.shape)
+        lon_b = np.broadcast_to(llh[:, 1:2], el.shape)
+        tow = np.broadcast_to(batch.tow_s[epochs][:, None], el.shape)
+        iono_l1 = klobuchar_gps_m(tow, lat_b, lon_b, az, el, batch.iono_coeffs.get("GPS", np.zeros(8)))
+        if "BDS" in batch.iono_coeffs:
+            sow_bdt = np.mod(tow + BDT_MINUS_GPST_S, SECONDS_PER_WEEK)
+            bds = klobuchar_bds_m(sow_bdt, lat_b, lon_b, az, el, batch.iono_coeffs["BDS"])
+            iono_l1 = np.where(batch.iono_model[epochs] == IONO_BDS, bds, iono_l1)
+        ok_h = (llh[:, 2] >= -1e3)[:, None]
+        iono_l1 = np.where(ok_h, iono_l1, 0.0)
+        iono = iono_l1 * batch.iono_scale[epochs]
+    tropo = np.zeros_like(rho)
+    if gnss.tropo == "saastamoinen":
+        tropo = saastamoinen_m(llh[:, 0:1], llh[:, 2:3], el, gnss.humidity)
+
+    clk_col = batch.clock_col[epochs]
+    clk = np.take_along_axis(x[:, 3:], clk_col, axis=1)
+    v = batch.pr_corr_m[epochs] - (rho + clk + iono + tropo)
+    used = valid & np.isfinite(v)
+    if opts.elevation_mask_deg is not None:
+        used &= el >= opts.elevation_mask_deg
+    jac = np.zeros(el.shape + (3 + n_clk,))
+    jac[..., :3] = -e
+    np.put_along_axis(jac[..., 3:], clk_col[..., None], 1.0, axis=2)
+
+    if opts.weighting == "unit":
+        var = np.full_like(rho, gnss.sigma0_m**2)
+    elif opts.weighting == "paper":
+        var = gnss.sigma0_m**2 * paper_cofactor(el, batch.cn0_dbhz[epochs], gnss.paper_weight)
+    elif opts.weighting == "rtklib":
+        var = rtklib_variance_m2(
+            batch.sys[epochs], np.maximum(el, 1e-3), batch.var_eph_m2[epochs], iono_l1,
+            gnss.rtklib_weight, gnss.iono == "klobuchar", gnss.tropo == "saastamoinen",
+        )  # fmt: skip
+    else:
+        raise ValueError(f"unknown weighting {opts.weighting!r}")
+    return Evaluation(v, jac, var, used, az, el, los, iono, tropo)
+
+
+def _normal_equations(ev: Evaluation, n_clk: int) -> tuple[FloatArray, FloatArray, BoolArray]:
+    w = np.where(ev.used, 1.0 / ev.var_m2, 0.0)
+    jac = np.where(ev.used[..., None], ev.jac, 0.0)
+    jw = jac * w[..., None]
+    n_mat = np.einsum("nsi,nsj->nij", jw, jac)
+    b = np.einsum("nsi,ns->ni", jw, np.where(ev.used, ev.residual_m, 0.0))
+    has_clk = np.zeros((ev.used.shape[0], n_clk), dtype=bool)
+    for c in range(n_clk):
+        has_clk[:, c] = np.any(jac[..., 3 + c] > 0, axis=1)
+    idx = np.arange(n_clk) + 3
+    n_mat[:, idx, idx] += np.where(has_clk, 0.0, 1.0 / _CLOCK_PRIOR_VAR_M2)
+    return n_mat, b, has_clk
+
+
+def _solve(n_mat: FloatArray, b: FloatArray) -> tuple[FloatArray, BoolArray]:
+    """Batched solve; rows whose normal matrix is singular get NaN and ok=False."""
+    try:
+        cond_ok = np.linalg.cond(n_mat) < 1e12
+    except np.linalg.LinAlgError:
+        cond_ok = np.zeros(n_mat.shape[0], dtype=bool)
+    dx = np.full(b.shape, np.nan)
+    if np.any(cond_ok):
+        dx[cond_ok] = np.linalg.solve(n_mat[cond_ok], b[cond_ok][..., None])[..., 0]
+    return dx, cond_ok
+
+
+def dops(los_enu: FloatArray, used: BoolArray, clock_col: npt.NDArray[np.intp], n_clk: int) -> FloatArray:
+    """GDOP, PDOP, HDOP, VDOP (n, 4) with one clock per system; NaN when not computable."""
+    g = np.zeros(los_enu.shape[:2] + (3 + n_clk,))
+    g[..., :3] = -los_enu
+    np.put_along_axis(g[..., 3:], clock_col[..., None], 1.0, axis=2)
+    g = np.where(used[..., None], g, 0.0)
+    n_mat = np.einsum("nsi,nsj->nij", g, g)
+    present = np.any(g[..., 3:] != 0, axis=1)
+    idx = np.arange(n_clk) + 3
+    n_mat[:, idx, idx] += np.where(present, 0.0, 1.0)
+    out = np.full((los_enu.shape[0], 4), np.nan)
+    ok = np.linalg.cond(n_mat) < 1e12 if len(n_mat) else np.zeros(0, bool)
+    if np.any(ok):
+        q = np.linalg.inv(n_mat[ok])
+        diag = np.diagonal(q, axis1=1, axis2=2)
+        clk_diag = np.where(present[ok], diag[:, 3:], 0.0)
+        out[ok, 0] = np.sqrt(diag[:, :3].sum(axis=1) + clk_diag.sum(axis=1))
+        out[ok, 1] = np.sqrt(diag[:, :3].sum(axis=1))
+        out[ok, 2] = np.sqrt(diag[:, :2].sum(axis=1))
+        out[ok, 3] = np.sqrt(diag[:, 2])
+    return out
+
+
+def _min_sats(has_clk: BoolArray) -> npt.NDArray[np.int64]:
+    return 3 + has_clk.sum(axis=1)
+
+
+def solve_epochs(
+    batch: EpochBatch,
+    gnss: GnssConfig,
+    solver: SolverConfig,
+    opts: EpochSolverOptions,
+    exclude: BoolArray | None = None,
+    x0: FloatArray | None = None,
+) -> EpochSolutions:
+    """Solve every epoch of `batch`; `exclude` (E, S) removes observations (e.g. NLOS)."""
+    n_ep, n_slots = batch.n_epochs, batch.n_slots
+    n_clk = len(batch.clock_systems)
+    n_x = 3 + n_clk
+    x = np.zeros((n_ep, n_x)) if x0 is None else x0.copy()
+    status = np.full(n_ep, "no_convergence", dtype="<U24")
+    for i, s in enumerate(batch.epoch_status):
+        if s:
+            status[i] = s.split(":")[0]
+    n_iter = np.zeros(n_ep, dtype=np.int64)
+    active = np.array([not s for s in batch.epoch_status], dtype=bool)
+    no_obs = ~np.any(batch.valid, axis=1) & active
+    status[no_obs] = "no_valid_obs"
+    active &= ~no_obs
+    exc = exclude
+    # Coarse phase: from the Earth's centre (or x0) without the elevation mask until the step
+    # is below COARSE_STEP_M, so that the mask is first applied near the solution (RTKLIB
+    # gets the same effect by starting from the previous epoch's fix).
+    coarse = active.copy()
+    coarse_opts = EpochSolverOptions(None, opts.weighting)
+    for _ in range(_COARSE_MAX_ITER):
+        idx = np.flatnonzero(coarse)
+        if idx.size == 0:
+            break
+        ev = evaluate(batch, idx, x[idx], gnss, coarse_opts, None if exc is None else exc[idx])
+        n_mat, b, _ = _normal_equations(ev, n_clk)
+        dx, ok = _solve(n_mat, b)
+        x[idx[ok]] += dx[ok]
+        done = ~ok | (np.linalg.norm(np.where(ok[:, None], dx, 0.0), axis=1) < _COARSE_STEP_M)
+        coarse[idx[done]] = False
+    for it in range(solver.max_iter):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        ev = evaluate(batch, idx, x[idx], gnss, opts, None if exc is None else exc[idx])
+        n_mat, b, has_clk = _normal_equations(ev, n_clk)
+        few = ev.used.sum(axis=1) < _min_sats(has_clk)
+        status[idx[few]] = "too_few_sats"
+        active[idx[few]] = False
+        keep = ~few
+        dx, ok = _solve(n_mat[keep], b[keep])
+        idk = idx[keep]
+        status[idk[~ok]] = "singular_geometry"
+        active[idk[~ok]] = False
+        x[idk[ok]] += dx[ok]
+        n_iter[idk] = it + 1
+        conv = np.linalg.norm(dx[ok], axis=1) < solver.tol_m
+        status[idk[ok][conv]] = "ok"
+        active[idk[ok][conv]] = False
+    # Levenberg-Marquardt fallback for epochs that did not converge
+    for i in np.flatnonzero(active):
+        x[i], st, nit = _levenberg_marquardt(batch, i, x[i], gnss, solver, opts, exc)
+        status[i] = st
+        n_iter[i] += nit
+
+    # final evaluation at the solutions
+    all_idx = np.arange(n_ep)
+    x_eval = np.where(np.isfinite(x), x, 0.0)
+    ev = evaluate(batch, all_idx, x_eval, gnss, opts, exc)
+    good = status == "ok"
+    used = ev.used & good[:, None]
+    n_mat, _, _ = _normal_equations(ev, n_clk)
+    cov = np.full((n_ep, 3, 3), np.nan)
+    if np.any(good):
+        ok_c = np.linalg.cond(n_mat[good]) < 1e14
+        gi = np.flatnonzero(good)[ok_c]
+        cov[gi] = np.linalg.inv(n_mat[gi])[:, :3, :3]
+    x_out = np.where(good[:, None], x, np.nan)
+    return EpochSolutions(
+        x_ecef_m=x_out[:, :3],
+        clock_m=x_out[:, 3:],
+        status=status,
+        n_sats=used.sum(axis=1),
+        n_iter=n_iter,
+        used=used,
+        residual_m=np.where(good[:, None] & batch.valid, ev.residual_m, np.nan),
+        var_m2=ev.var_m2,
+        az_deg=np.where(batch.valid, ev.az_deg, np.nan),
+        el_deg=np.where(batch.valid, ev.el_deg, np.nan),
+        dop=np.where(good[:, None], dops(ev.los_enu, used, batch.clock_col, n_clk), np.nan),
+        cov_ecef_m2=cov,
+        clock_systems=list(batch.clock_systems),
+    )
+
+
+def _cost(ev: Evaluation) -> float:
+    return float(np.sum(np.where(ev.used, ev.residual_m**2 / ev.var_m2, 0.0)))
+
+
+def _levenberg_marquardt(
+    batch: EpochBatch,
+    i: int,
+    x: FloatArray,
+    gnss: GnssConfig,
+    solver: SolverConfig,
+    opts: EpochSolverOptions,
+    exclude: BoolArray | None,
+) -> tuple[FloatArray, str, int]:
+    """Solve one epoch with LM from `x`; returns state, status and iterations."""
+    n_clk = len(batch.clock_systems)
+    idx = np.array([i])
+    exc = None if exclude is None else exclude[idx]
+    xk = np.where(np.isfinite(x), x, 0.0)
+    ev = evaluate(batch, idx, xk[None], gnss, opts, exc)
+    n_mat, b, has_clk = _normal_equations(ev, n_clk)
+    if ev.used.sum() < _min_sats(has_clk)[0]:
+        return xk, "too_few_sats", 0
+    lam = 1e-3 * float(np.max(np.diag(n_mat[0])))
+    nu = 2.0
+    cost = _cost(ev)
+    eps = solver.lm_rel_tol
+    for it in range(1, solver.lm_max_iter + 1):
+        a = n_mat[0] + lam * np.eye(n_mat.shape[1])
+        try:
+            h = np.linalg.solve(a, b[0])
+        except np.linalg.LinAlgError:
+            return xk, "singular_geometry", it
+        if np.linalg.norm(h) <= eps * (np.linalg.norm(xk) + eps):
+            return xk, "ok", it
+        x_new = xk + h
+        ev_new = evaluate(batch, idx, x_new[None], gnss, opts, exc)
+        cost_new = _cost(ev_new)
+        denom = float(h @ (lam * h + b[0]))
+        rho = (cost - cost_new) / denom if denom > 0 else -1.0
+        if rho > 0:
+            xk, ev, cost = x_new, ev_new, cost_new
+            n_mat, b, has_clk = _normal_equations(ev, n_clk)
+            if ev.used.sum() < _min_sats(has_clk)[0]:
+                return xk, "too_few_sats", it
+            lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            nu = 2.0
+            if np.linalg.norm(h) < solver.tol_m:
+                return xk, "ok", it
+        else:
+            lam *= nu
+            nu *= 2.0
+    return xk, "no_convergence", solver.lm_max_iter

@@ -1,0 +1,77 @@
+"""Frames: ECEF (WGS84), geodetic, local ENU, azimuth/elevation. All functions are vectorised.
+
+Geodetic conversions are pymap3d's; the ENU rotation is written out so it can be applied to
+batches of line-of-sight vectors with one einsum.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+import pymap3d
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def ecef_to_geodetic(xyz_ecef_m: npt.ArrayLike) -> FloatArray:
+    """ECEF (..., 3) in m to geodetic (..., 3): lat_deg, lon_deg, h_m (WGS84 ellipsoid)."""
+    xyz = np.asarray(xyz_ecef_m, dtype=np.float64)
+    lat, lon, h = pymap3d.ecef2geodetic(xyz[..., 0], xyz[..., 1], xyz[..., 2], deg=True)
+    return np.stack([np.asarray(lat), np.asarray(lon), np.asarray(h)], axis=-1)
+
+
+def geodetic_to_ecef(llh: npt.ArrayLike) -> FloatArray:
+    """Geodetic (..., 3) lat_deg, lon_deg, h_m to ECEF (..., 3) in m."""
+    g = np.asarray(llh, dtype=np.float64)
+    x, y, z = pymap3d.geodetic2ecef(g[..., 0], g[..., 1], g[..., 2], deg=True)
+    return np.stack([np.asarray(x), np.asarray(y), np.asarray(z)], axis=-1)
+
+
+def enu_rotation(lat_deg: npt.ArrayLike, lon_deg: npt.ArrayLike) -> FloatArray:
+    """Rotation matrices (..., 3, 3) taking ECEF vectors to local East-North-Up."""
+    lat = np.radians(np.asarray(lat_deg, dtype=np.float64))
+    lon = np.radians(np.asarray(lon_deg, dtype=np.float64))
+    sl, cl = np.sin(lat), np.cos(lat)
+    so, co = np.sin(lon), np.cos(lon)
+    zero = np.zeros_like(sl)
+    rows = [
+        np.stack([-so, co, zero], axis=-1),
+        np.stack([-sl * co, -sl * so, cl], axis=-1),
+        np.stack([cl * co, cl * so, sl], axis=-1),
+    ]
+    return np.stack(rows, axis=-2)
+
+
+def ecef_to_enu(xyz_ecef_m: npt.ArrayLike, ref_llh: npt.ArrayLike) -> FloatArray:
+    """ECEF points (..., 3) to ENU (..., 3) in m about a reference lat_deg, lon_deg, h_m."""
+    ref = np.asarray(ref_llh, dtype=np.float64)
+    origin = geodetic_to_ecef(ref)
+    rot = enu_rotation(ref[..., 0], ref[..., 1])
+    d = np.asarray(xyz_ecef_m, dtype=np.float64) - origin
+    return np.einsum("...ij,...j->...i", rot, d)
+
+
+def enu_to_ecef(enu_m: npt.ArrayLike, ref_llh: npt.ArrayLike) -> FloatArray:
+    """ENU (..., 3) in m about a reference lat_deg, lon_deg, h_m to ECEF (..., 3)."""
+    ref = np.asarray(ref_llh, dtype=np.float64)
+    origin = geodetic_to_ecef(ref)
+    rot = enu_rotation(ref[..., 0], ref[..., 1])
+    return origin + np.einsum("...ji,...j->...i", rot, np.asarray(enu_m, dtype=np.float64))
+
+
+def enu_to_azel(enu: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Direction vectors (..., 3) in ENU to azimuth_deg [0, 360) from north and elevation_deg."""
+    v = np.asarray(enu, dtype=np.float64)
+    horiz = np.hypot(v[..., 0], v[..., 1])
+    az = np.degrees(np.arctan2(v[..., 0], v[..., 1])) % 360.0
+    el = np.degrees(np.arctan2(v[..., 2], horiz))
+    return az, el
+
+
+def azel(rx_ecef_m: npt.ArrayLike, sv_ecef_m: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Azimuth_deg and elevation_deg of satellites (..., 3) seen from receivers (..., 3)."""
+    rx = np.asarray(rx_ecef_m, dtype=np.float64)
+    llh = ecef_to_geodetic(rx)
+    rot = enu_rotation(llh[..., 0], llh[..., 1])
+    los = np.asarray(sv_ecef_m, dtype=np.float64) - rx
+    return enu_to_azel(np.einsum("...ij,...j->...i", rot, los))

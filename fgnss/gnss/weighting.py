@@ -1,0 +1,51 @@
+"""Pseudorange variance models (m^2): `paper` (eq. 8), `rtklib` (RTKLIB 2.4.3 SPP), `unit`."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from fgnss.config import PaperWeightConfig, RtklibWeightConfig
+
+FloatArray = npt.NDArray[np.float64]
+
+RTKLIB_ERR_CBIAS_M = 0.3  # code bias error std
+RTKLIB_ERR_BRDCI = 0.5  # broadcast iono model error factor
+RTKLIB_ERR_SAAS_M = 0.3  # Saastamoinen model error std
+RTKLIB_ERR_ION_M = 5.0  # no iono correction
+RTKLIB_ERR_TROP_M = 3.0  # no tropo correction
+
+
+def paper_cofactor(el_deg: FloatArray, cn0_dbhz: FloatArray, p: PaperWeightConfig) -> FloatArray:
+    """Eq. (8) of Wen et al. 2019: variance cofactor from elevation and C/N0 (1 = best).
+
+    q = 1/sin^2(el) * 10^(-(s-T)/a) * ((A / 10^(-(F-T)/a) - 1) (s-T)/(F-T) + 1)  for s < T,
+    q = 1/sin^2(el) for s >= T. At s = F the C/N0 factor equals A. Without C/N0 (NaN) only
+    the elevation term is used.
+    """
+    s = np.asarray(cn0_dbhz, dtype=np.float64)
+    sin_el = np.sin(np.radians(np.maximum(np.asarray(el_deg, dtype=np.float64), 1.0)))
+    t, a, big_a, f = p.T_dbhz, p.a, p.A, p.F_dbhz
+    snr = 10.0 ** (-(s - t) / a) * ((big_a / 10.0 ** (-(f - t) / a) - 1.0) * (s - t) / (f - t) + 1.0)
+    snr = np.where(np.isfinite(s) & (s < t), snr, 1.0)
+    return np.asarray(snr / sin_el**2)
+
+
+def rtklib_variance_m2(
+    sys: npt.NDArray[np.str_],
+    el_deg: FloatArray,
+    var_eph_m2: FloatArray,
+    iono_l1_m: FloatArray,
+    p: RtklibWeightConfig,
+    iono_on: bool,
+    tropo_on: bool,
+) -> FloatArray:
+    """RTKLIB 2.4.3 `rescode` variance: varerr + ephemeris + code bias + iono + tropo (m^2)."""
+    sin_el = np.sin(np.radians(el_deg))
+    fact = np.where(sys == "R", p.efact_glonass, 1.0)
+    e0, e1, e2 = p.err[0], p.err[1], p.err[2]
+    var = fact**2 * e0**2 * (e1**2 + e2**2 / sin_el)
+    var = var + var_eph_m2 + RTKLIB_ERR_CBIAS_M**2
+    var = var + ((RTKLIB_ERR_BRDCI * iono_l1_m) ** 2 if iono_on else RTKLIB_ERR_ION_M**2)
+    var = var + ((RTKLIB_ERR_SAAS_M / (sin_el + 0.1)) ** 2 if tropo_on else RTKLIB_ERR_TROP_M**2)
+    return np.asarray(var)
