@@ -76,6 +76,7 @@ class SolverConfig(_Model):
     tol_m: float = 1e-4
     lm_max_iter: int = 50
     lm_rel_tol: float = 1e-12
+    max_gdop: float = 30.0
 
 
 class GatingConfig(_Model):

@@ -25,6 +25,7 @@ solver:
   tol_m: 1.0e-4              # Gauss-Newton convergence: |dx| below this (m)
   lm_max_iter: 50
   lm_rel_tol: 1.0e-12        # LM relative step criterion |h| <= eps (|x| + eps)
+  max_gdop: 30.0             # epochs with a larger GDOP get status high_gdop (RTKLIB: 30)
 gating:
   detector: none             # bus | bus-ray | panorama | none
   policy: drop               # drop | robust | inflate

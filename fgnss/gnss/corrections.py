@@ -101,7 +101,7 @@ def saastamoinen_m(
     lat = np.radians(np.asarray(lat_deg, dtype=np.float64))
     h_raw = np.asarray(h_m, dtype=np.float64)
     el = np.radians(np.asarray(el_deg, dtype=np.float64))
-    h = np.maximum(h_raw, 0.0)
+    h = np.clip(h_raw, 0.0, 1e4)
     pres = 1013.25 * (1.0 - 2.2557e-5 * h) ** 5.2568
     temp = 15.0 - 6.5e-3 * h + 273.16
     e = 6.108 * humidity * np.exp((17.15 * temp - 4684.0) / (temp - 38.45))

@@ -8,7 +8,8 @@ Levenberg-Marquardt (Nielsen damping) stopped by the relative step criterion
 |h| <= eps (|x| + eps) used by Kumar et al.
 
 An epoch that cannot be solved is reported through `status`, never by an exception:
-`too_few_sats`, `singular_geometry`, `no_convergence` (and upstream `corrupt_record`).
+`too_few_sats`, `singular_geometry`, `no_convergence`, `high_gdop` (GDOP above
+`solver.max_gdop`, RTKLIB's geometry check) and upstream `corrupt_record`.
 """
 
 from __future__ import annotations
@@ -268,6 +269,8 @@ def solve_epochs(
     all_idx = np.arange(n_ep)
     x_eval = np.where(np.isfinite(x), x, 0.0)
     ev = evaluate(batch, all_idx, x_eval, gnss, opts, exc)
+    dop_all = dops(ev.los_enu, ev.used, batch.clock_col, n_clk)
+    status[(status == "ok") & ~(dop_all[:, 0] <= solver.max_gdop)] = "high_gdop"
     good = status == "ok"
     used = ev.used & good[:, None]
     n_mat, _, _ = _normal_equations(ev, n_clk)
@@ -288,7 +291,7 @@ def solve_epochs(
         var_m2=ev.var_m2,
         az_deg=np.where(batch.valid, ev.az_deg, np.nan),
         el_deg=np.where(batch.valid, ev.el_deg, np.nan),
-        dop=np.where(good[:, None], dops(ev.los_enu, used, batch.clock_col, n_clk), np.nan),
+        dop=np.where(good[:, None], dop_all, np.nan),
         cov_ecef_m2=cov,
         clock_systems=list(batch.clock_systems),
     )

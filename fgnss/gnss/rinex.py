@@ -395,6 +395,9 @@ def _parse_obs2(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
         j = i + n_list_lines
         bad = ""
         for s in sats:
+            if len(s.strip()) < 2:
+                bad = f"epoch record announces {nsat} satellites but lists fewer"
+                break
             sys = s[0] if s[0] != " " else "G"
             try:
                 prn = int(s[1:3])

@@ -1,0 +1,152 @@
+"""The `fgnss` command line (typer). Library errors become one-line messages, exit code 2."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from fgnss import __version__
+from fgnss.errors import FgnssError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
+console = Console(stderr=True)
+out_console = Console(width=None if sys.stdout.isatty() else 132)
+
+DATASETS = Path(__file__).resolve().parent.parent / "datasets"
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"fgnss {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Show version.")
+    ] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log warnings in full.")] = False,
+) -> None:
+    """fgnss: factor-graph GNSS positioning for urban canyons."""
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(message)s"
+    )
+
+
+def metrics_table(title: str, metrics: dict[str, dict[str, Any]]) -> Table:
+    """The paper's table (MAE, Std, RMSE, % < 5 m, % < 10 m, % > 15 m) plus availability."""
+    t = Table(title=title)
+    for col in ("method", "MAE (m)", "Std (m)", "RMSE (m)", "RMS H (m)", "RMS V (m)",
+                "< 5 m", "< 10 m", "> 15 m", "avail.", "excl."):  # fmt: skip
+        t.add_column(col, justify="right")
+
+    def f(v: Any, spec: str = ".2f") -> str:
+        return "-" if v is None else format(v, spec)
+
+    for m, d in metrics.items():
+        t.add_row(
+            m, f(d["mae_3d_m"]), f(d["std_3d_m"]), f(d["rmse_3d_m"]), f(d["rmse_h_m"]),
+            f(d["rmse_v_m"]), f(d["pct_3d_lt_5m"], ".1f"), f(d["pct_3d_lt_10m"], ".1f"),
+            f(d["pct_3d_gt_15m"], ".1f"), f(d["availability"], ".1%"),
+            f(d["mean_excluded"], ".2f"),
+        )  # fmt: skip
+    return t
+
+
+def _truth(truth: Path | None, truth_ecef: str | None, truth_llh: str | None) -> Any:
+    from fgnss.io.truth import parse_triplet, read_truth, static_truth_ecef, static_truth_llh
+
+    given = [x for x in (truth, truth_ecef, truth_llh) if x is not None]
+    if len(given) > 1:
+        raise FgnssError("give only one of --truth, --truth-ecef, --truth-llh")
+    if truth is not None:
+        return read_truth(truth)
+    if truth_ecef is not None:
+        x, y, z = parse_triplet(truth_ecef, "--truth-ecef")
+        return static_truth_ecef((x, y, z))
+    if truth_llh is not None:
+        return static_truth_llh(parse_triplet(truth_llh, "--truth-llh"))
+    return None
+
+
+@app.command()
+def solve(
+    obs: Annotated[Path, typer.Option("--obs", help="RINEX 2.11/3.x observation file.")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")],
+    nav: Annotated[list[Path] | None, typer.Option("--nav", help="RINEX nav file (repeatable).")] = None,
+    truth: Annotated[Path | None, typer.Option("--truth", help="Truth file.")] = None,
+    truth_ecef: Annotated[str | None, typer.Option("--truth-ecef", help="X,Y,Z (m).")] = None,
+    truth_llh: Annotated[str | None, typer.Option("--truth-llh", help="LAT,LON[,H].")] = None,
+    exclude: Annotated[str | None, typer.Option("--exclude", help="Satellites, e.g. G23,C07.")] = None,
+    config: Annotated[str | None, typer.Option("--config", help="YAML file or preset name.")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="key=value (YAML value).")] = None,
+    methods: Annotated[str | None, typer.Option("--methods", help="Comma-separated methods.")] = None,
+    rtklib_pos: Annotated[Path | None, typer.Option("--rtklib-pos", help="Also score on the epochs of this RTKLIB .pos.")] = None,
+) -> None:
+    """Position every epoch of a drive with the chosen methods and write the results."""
+    from fgnss.config import load_config
+    from fgnss.pipeline import run_solve
+
+    try:
+        sets = list(set_ or [])
+        if exclude:
+            sats = [s.strip().upper() for s in exclude.split(",") if s.strip()]
+            sets.append(f"gnss.exclude=[{','.join(sats)}]")
+        cfg = load_config(config, sets)
+        meths = [m.strip() for m in methods.split(",")] if methods else cfg.output.methods
+        tr = _truth(truth, truth_ecef, truth_llh)
+        res = run_solve(obs, list(nav or []), cfg, meths, out, tr, rtklib_pos)
+    except FgnssError as err:
+        console.print(f"[red]error:[/red] {err}", highlight=False)
+        raise typer.Exit(2) from err
+    n = res.batch.n_epochs
+    for m, r in res.methods.items():
+        ok = int((r.sol.status == "ok").sum())
+        out_console.print(f"{m}: {ok}/{n} epochs solved ({r.seconds:.2f} s)")
+    if res.metrics:
+        out_console.print(metrics_table(f"{obs.name} vs truth ({n} epochs)", res.metrics))
+    if res.metrics_rtklib_subset:
+        out_console.print(metrics_table("on the epochs RTKLIB solves", res.metrics_rtklib_subset))
+    out_console.print(f"results in {out}")
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("out/demo"),
+) -> None:
+    """Solve the bundled example (GEONET 0759, static) with every available method."""
+    from fgnss.config import load_config
+    from fgnss.io.truth import static_truth_ecef
+    from fgnss.pipeline import epoch_methods, run_solve
+
+    d = DATASETS / "geonet0759"
+    try:
+        cfg = load_config(None, ["gnss.systems=[G]", "gnss.elevation_mask_deg=15"])
+        truth = static_truth_ecef((-3976219.5082, 3382372.5671, 3652512.9849))
+        res = run_solve(d / "07590920.05o", [d / "07590920.05n"], cfg, list(epoch_methods(cfg)),
+                        out, truth)  # fmt: skip
+    except FgnssError as err:
+        console.print(f"[red]error:[/red] {err}", highlight=False)
+        raise typer.Exit(2) from err
+    out_console.print(metrics_table("GEONET 0759 (static, 1 h, GPS L1) vs the marker position",
+                                    res.metrics))  # fmt: skip
+    out_console.print(f"results in {out}")
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        console.print("interrupted: files already written are complete")
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Input/output: truth files, result writers (no processing)."""

@@ -1,0 +1,157 @@
+"""Ground truth: UrbanNav/GraphGNSSLib `week,SOW,lat,lon,h`, static `SOW,lat,lon`, the labelled
+`gps_week,tow_s,lat_deg,lon_deg,h_m` form, or one static point (ECEF or geodetic)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from fgnss.errors import TruthError
+from fgnss.gnss.frames import ecef_to_geodetic
+from fgnss.gnss.time import NS_PER_S, SECONDS_PER_WEEK, from_week_tow
+
+FloatArray = npt.NDArray[np.float64]
+
+LAYOUTS = (
+    "'week,SOW,lat,lon,h' (UrbanNav groundTruth_TST.csv)",
+    "'SOW,lat,lon' (static, horizontal only)",
+    "'gps_week,tow_s,lat_deg,lon_deg,h_m' with that header",
+)
+
+
+@dataclass
+class Truth:
+    """Reference positions: `t_ns` None for a single static point. `h_m` NaN = no height."""
+
+    t_ns: npt.NDArray[np.int64] | None
+    llh: FloatArray  # (N, 3) lat_deg, lon_deg, h_m
+    source: str
+    week_from_drive: bool = False  # SOW-only files: week resolved from the drive's epochs
+
+    @property
+    def has_height(self) -> bool:
+        return bool(np.all(np.isfinite(self.llh[:, 2])))
+
+    def resolve_week(self, drive_t_ns: npt.NDArray[np.int64]) -> Truth:
+        """Place SOW-only truth in the GPS week of the drive (nearest to its first epoch)."""
+        if not self.week_from_drive or self.t_ns is None or drive_t_ns.size == 0:
+            return self
+        week_ns = SECONDS_PER_WEEK * NS_PER_S
+        t0 = int(drive_t_ns[0])
+        base = (t0 // week_ns) * week_ns
+        t = self.t_ns + base
+        t = np.where(t - t0 > week_ns // 2, t - week_ns, t)
+        t = np.where(t0 - t > week_ns // 2, t + week_ns, t)
+        return Truth(t, self.llh, self.source, False)
+
+    def at(self, t_ns: npt.NDArray[np.int64], max_gap_s: float = 1.5) -> FloatArray:
+        """Truth (E, 3) at epoch times: linear interpolation, NaN outside or across gaps."""
+        n = t_ns.shape[0]
+        if self.t_ns is None:
+            return np.broadcast_to(self.llh[0], (n, 3)).copy()
+        tt = self.t_ns
+        out = np.full((n, 3), np.nan)
+        if tt.size == 0:
+            return out
+        j = np.searchsorted(tt, t_ns, side="right")
+        lo = np.clip(j - 1, 0, tt.size - 1)
+        hi = np.clip(j, 0, tt.size - 1)
+        t_lo = tt[lo].astype(np.float64)
+        t_hi = tt[hi].astype(np.float64)
+        tq = t_ns.astype(np.float64)
+        gap_ns = max_gap_s * NS_PER_S
+        exact = np.abs(tq - t_lo) < 1e6  # within 1 ms of a sample
+        inside = (tq >= t_lo) & (tq <= t_hi) & (t_hi - t_lo <= gap_ns) & (hi > lo)
+        w = np.where(inside, (tq - t_lo) / np.where(t_hi > t_lo, t_hi - t_lo, 1.0), 0.0)
+        interp = self.llh[lo] + (self.llh[hi] - self.llh[lo]) * w[:, None]
+        out[inside] = interp[inside]
+        out[exact] = self.llh[lo][exact]
+        return out
+
+
+def static_truth_ecef(xyz: tuple[float, float, float]) -> Truth:
+    llh = ecef_to_geodetic(np.array(xyz, dtype=np.float64))
+    return Truth(None, llh[None, :], "static ECEF")
+
+
+def static_truth_llh(llh: tuple[float, ...]) -> Truth:
+    v = list(llh) + [np.nan] * (3 - len(llh))
+    return Truth(None, np.array([v[:3]], dtype=np.float64), "static geodetic")
+
+
+def parse_triplet(text: str, what: str) -> tuple[float, ...]:
+    """'X,Y,Z' (or 'LAT,LON[,H]') to floats, with an error that names the option."""
+    try:
+        vals = tuple(float(v) for v in text.replace(" ", "").split(","))
+    except ValueError as err:
+        raise TruthError(None, f"{what} {text!r}: expected comma-separated numbers") from err
+    if what == "--truth-ecef" and len(vals) != 3:
+        raise TruthError(None, f"{what} {text!r}: expected X,Y,Z in metres")
+    if what == "--truth-llh" and len(vals) not in (2, 3):
+        raise TruthError(None, f"{what} {text!r}: expected LAT,LON[,H] in degrees and metres")
+    return vals
+
+
+def read_truth(path: str | Path) -> Truth:
+    """Read a truth file in one of the accepted layouts (detected from its content)."""
+    p = Path(path)
+    try:
+        text = p.read_text(errors="replace")
+    except OSError as err:
+        raise TruthError(p, f"cannot read truth file: {err.strerror}") from err
+    lines = [(i + 1, ln.strip()) for i, ln in enumerate(text.splitlines()) if ln.strip()]
+    lines = [(i, ln) for i, ln in lines if not ln.startswith(("#", "%"))]
+    if not lines:
+        raise TruthError(p, "truth file is empty")
+    header: list[str] | None = None
+    if any(c.isalpha() for c in lines[0][1].replace("e-", "").replace("E-", "")):
+        header = [h.strip().lower() for h in lines[0][1].replace(";", ",").split(",")]
+        lines = lines[1:]
+    rows = []
+    for i, ln in lines:
+        parts = ln.replace(";", ",").replace("\t", ",").split(",")
+        if len(parts) == 1:
+            parts = ln.split()
+        try:
+            rows.append([float(x) for x in parts if x.strip() != ""])
+        except ValueError as err:
+            raise TruthError(p, f"not a number in {ln[:60]!r}", i) from err
+    for (i, _), r in zip(lines, rows, strict=True):
+        if len(r) != len(rows[0]):
+            raise TruthError(
+                p, f"row has {len(r)} columns, the first has {len(rows[0])}: mixed layouts?", i
+            )
+    a = np.array(rows, dtype=np.float64)
+    ncol = a.shape[1]
+    if header is not None:
+        want = ["gps_week", "tow_s", "lat_deg", "lon_deg", "h_m"]
+        if header[:5] != want:
+            raise TruthError(
+                p, f"header {','.join(header)!r} is not a known truth layout; accepted: "
+                + "; ".join(LAYOUTS), lines[0][0] - 1 if lines else 1,
+            )  # fmt: skip
+        t = from_week_tow(a[:, 0].astype(np.int64), a[:, 1])
+        return _checked(p, Truth(t, a[:, 2:5], str(p)))
+    if ncol == 5 and np.all(a[:, 0] == np.round(a[:, 0])) and np.all(a[:, 0] > 100):
+        t = from_week_tow(a[:, 0].astype(np.int64), a[:, 1])
+        return _checked(p, Truth(t, a[:, 2:5], str(p)))
+    if ncol in (3, 4) and np.all(a[:, 0] >= 0) and np.all(a[:, 0] <= SECONDS_PER_WEEK):
+        h = a[:, 3] if ncol == 4 else np.full(a.shape[0], np.nan)
+        t = np.round(a[:, 0] * NS_PER_S).astype(np.int64)
+        return _checked(p, Truth(t, np.column_stack([a[:, 1], a[:, 2], h]), str(p), True))
+    raise TruthError(
+        p, f"{ncol} columns do not match a known truth layout; accepted: " + "; ".join(LAYOUTS), 1
+    )
+
+
+def _checked(p: Path, t: Truth) -> Truth:
+    lat, lon = t.llh[:, 0], t.llh[:, 1]
+    if np.any(np.abs(lat) > 90) or np.any(np.abs(lon) > 360):
+        raise TruthError(p, "latitude/longitude out of range: columns in another order?")
+    if t.t_ns is not None and np.any(np.diff(t.t_ns) < 0):
+        order = np.argsort(t.t_ns, kind="stable")
+        return Truth(t.t_ns[order], t.llh[order], t.source, t.week_from_drive)
+    return t

@@ -1,0 +1,224 @@
+"""The solve pipeline: read -> measurement model -> per-method solvers -> results.
+
+Stages (`fgnss.gnss.*`) do no I/O; this module wires them from the configuration and writes
+each method's files as soon as that method is done, so an interrupted run keeps what it
+finished.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from fgnss import __version__
+from fgnss.config import Config, dump_config
+from fgnss.errors import ConfigError, FgnssError
+from fgnss.eval.metrics import compute_metrics, enu_errors
+from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, solve_epochs
+from fgnss.gnss.observables import EpochBatch, prepare_epochs
+from fgnss.gnss.rinex import read_navs, read_obs
+from fgnss.io.results import atomic_write, write_json, write_pos, write_solution_csv, write_text
+from fgnss.io.truth import Truth
+
+log = logging.getLogger(__name__)
+
+# methods of later stages, named so that asking for them gives a clear answer
+PLANNED_METHODS = {
+    "wls-ef-ne": "the NLOS gate (gating.*)",
+    "fgo-epoch": "the GTSAM factor-graph engine",
+    "fgo": "the GTSAM factor-graph engine",
+    "fgo-ne": "the GTSAM factor-graph engine and the NLOS gate",
+    "isam2": "the GTSAM factor-graph engine",
+    "isam2-ne": "the GTSAM factor-graph engine and the NLOS gate",
+    "fixed-lag-ne": "the GTSAM factor-graph engine and the NLOS gate",
+}
+
+
+def epoch_methods(cfg: Config) -> dict[str, EpochSolverOptions]:
+    """The paper's single-epoch baselines as solver options."""
+    mask = cfg.gnss.elevation_mask_deg
+    return {
+        "ls": EpochSolverOptions(None, "unit"),
+        "ls-ef": EpochSolverOptions(mask, "unit"),
+        "wls-ef": EpochSolverOptions(mask, cfg.gnss.weighting),
+    }
+
+
+def check_methods(methods: list[str], cfg: Config) -> None:
+    known = epoch_methods(cfg)
+    for m in methods:
+        if m in known:
+            continue
+        if m in PLANNED_METHODS:
+            raise ConfigError(
+                f"method '{m}' needs {PLANNED_METHODS[m]}, which this version does not have yet; "
+                f"available: {', '.join(known)}"
+            )
+        raise ConfigError(f"unknown method '{m}'; available: {', '.join(known)}")
+
+
+@dataclass
+class MethodResult:
+    name: str
+    sol: EpochSolutions
+    n_excluded: npt.NDArray[np.int64]
+    seconds: float
+
+
+@dataclass
+class SolveResult:
+    batch: EpochBatch
+    methods: dict[str, MethodResult]
+    metrics: dict[str, dict[str, Any]] = field(default_factory=dict)
+    metrics_rtklib_subset: dict[str, dict[str, Any]] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+def solve_batch(
+    batch: EpochBatch, cfg: Config, methods: list[str],
+    on_method: Callable[[MethodResult], None] | None = None,
+) -> dict[str, MethodResult]:  # fmt: skip
+    """Run the epoch methods on a prepared batch (no I/O)."""
+    opts = epoch_methods(cfg)
+    n_excl = np.sum(batch.reason == "user_excluded", axis=1).astype(np.int64)
+    out = {}
+    for m in methods:
+        t0 = time.perf_counter()
+        sol = solve_epochs(batch, cfg.gnss, cfg.solver, opts[m])
+        res = MethodResult(m, sol, n_excl, time.perf_counter() - t0)
+        out[m] = res
+        if on_method is not None:
+            on_method(res)
+    return out
+
+
+def evaluate_methods(
+    batch: EpochBatch, results: dict[str, MethodResult], truth: Truth, max_gap_s: float,
+    subset: npt.NDArray[np.bool_] | None = None,
+) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """Metrics per method over the epochs with truth (optionally only `subset` epochs)."""
+    t = truth.resolve_week(batch.t_ns)
+    ref = t.at(batch.t_ns, max_gap_s)
+    has_truth = np.all(np.isfinite(ref[:, :2]), axis=1)
+    if subset is not None:
+        has_truth &= subset
+    out = {}
+    for m, r in results.items():
+        solved = r.sol.status == "ok"
+        err = np.full((batch.n_epochs, 3), np.nan)
+        rows = has_truth & solved
+        if np.any(rows):
+            err[rows] = enu_errors(r.sol.x_ecef_m[rows], ref[rows])
+        out[m] = compute_metrics(err[has_truth], has_truth[has_truth], solved[has_truth],
+                                 r.n_excluded[has_truth])  # fmt: skip
+    return out
+
+
+def write_satellites_csv(path: Path, batch: EpochBatch, results: dict[str, MethodResult]) -> None:
+    """Per epoch and satellite: geometry, C/N0, residuals, label, reason, use per method."""
+    names = list(results)
+    ref = results["wls-ef"] if "wls-ef" in results else results[names[0]]
+    e_idx, s_idx = np.nonzero(batch.obs_row >= 0)
+    head = ["gps_week", "tow_s", "sys", "prn", "az_deg", "el_deg", "cn0_dbhz", "code", "pr_m",
+            "residual_m", "label", "reason"]  # fmt: skip
+    head += [f"used_{m}" for m in names] + [f"residual_{m}_m" for m in names]
+    with atomic_write(path) as f:
+        f.write(",".join(head) + "\n")
+        az, el = ref.sol.az_deg, ref.sol.el_deg
+        for e, s in zip(e_idx.tolist(), s_idx.tolist(), strict=True):
+            reason = batch.reason[e, s] or "ok"
+            cols = [
+                str(int(batch.week[e])), f"{batch.tow_s[e]:.3f}", str(batch.sys[e, s]),
+                str(int(batch.prn[e, s])), _fmt(az[e, s], ".2f"), _fmt(el[e, s], ".2f"),
+                _fmt(batch.cn0_dbhz[e, s], ".1f"), str(batch.code[e, s]),
+                _fmt(batch.pr_m[e, s], ".3f"), _fmt(ref.sol.residual_m[e, s], ".3f"),
+                "unknown", reason,
+            ]  # fmt: skip
+            cols += ["1" if results[m].sol.used[e, s] else "0" for m in names]
+            cols += [_fmt(results[m].sol.residual_m[e, s], ".3f") for m in names]
+            f.write(",".join(cols) + "\n")
+
+
+def _fmt(v: float, spec: str) -> str:
+    return "nan" if not np.isfinite(v) else format(float(v), spec)
+
+
+def write_method(out_dir: Path, batch: EpochBatch, r: MethodResult, inputs: list[str]) -> None:
+    s = r.sol
+    write_solution_csv(out_dir / f"{r.name}.csv", batch.week, batch.tow_s, s.x_ecef_m,
+                       s.n_sats, r.n_excluded, s.dop[:, 2], s.status)  # fmt: skip
+    write_pos(out_dir / f"{r.name}.pos", batch.week, batch.tow_s, s.x_ecef_m, s.cov_ecef_m2,
+              s.n_sats, r.name, inputs)  # fmt: skip
+
+
+def run_solve(
+    obs_path: str | Path,
+    nav_paths: list[str | Path],
+    cfg: Config,
+    methods: list[str],
+    out_dir: str | Path,
+    truth: Truth | None = None,
+    rtklib_pos: str | Path | None = None,
+) -> SolveResult:
+    """Read the inputs, solve every method, write all outputs to `out_dir`."""
+    check_methods(methods, cfg)
+    if not nav_paths:
+        raise FgnssError(f"{obs_path}: no navigation file given (--nav)")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    obs = read_obs(obs_path)
+    nav = read_navs(list(nav_paths))
+    timings["read_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    batch = prepare_epochs(obs, nav, cfg.gnss)
+    timings["model_s"] = time.perf_counter() - t0
+    for w in batch.warnings:
+        log.warning(w)
+    write_text(out / "config.yaml", dump_config(cfg))
+    inputs = [str(obs_path)] + [str(p) for p in nav_paths]
+
+    def on_method(r: MethodResult) -> None:
+        write_method(out, batch, r, inputs)
+
+    results = solve_batch(batch, cfg, methods, on_method)
+    for m, r in results.items():
+        timings[f"{m}_s"] = r.seconds
+    write_satellites_csv(out / "satellites.csv", batch, results)
+    res = SolveResult(batch, results, timings_s=timings)
+    if truth is not None:
+        res.metrics = evaluate_methods(batch, results, truth, cfg.output.truth_max_gap_s)
+        doc: dict[str, Any] = {
+            "fgnss_version": __version__,
+            "truth": truth.source,
+            "methods": res.metrics,
+        }
+        if rtklib_pos is not None:
+            subset = rtklib_epochs(Path(rtklib_pos), batch.t_ns)
+            res.metrics_rtklib_subset = evaluate_methods(
+                batch, results, truth, cfg.output.truth_max_gap_s, subset
+            )
+            doc["methods_on_rtklib_epochs"] = res.metrics_rtklib_subset
+        write_json(out / "metrics.json", doc)
+    return res
+
+
+def rtklib_epochs(pos_path: Path, t_ns: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
+    """Epochs (by receiver time, nearest within 0.5 s) that an RTKLIB .pos file holds."""
+    from fgnss.io.rtklib import read_rtklib_pos
+
+    ref = read_rtklib_pos(pos_path)
+    j = np.clip(np.searchsorted(t_ns, ref.t_ns), 1, len(t_ns) - 1)
+    j = np.where(np.abs(t_ns[j - 1] - ref.t_ns) < np.abs(t_ns[j] - ref.t_ns), j - 1, j)
+    close = np.abs(t_ns[j] - ref.t_ns) < 500_000_000
+    mask = np.zeros(len(t_ns), dtype=bool)
+    mask[j[close]] = True
+    return mask

@@ -1,0 +1,39 @@
+"""Shared fixtures: the real recordings of ../shared/data (or $FGNSS_DATA)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _data_root() -> Path | None:
+    env = os.environ.get("FGNSS_DATA")
+    for cand in ([Path(env)] if env else []) + [REPO.parent / "shared" / "data"]:
+        if cand.is_dir():
+            return cand
+    return None
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    root = _data_root()
+    if root is None:
+        pytest.skip("real data not found: set $FGNSS_DATA or place ../shared/data beside the repo")
+    return root
+
+
+@pytest.fixture(scope="session")
+def dataset(data_dir: Path):  # type: ignore[no-untyped-def]
+    """dataset('tst2019') -> folder, skipping when that recording is absent."""
+
+    def get(name: str) -> Path:
+        p = data_dir / name
+        if not p.is_dir():
+            pytest.skip(f"recording {name} not in {data_dir}")
+        return p
+
+    return get

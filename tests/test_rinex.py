@@ -1,0 +1,135 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fgnss.config import load_config
+from fgnss.errors import NavigationError, RinexError
+from fgnss.gnss.observables import prepare_epochs
+from fgnss.gnss.rinex import read_nav, read_navs, read_obs
+
+REPO = Path(__file__).resolve().parent.parent
+GEONET = REPO / "datasets" / "geonet0759"
+
+RNX3 = """\
+     3.04           OBSERVATION DATA    M                   RINEX VERSION / TYPE
+ -2419215.8865  5385498.5603  2405403.6314                  APPROX POSITION XYZ
+G    2 C1C S1C                                              SYS / # / OBS TYPES
+C    2 C2I S2I                                              SYS / # / OBS TYPES
+  2019     4    28    12    44   33.9970000     GPS         TIME OF FIRST OBS
+                                                            END OF HEADER
+> 2019 04 28 12 44 33.9970000  0  2
+G02  21600712.022          27.000
+C11  22238239.302          20.000
+> 2019 04 28 12 44 34.9970000  0  2
+G02  21600627.834          26.000
+C11  22238471.749          19.000
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "x.obs") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_rinex3_small_file_values(tmp_path: Path) -> None:
+    obs = read_obs(write(tmp_path, RNX3))
+    assert obs.n_epochs == 2 and obs.types == ["C1C", "S1C", "C2I", "S2I"]
+    assert list(obs.sat_sys) == ["G", "C", "G", "C"] and list(obs.sat_prn) == [2, 11, 2, 11]
+    assert obs.column("C1C")[0] == 21600712.022 and np.isnan(obs.column("C1C")[1])
+    assert obs.column("S2I")[3] == 19.0
+    np.testing.assert_allclose(obs.header.approx_xyz_m, [-2419215.8865, 5385498.5603, 2405403.6314])
+
+
+def test_rinex2_geonet_header_events_and_counts() -> None:
+    obs = read_obs(GEONET / "07590920.05o")
+    assert obs.n_epochs == 120  # 1 h at 30 s; the file's event records (flag 4) are skipped
+    assert obs.types == ["L1", "C1", "L2", "P2"] and not obs.warnings
+    assert obs.column("C1")[0] == 24767686.375
+    nav = read_nav(GEONET / "07590920.05n")
+    np.testing.assert_allclose(nav.iono["GPS"][:2], [1.1180e-08, 1.4900e-08])
+    assert nav.leap_seconds == 13 and set(nav.kepler.sys) == {"G"}
+
+
+def test_rinex3_real_files(dataset) -> None:  # type: ignore[no-untyped-def]
+    d = dataset("tst2019")
+    obs = read_obs(d / "COM3_190428_124409.obs")
+    assert obs.n_epochs == 1760 and obs.values.shape == (26146, 8)
+    nav = read_navs([d / "hksc1180.19n", d / "hksc1180.19b"])
+    assert {"GPS", "BDS"} <= set(nav.iono) and nav.leap_seconds == 18
+    np.testing.assert_allclose(nav.iono["BDS"][4], 1.2493e05)
+    # merging a file with itself adds nothing
+    assert len(read_navs([d / "hksc1180.19n", d / "hksc1180.19n"]).kepler) == len(
+        read_nav(d / "hksc1180.19n").kepler
+    )
+
+
+def test_observation_code_is_configurable(dataset) -> None:  # type: ignore[no-untyped-def]
+    d = dataset("ionplans2018_exper1")  # RINEX 3.02 with BeiDou B1I written as C1I
+    obs = read_obs(d / "COM3_171211_115413.obs")
+    nav = read_navs([d / "hksc345m.17n", d / "hksc345m.17b"])
+    b = prepare_epochs(obs, nav, load_config(None, []).gnss)
+    assert set(b.code[b.sys == "C"]) == {"C1I"}
+    cfg = load_config(None, ["gnss.codes.C=[C2I]"]).gnss
+    b2 = prepare_epochs(obs, nav, cfg)
+    assert np.all(b2.reason[b2.sys == "C"] == "no_signal")
+
+
+# ------------------------------------------------------------------ bad input
+def test_empty_file(tmp_path: Path) -> None:
+    with pytest.raises(RinexError, match=r"x\.obs: file is empty"):
+        read_obs(write(tmp_path, ""))
+
+
+def test_wrong_version_line(tmp_path: Path) -> None:
+    with pytest.raises(RinexError, match=r"x\.obs:1: .*RINEX VERSION"):
+        read_obs(write(tmp_path, "hello world\n" + RNX3))
+    with pytest.raises(RinexError, match=r"x\.obs:1: RINEX version 5\.0 is not supported"):
+        read_obs(write(tmp_path, RNX3.replace("     3.04", "     5.00", 1)))
+
+
+def test_truncated_file_keeps_complete_epochs(tmp_path: Path) -> None:
+    text = RNX3.rsplit("\n", 2)[0] + "\n"  # drop the last satellite line
+    obs = read_obs(write(tmp_path, text))
+    assert obs.epoch_status[0] == ""
+    assert obs.epoch_status[1].startswith("corrupt_record: x.obs:10")
+    assert any("truncated" in w and "x.obs:10" in w for w in obs.warnings)
+    assert np.all(obs.sat_epoch == 0)  # the damaged epoch's rows are not used
+
+
+def test_wrong_satellite_count(tmp_path: Path) -> None:
+    text = RNX3.replace("33.9970000  0  2", "33.9970000  0  3")
+    obs = read_obs(write(tmp_path, text))
+    assert obs.epoch_status[0].startswith("corrupt_record: x.obs:7")
+    assert any("announces 3 satellites but line 10 starts a new epoch" in w for w in obs.warnings)
+    assert obs.epoch_status[1] == "" and list(obs.sat_epoch) == [1, 1]
+
+
+def test_rinex2_wrong_satellite_count(tmp_path: Path) -> None:
+    lines = (GEONET / "07590920.05o").read_text().splitlines()
+    i = next(k for k, ln in enumerate(lines) if ln.startswith(" 05  4  2  0  0 30.0"))
+    lines[i] = lines[i].replace("0  8G", "0  9G")
+    obs = read_obs(write(tmp_path, "\n".join(lines) + "\n", "g.05o"))
+    assert obs.epoch_status[1].startswith(f"corrupt_record: g.05o:{i + 1}")
+    assert obs.n_epochs == 120 and sum(1 for s in obs.epoch_status if s) == 1
+
+
+def test_corrupt_nav_field(tmp_path: Path) -> None:
+    text = (GEONET / "07590920.05n").read_text().replace("5.153636478420D+03", "5.15363x478420D+03", 1)
+    p = write(tmp_path, text, "bad.05n")
+    with pytest.raises(RinexError, match=r"bad\.05n:13: G01 2005-04-02 02:00: field 10 .* not a number"):
+        read_nav(p, strict=True)
+    nav = read_nav(p)
+    assert len(nav.kepler) == 161 and "bad.05n:13" in nav.warnings[0]
+
+
+def test_no_nav_for_a_system(tmp_path: Path) -> None:
+    obs = read_obs(write(tmp_path, RNX3))
+    nav = read_nav(GEONET / "07590920.05n")  # GPS only, and from 2005
+    cfg = load_config(None, ["gnss.systems=[C]"]).gnss
+    with pytest.raises(NavigationError, match="no navigation data for the configured systems"):
+        prepare_epochs(obs, nav, cfg)
+    b = prepare_epochs(obs, nav, load_config(None, ["gnss.systems=[G,C]"]).gnss)
+    assert any("no navigation data for system C" in w for w in b.warnings)
+    assert set(b.reason[b.sys == "C"]) == {"no_ephemeris"}
