@@ -21,6 +21,12 @@ out_console = Console(width=None if sys.stdout.isatty() else 132)
 DATASETS = Path(__file__).resolve().parent.parent / "datasets"
 
 
+def _fail(err: Exception) -> None:
+    """One line on stderr, exit code 2."""
+    typer.echo(f"error: {err}", err=True)
+    raise typer.Exit(2) from err
+
+
 def _version(value: bool) -> None:
     if value:
         print(f"fgnss {__version__}")
@@ -43,8 +49,19 @@ def _main(
 def metrics_table(title: str, metrics: dict[str, dict[str, Any]]) -> Table:
     """The paper's table (MAE, Std, RMSE, % < 5 m, % < 10 m, % > 15 m) plus availability."""
     t = Table(title=title)
-    for col in ("method", "MAE (m)", "Std (m)", "RMSE (m)", "RMS H (m)", "RMS V (m)",
-                "< 5 m", "< 10 m", "> 15 m", "avail.", "excl."):  # fmt: skip
+    for col in (
+        "method",
+        "MAE (m)",
+        "Std (m)",
+        "RMSE (m)",
+        "RMS H (m)",
+        "RMS V (m)",
+        "< 5 m",
+        "< 10 m",
+        "> 15 m",
+        "avail.",
+        "excl.",
+    ):
         t.add_column(col, justify="right")
 
     def f(v: Any, spec: str = ".2f") -> str:
@@ -52,11 +69,18 @@ def metrics_table(title: str, metrics: dict[str, dict[str, Any]]) -> Table:
 
     for m, d in metrics.items():
         t.add_row(
-            m, f(d["mae_3d_m"]), f(d["std_3d_m"]), f(d["rmse_3d_m"]), f(d["rmse_h_m"]),
-            f(d["rmse_v_m"]), f(d["pct_3d_lt_5m"], ".1f"), f(d["pct_3d_lt_10m"], ".1f"),
-            f(d["pct_3d_gt_15m"], ".1f"), f(d["availability"], ".1%"),
+            m,
+            f(d["mae_3d_m"]),
+            f(d["std_3d_m"]),
+            f(d["rmse_3d_m"]),
+            f(d["rmse_h_m"]),
+            f(d["rmse_v_m"]),
+            f(d["pct_3d_lt_5m"], ".1f"),
+            f(d["pct_3d_lt_10m"], ".1f"),
+            f(d["pct_3d_gt_15m"], ".1f"),
+            f(d["availability"], ".1%"),
             f(d["mean_excluded"], ".2f"),
-        )  # fmt: skip
+        )
     return t
 
 
@@ -80,15 +104,26 @@ def _truth(truth: Path | None, truth_ecef: str | None, truth_llh: str | None) ->
 def solve(
     obs: Annotated[Path, typer.Option("--obs", help="RINEX 2.11/3.x observation file.")],
     out: Annotated[Path, typer.Option("--out", help="Output folder.")],
-    nav: Annotated[list[Path] | None, typer.Option("--nav", help="RINEX nav file (repeatable).")] = None,
+    nav: Annotated[
+        list[Path] | None, typer.Option("--nav", help="RINEX nav file (repeatable).")
+    ] = None,
     truth: Annotated[Path | None, typer.Option("--truth", help="Truth file.")] = None,
     truth_ecef: Annotated[str | None, typer.Option("--truth-ecef", help="X,Y,Z (m).")] = None,
     truth_llh: Annotated[str | None, typer.Option("--truth-llh", help="LAT,LON[,H].")] = None,
-    exclude: Annotated[str | None, typer.Option("--exclude", help="Satellites, e.g. G23,C07.")] = None,
-    config: Annotated[str | None, typer.Option("--config", help="YAML file or preset name.")] = None,
+    exclude: Annotated[
+        str | None, typer.Option("--exclude", help="Satellites, e.g. G23,C07.")
+    ] = None,
+    config: Annotated[
+        str | None, typer.Option("--config", help="YAML file or preset name.")
+    ] = None,
     set_: Annotated[list[str] | None, typer.Option("--set", help="key=value (YAML value).")] = None,
-    methods: Annotated[str | None, typer.Option("--methods", help="Comma-separated methods.")] = None,
-    rtklib_pos: Annotated[Path | None, typer.Option("--rtklib-pos", help="Also score on the epochs of this RTKLIB .pos.")] = None,
+    methods: Annotated[
+        str | None, typer.Option("--methods", help="Comma-separated methods.")
+    ] = None,
+    rtklib_pos: Annotated[
+        Path | None,
+        typer.Option("--rtklib-pos", help="Also score on the epochs of this RTKLIB .pos."),
+    ] = None,
 ) -> None:
     """Position every epoch of a drive with the chosen methods and write the results."""
     from fgnss.config import load_config
@@ -104,8 +139,7 @@ def solve(
         tr = _truth(truth, truth_ecef, truth_llh)
         res = run_solve(obs, list(nav or []), cfg, meths, out, tr, rtklib_pos)
     except FgnssError as err:
-        console.print(f"[red]error:[/red] {err}", highlight=False)
-        raise typer.Exit(2) from err
+        _fail(err)
     n = res.batch.n_epochs
     for m, r in res.methods.items():
         ok = int((r.sol.status == "ok").sum())
@@ -130,13 +164,14 @@ def demo(
     try:
         cfg = load_config(None, ["gnss.systems=[G]", "gnss.elevation_mask_deg=15"])
         truth = static_truth_ecef((-3976219.5082, 3382372.5671, 3652512.9849))
-        res = run_solve(d / "07590920.05o", [d / "07590920.05n"], cfg, list(epoch_methods(cfg)),
-                        out, truth)  # fmt: skip
+        res = run_solve(
+            d / "07590920.05o", [d / "07590920.05n"], cfg, list(epoch_methods(cfg)), out, truth
+        )
     except FgnssError as err:
-        console.print(f"[red]error:[/red] {err}", highlight=False)
-        raise typer.Exit(2) from err
-    out_console.print(metrics_table("GEONET 0759 (static, 1 h, GPS L1) vs the marker position",
-                                    res.metrics))  # fmt: skip
+        _fail(err)
+    out_console.print(
+        metrics_table("GEONET 0759 (static, 1 h, GPS L1) vs the marker position", res.metrics)
+    )
     out_console.print(f"results in {out}")
 
 

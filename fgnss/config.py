@@ -54,7 +54,7 @@ class RtklibWeightConfig(_Model):
 
 
 class GnssConfig(_Model):
-    systems: list[SystemLetter] = Field(default_factory=lambda: ["G", "C"])
+    systems: list[SystemLetter] = Field(default_factory=lambda: list[SystemLetter](["G", "C"]))
     elevation_mask_deg: float = 20.0
     weighting: Literal["paper", "rtklib", "unit"] = "paper"
     iono: Literal["klobuchar", "none"] = "klobuchar"
@@ -129,7 +129,9 @@ def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _check_keys(data: dict[str, Any], model: type[BaseModel], source: str, prefix: str = "") -> None:
+def _check_keys(
+    data: dict[str, Any], model: type[BaseModel], source: str, prefix: str = ""
+) -> None:
     valid = _valid_keys(Config)
     for k, v in data.items():
         key = f"{prefix}{k}"
@@ -188,7 +190,7 @@ def _strip_dict_fields(data: dict[str, Any], model: type[BaseModel] = Config) ->
 
 def load_config(path: str | Path | None = None, sets: list[str] | None = None) -> Config:
     """Resolve the configuration from the default preset, a user file and overrides."""
-    data = _load_yaml(preset_path("default"))
+    data = _deep_merge(Config().model_dump(), _load_yaml(preset_path("default")))
     if path is not None:
         p = Path(path)
         if not p.exists() and not p.suffix and preset_path(str(path)).exists():

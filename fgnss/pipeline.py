@@ -82,9 +82,11 @@ class SolveResult:
 
 
 def solve_batch(
-    batch: EpochBatch, cfg: Config, methods: list[str],
+    batch: EpochBatch,
+    cfg: Config,
+    methods: list[str],
     on_method: Callable[[MethodResult], None] | None = None,
-) -> dict[str, MethodResult]:  # fmt: skip
+) -> dict[str, MethodResult]:
     """Run the epoch methods on a prepared batch (no I/O)."""
     opts = epoch_methods(cfg)
     n_excl = np.sum(batch.reason == "user_excluded", axis=1).astype(np.int64)
@@ -100,9 +102,12 @@ def solve_batch(
 
 
 def evaluate_methods(
-    batch: EpochBatch, results: dict[str, MethodResult], truth: Truth, max_gap_s: float,
+    batch: EpochBatch,
+    results: dict[str, MethodResult],
+    truth: Truth,
+    max_gap_s: float,
     subset: npt.NDArray[np.bool_] | None = None,
-) -> dict[str, dict[str, Any]]:  # fmt: skip
+) -> dict[str, dict[str, Any]]:
     """Metrics per method over the epochs with truth (optionally only `subset` epochs)."""
     t = truth.resolve_week(batch.t_ns)
     ref = t.at(batch.t_ns, max_gap_s)
@@ -116,8 +121,9 @@ def evaluate_methods(
         rows = has_truth & solved
         if np.any(rows):
             err[rows] = enu_errors(r.sol.x_ecef_m[rows], ref[rows])
-        out[m] = compute_metrics(err[has_truth], has_truth[has_truth], solved[has_truth],
-                                 r.n_excluded[has_truth])  # fmt: skip
+        out[m] = compute_metrics(
+            err[has_truth], has_truth[has_truth], solved[has_truth], r.n_excluded[has_truth]
+        )
     return out
 
 
@@ -126,8 +132,20 @@ def write_satellites_csv(path: Path, batch: EpochBatch, results: dict[str, Metho
     names = list(results)
     ref = results["wls-ef"] if "wls-ef" in results else results[names[0]]
     e_idx, s_idx = np.nonzero(batch.obs_row >= 0)
-    head = ["gps_week", "tow_s", "sys", "prn", "az_deg", "el_deg", "cn0_dbhz", "code", "pr_m",
-            "residual_m", "label", "reason"]  # fmt: skip
+    head = [
+        "gps_week",
+        "tow_s",
+        "sys",
+        "prn",
+        "az_deg",
+        "el_deg",
+        "cn0_dbhz",
+        "code",
+        "pr_m",
+        "residual_m",
+        "label",
+        "reason",
+    ]
     head += [f"used_{m}" for m in names] + [f"residual_{m}_m" for m in names]
     with atomic_write(path) as f:
         f.write(",".join(head) + "\n")
@@ -135,12 +153,19 @@ def write_satellites_csv(path: Path, batch: EpochBatch, results: dict[str, Metho
         for e, s in zip(e_idx.tolist(), s_idx.tolist(), strict=True):
             reason = batch.reason[e, s] or "ok"
             cols = [
-                str(int(batch.week[e])), f"{batch.tow_s[e]:.3f}", str(batch.sys[e, s]),
-                str(int(batch.prn[e, s])), _fmt(az[e, s], ".2f"), _fmt(el[e, s], ".2f"),
-                _fmt(batch.cn0_dbhz[e, s], ".1f"), str(batch.code[e, s]),
-                _fmt(batch.pr_m[e, s], ".3f"), _fmt(ref.sol.residual_m[e, s], ".3f"),
-                "unknown", reason,
-            ]  # fmt: skip
+                str(int(batch.week[e])),
+                f"{batch.tow_s[e]:.3f}",
+                str(batch.sys[e, s]),
+                str(int(batch.prn[e, s])),
+                _fmt(az[e, s], ".2f"),
+                _fmt(el[e, s], ".2f"),
+                _fmt(batch.cn0_dbhz[e, s], ".1f"),
+                str(batch.code[e, s]),
+                _fmt(batch.pr_m[e, s], ".3f"),
+                _fmt(ref.sol.residual_m[e, s], ".3f"),
+                "unknown",
+                reason,
+            ]
             cols += ["1" if results[m].sol.used[e, s] else "0" for m in names]
             cols += [_fmt(results[m].sol.residual_m[e, s], ".3f") for m in names]
             f.write(",".join(cols) + "\n")
@@ -152,10 +177,26 @@ def _fmt(v: float, spec: str) -> str:
 
 def write_method(out_dir: Path, batch: EpochBatch, r: MethodResult, inputs: list[str]) -> None:
     s = r.sol
-    write_solution_csv(out_dir / f"{r.name}.csv", batch.week, batch.tow_s, s.x_ecef_m,
-                       s.n_sats, r.n_excluded, s.dop[:, 2], s.status)  # fmt: skip
-    write_pos(out_dir / f"{r.name}.pos", batch.week, batch.tow_s, s.x_ecef_m, s.cov_ecef_m2,
-              s.n_sats, r.name, inputs)  # fmt: skip
+    write_solution_csv(
+        out_dir / f"{r.name}.csv",
+        batch.week,
+        batch.tow_s,
+        s.x_ecef_m,
+        s.n_sats,
+        r.n_excluded,
+        s.dop[:, 2],
+        s.status,
+    )
+    write_pos(
+        out_dir / f"{r.name}.pos",
+        batch.week,
+        batch.tow_s,
+        s.x_ecef_m,
+        s.cov_ecef_m2,
+        s.n_sats,
+        r.name,
+        inputs,
+    )
 
 
 def run_solve(

@@ -1,7 +1,7 @@
 import numpy as np
 
-from fgnss.gnss.corrections import klobuchar_bds_m, klobuchar_gps_m, saastamoinen_m, sagnac_m
 from fgnss.gnss.constants import CLIGHT_MPS
+from fgnss.gnss.corrections import klobuchar_bds_m, klobuchar_gps_m, saastamoinen_m, sagnac_m
 
 
 def test_saastamoinen_zenith_sea_level_known_value() -> None:
@@ -32,7 +32,16 @@ def test_klobuchar_night_floor_and_day_peak() -> None:
 
 
 def test_klobuchar_bds_floor() -> None:
-    c = [1.0245e-08, -7.4506e-09, -3.5763e-07, 1.0729e-06, 1.1264e05, -3.7683e05, 3.8011e06, -4.1288e06]
+    c = [
+        1.0245e-08,
+        -7.4506e-09,
+        -3.5763e-07,
+        1.0729e-06,
+        1.1264e05,
+        -3.7683e05,
+        3.8011e06,
+        -4.1288e06,
+    ]
     # at zenith and local night the BDS model gives 5 ns with slant factor 1
     assert abs(float(klobuchar_bds_m(0.0, 0.0, 0.0, 0.0, 90.0, c)) - CLIGHT_MPS * 5e-9) < 1e-6
 

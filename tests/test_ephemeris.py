@@ -1,6 +1,7 @@
 """Broadcast orbits checked against independent fits: consecutive ephemerides of the same
 satellite (uploaded hours apart) must agree where their fit intervals overlap."""
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ def _consecutive_pairs_max_diff(nav, sys: str, max_gap_s: float) -> tuple[float,
     for prn in np.unique(kep.prn[kep.sys == sys]):
         idx = np.flatnonzero((kep.sys == sys) & (kep.prn == prn) & (kep["svh"] == 0))
         idx = idx[np.argsort(kep.toe_ns[idx])]
-        for a, b in zip(idx[:-1], idx[1:], strict=True):
+        for a, b in itertools.pairwise(idx):
             gap = (kep.toe_ns[b] - kep.toe_ns[a]) / NS_PER_S
             if not 0 < gap <= max_gap_s:
                 continue
@@ -31,10 +32,17 @@ def _consecutive_pairs_max_diff(nav, sys: str, max_gap_s: float) -> tuple[float,
 
 
 def test_gps_consecutive_ephemerides_agree() -> None:
-    worst, n = _consecutive_pairs_max_diff(read_nav(REPO / "datasets/geonet0759/07590920.05n"), "G", 7200)
+    worst, n = _consecutive_pairs_max_diff(
+        read_nav(REPO / "datasets/geonet0759/07590920.05n"), "G", 7200
+    )
     assert n > 50 and worst < 10.0
-    r = np.linalg.norm(kepler_orbit(read_nav(REPO / "datasets/geonet0759/07590920.05n").kepler,
-                                    np.array([0]), np.array([0.0]))[0])
+    r = np.linalg.norm(
+        kepler_orbit(
+            read_nav(REPO / "datasets/geonet0759/07590920.05n").kepler,
+            np.array([0]),
+            np.array([0.0]),
+        )[0]
+    )
     assert 26.0e6 < r < 27.0e6  # GPS orbit radius (a = 26,560 km, e < 0.02)
 
 
@@ -65,8 +73,9 @@ def test_ephemeris_selection_nearest_toe_and_validity() -> None:
 
 
 def test_ura_variance_table() -> None:
-    np.testing.assert_allclose(ura_variance_m2([0.0, 2.0, 2.4, 3.0, 10000.0]),
-                               [2.4**2, 2.4**2, 2.4**2, 3.4**2, 6144.0**2])
+    np.testing.assert_allclose(
+        ura_variance_m2([0.0, 2.0, 2.4, 3.0, 10000.0]), [2.4**2, 2.4**2, 2.4**2, 3.4**2, 6144.0**2]
+    )
 
 
 def test_glonass_rk4_round_trip_and_next_record(dataset) -> None:  # type: ignore[no-untyped-def]
@@ -79,4 +88,4 @@ def test_glonass_rk4_round_trip_and_next_record(dataset) -> None:  # type: ignor
     p_b, _ = glonass_orbit(back, idx, np.full(len(glo), -900.0))
     assert np.max(np.linalg.norm(p_b - glo.pos_m, axis=1)) < 0.01
     r = np.linalg.norm(p_f, axis=1)
-    assert np.all((25.4e6 < r) & (r < 25.6e6))  # GLONASS orbit radius
+    assert np.all((r > 25.4e6) & (r < 25.6e6))  # GLONASS orbit radius

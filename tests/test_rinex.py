@@ -116,9 +116,13 @@ def test_rinex2_wrong_satellite_count(tmp_path: Path) -> None:
 
 
 def test_corrupt_nav_field(tmp_path: Path) -> None:
-    text = (GEONET / "07590920.05n").read_text().replace("5.153636478420D+03", "5.15363x478420D+03", 1)
+    text = (
+        (GEONET / "07590920.05n").read_text().replace("5.153636478420D+03", "5.15363x478420D+03", 1)
+    )
     p = write(tmp_path, text, "bad.05n")
-    with pytest.raises(RinexError, match=r"bad\.05n:13: G01 2005-04-02 02:00: field 10 .* not a number"):
+    with pytest.raises(
+        RinexError, match=r"bad\.05n:13: G01 2005-04-02 02:00: field 10 .* not a number"
+    ):
         read_nav(p, strict=True)
     nav = read_nav(p)
     assert len(nav.kepler) == 161 and "bad.05n:13" in nav.warnings[0]

@@ -12,10 +12,21 @@ from fgnss.gnss.frames import ecef_to_enu, ecef_to_geodetic
 FloatArray = npt.NDArray[np.float64]
 
 METRIC_KEYS = (
-    "n_epochs", "n_solved", "availability", "mae_3d_m", "std_3d_m", "rmse_3d_m", "rmse_h_m",
-    "rmse_v_m", "p50_h_m", "p95_h_m", "pct_3d_lt_5m", "pct_3d_lt_10m", "pct_3d_gt_15m",
+    "n_epochs",
+    "n_solved",
+    "availability",
+    "mae_3d_m",
+    "std_3d_m",
+    "rmse_3d_m",
+    "rmse_h_m",
+    "rmse_v_m",
+    "p50_h_m",
+    "p95_h_m",
+    "pct_3d_lt_5m",
+    "pct_3d_lt_10m",
+    "pct_3d_gt_15m",
     "mean_excluded",
-)  # fmt: skip
+)
 
 
 def enu_errors(x_ecef_m: FloatArray, truth_llh: FloatArray) -> FloatArray:

@@ -42,8 +42,25 @@ IntArray = npt.NDArray[np.intp]
 
 # validity windows |t - toe| in s (RTKLIB 2.4.3 MAXDTOE*, + 1 s)
 MAX_DTOE_S = {"G": 7201.0, "J": 7201.0, "E": 10801.0, "C": 21601.0, "R": 1801.0}
-_URA_M = np.array([2.4, 3.4, 4.85, 6.85, 9.65, 13.65, 24.0, 48.0, 96.0, 192.0, 384.0, 768.0,
-                   1536.0, 3072.0, 6144.0])  # fmt: skip
+_URA_M = np.array(
+    [
+        2.4,
+        3.4,
+        4.85,
+        6.85,
+        9.65,
+        13.65,
+        24.0,
+        48.0,
+        96.0,
+        192.0,
+        384.0,
+        768.0,
+        1536.0,
+        3072.0,
+        6144.0,
+    ]
+)
 _GLO_EPH_STD_M = 5.0
 _KEPLER_TOL = 1e-13
 _KEPLER_MAX_ITER = 30
@@ -143,9 +160,13 @@ def select_glonass(
     p = np.asarray(prn, dtype=np.int64)
     t_o = t_ns.astype(np.float64) / NS_PER_S
     return _nearest(
-        glo.prn.astype(np.int64), glo.toe_ns.astype(np.float64) / NS_PER_S,
-        np.zeros(len(glo)), p, t_o, np.full(p.shape[0], MAX_DTOE_S["R"]),
-    )  # fmt: skip
+        glo.prn.astype(np.int64),
+        glo.toe_ns.astype(np.float64) / NS_PER_S,
+        np.zeros(len(glo)),
+        p,
+        t_o,
+        np.full(p.shape[0], MAX_DTOE_S["R"]),
+    )
 
 
 def _system_constants(sys: npt.NDArray[np.str_]) -> tuple[FloatArray, FloatArray]:
@@ -323,7 +344,11 @@ def satellite_states(
     if np.any(kmask):
         k = np.flatnonzero(kmask)
         idx = select_kepler(
-            nav.kepler, sys[k], prn_a[k], t_rx_ns[k], None if galileo_nav is None else galileo_nav[k]
+            nav.kepler,
+            sys[k],
+            prn_a[k],
+            t_rx_ns[k],
+            None if galileo_nav is None else galileo_nav[k],
         )
         good = idx >= 0
         kk, ii = k[good], idx[good]

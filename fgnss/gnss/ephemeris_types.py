@@ -10,10 +10,36 @@ import numpy.typing as npt
 
 # Kepler-type records (GPS, Galileo, BeiDou, QZSS): field name -> column in the RINEX record
 KEPLER_FIELDS: tuple[str, ...] = (
-    "af0", "af1", "af2", "iode", "crs", "deln", "m0", "cuc", "e", "cus", "sqrta",
-    "toes", "cic", "omg0", "cis", "i0", "crc", "omg", "omgd", "idot", "codes", "week",
-    "l2p", "sva_m", "svh", "tgd1_s", "tgd2_s", "ttr_s", "fit",
-)  # fmt: skip
+    "af0",
+    "af1",
+    "af2",
+    "iode",
+    "crs",
+    "deln",
+    "m0",
+    "cuc",
+    "e",
+    "cus",
+    "sqrta",
+    "toes",
+    "cic",
+    "omg0",
+    "cis",
+    "i0",
+    "crc",
+    "omg",
+    "omgd",
+    "idot",
+    "codes",
+    "week",
+    "l2p",
+    "sva_m",
+    "svh",
+    "tgd1_s",
+    "tgd2_s",
+    "ttr_s",
+    "fit",
+)
 KEPLER_REQUIRED = frozenset(KEPLER_FIELDS[:20]) | {"week"}
 
 
@@ -51,10 +77,13 @@ class KeplerEphemerides:
 
     def take(self, idx: npt.NDArray[np.intp]) -> KeplerEphemerides:
         return KeplerEphemerides(
-            sys=self.sys[idx], prn=self.prn[idx], toc_ns=self.toc_ns[idx],
-            toe_ns=self.toe_ns[idx], line=self.line[idx],
+            sys=self.sys[idx],
+            prn=self.prn[idx],
+            toc_ns=self.toc_ns[idx],
+            toe_ns=self.toe_ns[idx],
+            line=self.line[idx],
             values={k: v[idx] for k, v in self.values.items()},
-        )  # fmt: skip
+        )
 
     @staticmethod
     def concat(parts: list[KeplerEphemerides]) -> KeplerEphemerides:
@@ -96,10 +125,18 @@ class GlonassEphemerides:
     def empty(cls) -> GlonassEphemerides:
         z = np.zeros(0)
         return cls(
-            prn=np.zeros(0, np.int16), toe_ns=np.zeros(0, np.int64), line=np.zeros(0, np.int32),
-            taun_s=z, gamn=z, pos_m=np.zeros((0, 3)), vel_mps=np.zeros((0, 3)),
-            acc_mps2=np.zeros((0, 3)), svh=z, freq_num=np.zeros(0, np.int16), age_d=z,
-        )  # fmt: skip
+            prn=np.zeros(0, np.int16),
+            toe_ns=np.zeros(0, np.int64),
+            line=np.zeros(0, np.int32),
+            taun_s=z,
+            gamn=z,
+            pos_m=np.zeros((0, 3)),
+            vel_mps=np.zeros((0, 3)),
+            acc_mps2=np.zeros((0, 3)),
+            svh=z,
+            freq_num=np.zeros(0, np.int16),
+            age_d=z,
+        )
 
     def take(self, idx: npt.NDArray[np.intp]) -> GlonassEphemerides:
         return GlonassEphemerides(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})

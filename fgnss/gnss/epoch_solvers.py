@@ -113,7 +113,9 @@ def evaluate(
         lat_b = np.broadcast_to(llh[:, 0:1], el.shape)
         lon_b = np.broadcast_to(llh[:, 1:2], el.shape)
         tow = np.broadcast_to(batch.tow_s[epochs][:, None], el.shape)
-        iono_l1 = klobuchar_gps_m(tow, lat_b, lon_b, az, el, batch.iono_coeffs.get("GPS", np.zeros(8)))
+        iono_l1 = klobuchar_gps_m(
+            tow, lat_b, lon_b, az, el, batch.iono_coeffs.get("GPS", np.zeros(8))
+        )
         if "BDS" in batch.iono_coeffs:
             sow_bdt = np.mod(tow + BDT_MINUS_GPST_S, SECONDS_PER_WEEK)
             bds = klobuchar_bds_m(sow_bdt, lat_b, lon_b, az, el, batch.iono_coeffs["BDS"])
@@ -131,7 +133,7 @@ def evaluate(
     used = valid & np.isfinite(v)
     if opts.elevation_mask_deg is not None:
         used &= el >= opts.elevation_mask_deg
-    jac = np.zeros(el.shape + (3 + n_clk,))
+    jac = np.zeros((*el.shape, 3 + n_clk))
     jac[..., :3] = -e
     np.put_along_axis(jac[..., 3:], clk_col[..., None], 1.0, axis=2)
 
@@ -141,9 +143,14 @@ def evaluate(
         var = gnss.sigma0_m**2 * paper_cofactor(el, batch.cn0_dbhz[epochs], gnss.paper_weight)
     elif opts.weighting == "rtklib":
         var = rtklib_variance_m2(
-            batch.sys[epochs], np.maximum(el, 1e-3), batch.var_eph_m2[epochs], iono_l1,
-            gnss.rtklib_weight, gnss.iono == "klobuchar", gnss.tropo == "saastamoinen",
-        )  # fmt: skip
+            batch.sys[epochs],
+            np.maximum(el, 1e-3),
+            batch.var_eph_m2[epochs],
+            iono_l1,
+            gnss.rtklib_weight,
+            gnss.iono == "klobuchar",
+            gnss.tropo == "saastamoinen",
+        )
     else:
         raise ValueError(f"unknown weighting {opts.weighting!r}")
     return Evaluation(v, jac, var, used, az, el, los, iono, tropo)
@@ -175,9 +182,11 @@ def _solve(n_mat: FloatArray, b: FloatArray) -> tuple[FloatArray, BoolArray]:
     return dx, cond_ok
 
 
-def dops(los_enu: FloatArray, used: BoolArray, clock_col: npt.NDArray[np.intp], n_clk: int) -> FloatArray:
+def dops(
+    los_enu: FloatArray, used: BoolArray, clock_col: npt.NDArray[np.intp], n_clk: int
+) -> FloatArray:
     """GDOP, PDOP, HDOP, VDOP (n, 4) with one clock per system; NaN when not computable."""
-    g = np.zeros(los_enu.shape[:2] + (3 + n_clk,))
+    g = np.zeros((*los_enu.shape[:2], 3 + n_clk))
     g[..., :3] = -los_enu
     np.put_along_axis(g[..., 3:], clock_col[..., None], 1.0, axis=2)
     g = np.where(used[..., None], g, 0.0)
@@ -211,7 +220,7 @@ def solve_epochs(
     x0: FloatArray | None = None,
 ) -> EpochSolutions:
     """Solve every epoch of `batch`; `exclude` (E, S) removes observations (e.g. NLOS)."""
-    n_ep, n_slots = batch.n_epochs, batch.n_slots
+    n_ep = batch.n_epochs
     n_clk = len(batch.clock_systems)
     n_x = 3 + n_clk
     x = np.zeros((n_ep, n_x)) if x0 is None else x0.copy()
@@ -260,7 +269,7 @@ def solve_epochs(
         status[idk[ok][conv]] = "ok"
         active[idk[ok][conv]] = False
     # Levenberg-Marquardt fallback for epochs that did not converge
-    for i in np.flatnonzero(active):
+    for i in np.flatnonzero(active).tolist():
         x[i], st, nit = _levenberg_marquardt(batch, i, x[i], gnss, solver, opts, exc)
         status[i] = st
         n_iter[i] += nit
@@ -270,7 +279,13 @@ def solve_epochs(
     x_eval = np.where(np.isfinite(x), x, 0.0)
     ev = evaluate(batch, all_idx, x_eval, gnss, opts, exc)
     dop_all = dops(ev.los_enu, ev.used, batch.clock_col, n_clk)
-    status[(status == "ok") & ~(dop_all[:, 0] <= solver.max_gdop)] = "high_gdop"
+    # RTKLIB 2.4.3 checks a GDOP computed with one receiver clock for all systems
+    gate = (
+        dop_all
+        if gnss.compat != "rtklib"
+        else dops(ev.los_enu, ev.used, np.zeros_like(batch.clock_col), 1)
+    )
+    status[(status == "ok") & ~(gate[:, 0] <= solver.max_gdop)] = "high_gdop"
     good = status == "ok"
     used = ev.used & good[:, None]
     n_mat, _, _ = _normal_equations(ev, n_clk)

@@ -15,6 +15,7 @@ Choices where RTKLIB 2.4.3 departs from the ICDs (`gnss.compat: rtklib` follows 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -60,13 +61,23 @@ def _band_freq_hz(sys: str, code: str, glo_k: FloatArray) -> FloatArray | float:
             band, np.nan
         )
     if sys == "E":
-        return {"1": k.FREQ_L1_HZ, "5": k.FREQ_L5_HZ, "7": k.FREQ_E5B_HZ, "6": k.FREQ_E6_HZ,
-                "8": 1191.795e6}.get(band, np.nan)  # fmt: skip
+        return {
+            "1": k.FREQ_L1_HZ,
+            "5": k.FREQ_L5_HZ,
+            "7": k.FREQ_E5B_HZ,
+            "6": k.FREQ_E6_HZ,
+            "8": 1191.795e6,
+        }.get(band, np.nan)
     if sys == "C":
         if band == "1":  # RINEX 3.02 writes B1I as C1I; B1C is C1D/C1P/C1X in 3.04
             return k.FREQ_B1I_HZ if attr in ("I", "Q", "") else k.FREQ_L1_HZ
-        return {"2": k.FREQ_B1I_HZ, "7": k.FREQ_E5B_HZ, "6": k.FREQ_B3I_HZ, "5": k.FREQ_L5_HZ,
-                "8": 1191.795e6}.get(band, np.nan)  # fmt: skip
+        return {
+            "2": k.FREQ_B1I_HZ,
+            "7": k.FREQ_E5B_HZ,
+            "6": k.FREQ_B3I_HZ,
+            "5": k.FREQ_L5_HZ,
+            "8": 1191.795e6,
+        }.get(band, np.nan)
     if sys == "R":
         if band == "1":
             return k.FREQ_G1_HZ + glo_k * k.FREQ_G1_STEP_HZ
@@ -163,7 +174,7 @@ class EpochBatch:
 
     def take(self, epochs: npt.NDArray[np.intp]) -> EpochBatch:
         """A sub-batch of the given epochs (same slots)."""
-        kw = {}
+        kw: dict[str, Any] = {}
         for name in self.__dataclass_fields__:
             v = getattr(self, name)
             if isinstance(v, np.ndarray) and v.shape[:1] == (self.n_epochs,):
@@ -198,7 +209,7 @@ def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
             f"its observations are unused (status no_ephemeris)"
         )
     glo_k = _glonass_channels(obs, nav)
-    codes = {s: cfg.codes.get(s, []) for s in systems}
+    codes: dict[str, list[str]] = {str(s): cfg.codes.get(s, []) for s in systems}
     sig = select_signals(obs, codes, glo_k)
 
     n = obs.values.shape[0]
@@ -207,8 +218,9 @@ def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
     sel = np.isin(obs.sat_sys, systems)
     reason[~sel] = "system_off"
     reason[sel & (sig.code == "")] = "no_signal"
-    galileo_nav = np.where(np.isin(np.char.add("x", sig.code), ["xC5Q", "xC5X", "xC5I"]),
-                           "fnav", "inav")  # fmt: skip
+    galileo_nav = np.where(
+        np.isin(np.char.add("x", sig.code), ["xC5Q", "xC5X", "xC5I"]), "fnav", "inav"
+    )
     st = satellite_states(nav, obs.sat_sys, obs.sat_prn, t_rx, sig.pr_m, galileo_nav)
     reason = np.where((reason == "") & ~st.ok & (st.reason != ""), st.reason, reason)
     reason = np.where((reason == "") & ~st.ok, "no_ephemeris", reason)
@@ -217,9 +229,7 @@ def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
     if not cfg.use_unhealthy:
         reason = np.where((reason == "") & (svh != 0), "unhealthy", reason)
     if cfg.min_cn0_dbhz > 0:
-        reason = np.where(
-            (reason == "") & (sig.cn0_dbhz < cfg.min_cn0_dbhz), "low_cn0", reason
-        )
+        reason = np.where((reason == "") & (sig.cn0_dbhz < cfg.min_cn0_dbhz), "low_cn0", reason)
     names = np.char.add(obs.sat_sys.astype("<U1"), np.char.zfill(obs.sat_prn.astype("<U2"), 2))
     if cfg.exclude:
         reason = np.where((reason == "") & np.isin(names, cfg.exclude), "user_excluded", reason)
@@ -266,14 +276,14 @@ def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
     slot = np.arange(n) - starts[obs.sat_epoch]
     e_i, s_i = obs.sat_epoch, slot
 
-    def pad(values: npt.NDArray[np.generic], fill: object) -> npt.NDArray[np.generic]:
-        shape = (n_ep, n_slots) + values.shape[1:]
+    def pad(values: npt.NDArray[Any], fill: object) -> npt.NDArray[Any]:
+        shape = (n_ep, n_slots, *values.shape[1:])
         out = np.full(shape, fill, dtype=values.dtype)
         out[e_i, s_i] = values
         return out
 
     clock_systems = list(dict.fromkeys(clock_system(s) for s in systems))
-    col_lut = {s: clock_systems.index(clock_system(s)) for s in systems}
+    col_lut: dict[str, int] = {str(s): clock_systems.index(clock_system(s)) for s in systems}
     clock_col = np.array([col_lut.get(str(s), 0) for s in sys], dtype=np.intp)
     valid = reason == ""
     reason_p = pad(reason, "")

@@ -267,9 +267,13 @@ def _values(
 
 def _time_from_rinex3(line: str) -> int:
     return calendar_to_gpst_ns(
-        int(line[2:6]), int(line[7:9]), int(line[10:12]), int(line[13:15]), int(line[16:18]),
+        int(line[2:6]),
+        int(line[7:9]),
+        int(line[10:12]),
+        int(line[13:15]),
+        int(line[16:18]),
         float(line[18:29]),
-    )  # fmt: skip
+    )
 
 
 def _parse_obs3(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _ObsBuilder) -> None:
@@ -373,9 +377,13 @@ def _parse_obs2(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
         yy = int(line[1:3])
         year = yy + (1900 if yy >= 80 else 2000)
         t_ns = calendar_to_gpst_ns(
-            year, int(line[4:6]), int(line[7:9]), int(line[10:12]), int(line[13:15]),
+            year,
+            int(line[4:6]),
+            int(line[7:9]),
+            int(line[10:12]),
+            int(line[13:15]),
             float(line[15:26]),
-        )  # fmt: skip
+        )
         flag = int(line[28])
         nsat = int(line[29:32])
         if flag > 1:
@@ -502,8 +510,15 @@ def _parse_nav_header(path: Path, lines: list[str]) -> _NavHeader:
             elif label == "IONOSPHERIC CORR":
                 kind = line[:4].strip()
                 vals = [_float(line[5 + 12 * k : 17 + 12 * k]) for k in range(4)]
-                model = {"GPSA": "GPS", "GPSB": "GPS", "BDSA": "BDS", "BDSB": "BDS",
-                         "QZSA": "QZS", "QZSB": "QZS", "GAL": "GAL"}.get(kind)  # fmt: skip
+                model = {
+                    "GPSA": "GPS",
+                    "GPSB": "GPS",
+                    "BDSA": "BDS",
+                    "BDSB": "BDS",
+                    "QZSA": "QZS",
+                    "QZSB": "QZS",
+                    "GAL": "GAL",
+                }.get(kind)
                 if model == "GAL":
                     iono["GAL"] = np.array(vals[:3])
                 elif model:
@@ -521,10 +536,8 @@ def _parse_nav_header(path: Path, lines: list[str]) -> _NavHeader:
 
 
 def _record_values(line: str, first: bool, rnx3: bool) -> list[str]:
-    if first:
-        start = 23 if rnx3 else 22
-    else:
-        start = 4 if rnx3 else 3
+    """The 19-column numeric fields of a navigation record line."""
+    start = (23 if rnx3 else 22) if first else (4 if rnx3 else 3)
     n = 3 if first else 4
     return [line[start + 19 * k : start + 19 * k + 19] for k in range(n)]
 
@@ -579,13 +592,25 @@ def read_nav(path: str | Path, strict: bool = False) -> NavData:
         try:
             if rnx3:
                 prn = int(line[1:3])
-                ep = (int(line[4:8]), int(line[9:11]), int(line[12:14]), int(line[15:17]),
-                      int(line[18:20]), float(line[21:23]))  # fmt: skip
+                ep = (
+                    int(line[4:8]),
+                    int(line[9:11]),
+                    int(line[12:14]),
+                    int(line[15:17]),
+                    int(line[18:20]),
+                    float(line[21:23]),
+                )
             else:
                 prn = int(line[0:2])
                 yy = int(line[3:5])
-                ep = (yy + (1900 if yy >= 80 else 2000), int(line[6:8]), int(line[9:11]),
-                      int(line[12:14]), int(line[15:17]), float(line[17:22]))  # fmt: skip
+                ep = (
+                    yy + (1900 if yy >= 80 else 2000),
+                    int(line[6:8]),
+                    int(line[9:11]),
+                    int(line[12:14]),
+                    int(line[15:17]),
+                    float(line[17:22]),
+                )
         except ValueError as err:
             msg = f"unreadable record start {line[:23].rstrip()!r}"
             if strict:
@@ -605,9 +630,10 @@ def read_nav(path: str | Path, strict: bool = False) -> NavData:
             elif sys in ("G", "E", "C", "J"):
                 vals += [_NAN] * (len(KEPLER_FIELDS) - len(vals))
                 missing = [
-                    f for k, f in enumerate(KEPLER_FIELDS) if f in KEPLER_REQUIRED
-                    and np.isnan(vals[k])
-                ]  # fmt: skip
+                    f
+                    for k, f in enumerate(KEPLER_FIELDS)
+                    if f in KEPLER_REQUIRED and np.isnan(vals[k])
+                ]
                 if missing:
                     raise _NavCorrupt(f"{name}: missing field(s) {', '.join(missing)}")
                 if vals[10] <= 0 or not (0 <= vals[8] < 1):

@@ -120,7 +120,9 @@ def gpst_to_bdt_ns(t_gpst_ns: npt.ArrayLike) -> npt.NDArray[np.int64]:
     return np.asarray(t_gpst_ns, dtype=np.int64) + BDT_MINUS_GPST_S * NS_PER_S
 
 
-def bdt_week_sow_to_gpst_ns(week_bdt: npt.ArrayLike, sow_bdt: npt.ArrayLike) -> npt.NDArray[np.int64]:
+def bdt_week_sow_to_gpst_ns(
+    week_bdt: npt.ArrayLike, sow_bdt: npt.ArrayLike
+) -> npt.NDArray[np.int64]:
     """BDT week/second-of-week to GPST ns."""
     w = np.asarray(week_bdt, dtype=np.int64) + BDT_WEEK_OFFSET
     return bdt_to_gpst_ns(from_week_tow(w, sow_bdt))

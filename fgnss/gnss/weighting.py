@@ -26,7 +26,9 @@ def paper_cofactor(el_deg: FloatArray, cn0_dbhz: FloatArray, p: PaperWeightConfi
     s = np.asarray(cn0_dbhz, dtype=np.float64)
     sin_el = np.sin(np.radians(np.maximum(np.asarray(el_deg, dtype=np.float64), 1.0)))
     t, a, big_a, f = p.T_dbhz, p.a, p.A, p.F_dbhz
-    snr = 10.0 ** (-(s - t) / a) * ((big_a / 10.0 ** (-(f - t) / a) - 1.0) * (s - t) / (f - t) + 1.0)
+    snr = 10.0 ** (-(s - t) / a) * (
+        (big_a / 10.0 ** (-(f - t) / a) - 1.0) * (s - t) / (f - t) + 1.0
+    )
     snr = np.where(np.isfinite(s) & (s < t), snr, 1.0)
     return np.asarray(snr / sin_el**2)
 

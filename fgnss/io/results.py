@@ -18,9 +18,19 @@ from fgnss import __version__
 from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation
 
 SOLUTION_COLUMNS = (
-    "gps_week", "tow_s", "x_ecef_m", "y_ecef_m", "z_ecef_m", "lat_deg", "lon_deg", "h_m",
-    "n_sats", "n_excluded", "hdop", "status",
-)  # fmt: skip
+    "gps_week",
+    "tow_s",
+    "x_ecef_m",
+    "y_ecef_m",
+    "z_ecef_m",
+    "lat_deg",
+    "lon_deg",
+    "h_m",
+    "n_sats",
+    "n_excluded",
+    "hdop",
+    "status",
+)
 
 
 @contextmanager
@@ -83,10 +93,14 @@ def write_pos(
         f.write(f"% program   : fgnss {__version__} ({method})\n")
         for p in inputs:
             f.write(f"% inp file  : {p}\n")
-        f.write("% pos mode  : Single\n% (lat/lon/height=WGS84/ellipsoidal,Q=1:fix,2:float,"
-                "3:sbas,4:dgps,5:single,6:ppp,ns=# of satellites)\n")  # fmt: skip
-        f.write("%  GPST                  latitude(deg) longitude(deg)  height(m)   Q  ns   "
-                "sdn(m)   sde(m)   sdu(m)  sdne(m)  sdeu(m)  sdun(m) age(s)  ratio\n")  # fmt: skip
+        f.write(
+            "% pos mode  : Single\n% (lat/lon/height=WGS84/ellipsoidal,Q=1:fix,2:float,"
+            "3:sbas,4:dgps,5:single,6:ppp,ns=# of satellites)\n"
+        )
+        f.write(
+            "%  GPST                  latitude(deg) longitude(deg)  height(m)   Q  ns   "
+            "sdn(m)   sde(m)   sdu(m)  sdne(m)  sdeu(m)  sdun(m) age(s)  ratio\n"
+        )
         wk, tw, ns = np.asarray(week), np.asarray(tow_s), np.asarray(n_sats)
         for i in np.flatnonzero(good):
             qi = q[i]

@@ -72,6 +72,10 @@ def read_rtklib_stat(path: str | Path) -> RtklibSat:
             res.append(float(v[7]))
             vs.append(v[9] == "1")
     return RtklibSat(
-        from_week_tow(np.array(week), np.array(tow)), np.array(sat), np.array(az),
-        np.array(el), np.array(res), np.array(vs, dtype=bool),
-    )  # fmt: skip
+        from_week_tow(np.array(week), np.array(tow)),
+        np.array(sat),
+        np.array(az),
+        np.array(el),
+        np.array(res),
+        np.array(vs, dtype=bool),
+    )

@@ -130,9 +130,11 @@ def read_truth(path: str | Path) -> Truth:
         want = ["gps_week", "tow_s", "lat_deg", "lon_deg", "h_m"]
         if header[:5] != want:
             raise TruthError(
-                p, f"header {','.join(header)!r} is not a known truth layout; accepted: "
-                + "; ".join(LAYOUTS), lines[0][0] - 1 if lines else 1,
-            )  # fmt: skip
+                p,
+                f"header {','.join(header)!r} is not a known truth layout; accepted: "
+                + "; ".join(LAYOUTS),
+                lines[0][0] - 1 if lines else 1,
+            )
         t = from_week_tow(a[:, 0].astype(np.int64), a[:, 1])
         return _checked(p, Truth(t, a[:, 2:5], str(p)))
     if ncol == 5 and np.all(a[:, 0] == np.round(a[:, 0])) and np.all(a[:, 0] > 100):

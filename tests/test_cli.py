@@ -1,0 +1,145 @@
+"""End to end through the command line: output contract of DESIGN.md."""
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from fgnss.cli import app
+from fgnss.io.results import SOLUTION_COLUMNS
+
+REPO = Path(__file__).resolve().parent.parent
+G = REPO / "datasets" / "geonet0759"
+runner = CliRunner()
+
+
+def _solve(out: Path, *extra: str) -> None:
+    res = runner.invoke(
+        app,
+        [
+            "solve",
+            "--obs",
+            str(G / "07590920.05o"),
+            "--nav",
+            str(G / "07590920.05n"),
+            "--truth-ecef=-3976219.5082,3382372.5671,3652512.9849",
+            "--out",
+            str(out),
+            "--set",
+            "gnss.systems=[G]",
+            *extra,
+        ],
+    )
+    assert res.exit_code == 0, res.output
+
+
+def test_solve_writes_the_output_contract(tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    _solve(out, "--methods", "ls,ls-ef,wls-ef")
+    for m in ("ls", "ls-ef", "wls-ef"):
+        rows = list(csv.reader((out / f"{m}.csv").open()))
+        assert tuple(rows[0]) == SOLUTION_COLUMNS
+        assert len(rows) == 121  # one row per input epoch
+        pos = [ln for ln in (out / f"{m}.pos").read_text().splitlines() if not ln.startswith("%")]
+        n_ok = sum(r[-1] == "ok" for r in rows[1:])
+        assert len(pos) == n_ok and pos[0].split()[0] == "1316"
+    sat = list(csv.DictReader((out / "satellites.csv").open()))
+    assert list(sat[0])[:7] == ["gps_week", "tow_s", "sys", "prn", "az_deg", "el_deg", "cn0_dbhz"]
+    assert {"residual_m", "label", "reason", "used_ls", "used_wls-ef"} <= set(sat[0])
+    assert sat[0]["sys"] == "G" and sat[0]["prn"] == "3"
+    metrics = json.loads((out / "metrics.json").read_text())["methods"]
+    for key in (
+        "n_epochs",
+        "n_solved",
+        "availability",
+        "mae_3d_m",
+        "std_3d_m",
+        "rmse_3d_m",
+        "rmse_h_m",
+        "rmse_v_m",
+        "p50_h_m",
+        "p95_h_m",
+        "pct_3d_lt_5m",
+        "pct_3d_lt_10m",
+        "pct_3d_gt_15m",
+        "mean_excluded",
+    ):
+        assert key in metrics["wls-ef"]
+    assert metrics["ls"]["n_epochs"] == 120
+    assert "gnss:" in (out / "config.yaml").read_text()
+
+
+def test_exclude_counts_and_removes_satellites(tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    _solve(out, "--methods", "wls-ef", "--exclude", "G28,g11")
+    sat = list(csv.DictReader((out / "satellites.csv").open()))
+    excl = [r for r in sat if r["prn"] in ("28", "11")]
+    assert excl and all(r["reason"] == "user_excluded" and r["used_wls-ef"] == "0" for r in excl)
+    rows = list(csv.DictReader((out / "wls-ef.csv").open()))
+    assert rows[0]["n_excluded"] == "2"
+
+
+def test_failed_epochs_are_rows_with_status(tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    _solve(out, "--methods", "wls-ef", "--exclude", "G07,G08,G11,G19,G20")
+    rows = list(csv.DictReader((out / "wls-ef.csv").open()))
+    assert len(rows) == 120
+    bad = [r for r in rows if r["status"] != "ok"]
+    assert bad and all(r["x_ecef_m"] == "nan" for r in bad)
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--methods", "wls-ef-ne"], "needs the NLOS gate"),
+        (["--methods", "magic"], "unknown method 'magic'"),
+        (["--set", "gnss.elevation_mask=5"], "did you mean 'gnss.elevation_mask_deg'"),
+    ],
+)
+def test_user_mistakes_are_one_line_errors(tmp_path: Path, args: list[str], message: str) -> None:
+    res = runner.invoke(
+        app,
+        [
+            "solve",
+            "--obs",
+            str(G / "07590920.05o"),
+            "--nav",
+            str(G / "07590920.05n"),
+            "--out",
+            str(tmp_path / "o"),
+            *args,
+        ],
+    )
+    assert res.exit_code == 2 and message in res.output
+
+
+def test_missing_file_names_it(tmp_path: Path) -> None:
+    res = runner.invoke(
+        app,
+        [
+            "solve",
+            "--obs",
+            str(tmp_path / "nope.obs"),
+            "--nav",
+            str(G / "07590920.05n"),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+    )
+    assert res.exit_code == 2 and "nope.obs: cannot read file" in res.output
+
+
+def test_demo_runs_on_the_bundled_example(tmp_path: Path) -> None:
+    res = runner.invoke(app, ["demo", "--out", str(tmp_path / "d")])
+    assert res.exit_code == 0, res.output
+    m = json.loads((tmp_path / "d" / "metrics.json").read_text())["methods"]
+    assert m["wls-ef"]["rmse_h_m"] < 2.0 and m["ls"]["availability"] == 1.0
+    assert np.isfinite(m["ls-ef"]["mae_3d_m"])
+
+
+def test_version() -> None:
+    res = runner.invoke(app, ["--version"])
+    assert res.exit_code == 0 and res.output.startswith("fgnss ")

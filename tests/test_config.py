@@ -1,0 +1,53 @@
+from pathlib import Path
+
+import pytest
+
+from fgnss.config import Config, dump_config, load_config
+from fgnss.errors import ConfigError
+
+
+def test_defaults_and_presets() -> None:
+    cfg = load_config()
+    assert cfg.gnss.systems == ["G", "C"] and cfg.gnss.elevation_mask_deg == 20.0
+    assert cfg.gnss.weighting == "paper" and cfg.gating.detector == "none"
+    paper = load_config("paper")
+    assert paper.gnss.snr_threshold_dbhz == 45.0 and paper.gating.theta_thres_deg == 5.0
+    assert paper.gnss.paper_weight.A == 32.0 and paper.gnss.paper_weight.F_dbhz == 10.0
+    # the packaged default equals the models' own defaults: the YAML documents, not overrides
+    assert load_config().model_dump() == Config().model_dump()
+
+
+def test_set_overrides_parse_yaml() -> None:
+    cfg = load_config(
+        None, ["gnss.systems=[G]", "gnss.elevation_mask_deg=15", "gnss.codes.C=[C1I]"]
+    )
+    assert cfg.gnss.systems == ["G"] and cfg.gnss.elevation_mask_deg == 15.0
+    assert cfg.gnss.codes["C"] == ["C1I"] and cfg.gnss.codes["G"][0] == "C1C"
+
+
+def test_unknown_key_names_the_closest() -> None:
+    with pytest.raises(
+        ConfigError,
+        match=r"unknown config key 'gnss.elevaton_mask_deg'; "
+        r"did you mean 'gnss.elevation_mask_deg'",
+    ):
+        load_config(None, ["gnss.elevaton_mask_deg=10"])
+
+
+def test_bad_value_names_key_and_type(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"config key 'gnss\.weighting'"):
+        load_config(None, ["gnss.weighting=magic"])
+    p = tmp_path / "c.yaml"
+    p.write_text("gnss:\n  wieghting: unit\n")
+    with pytest.raises(
+        ConfigError,
+        match=r"c\.yaml: unknown config key 'gnss.wieghting'; did you mean 'gnss.weighting'",
+    ):
+        load_config(p)
+
+
+def test_dump_round_trip(tmp_path: Path) -> None:
+    cfg = load_config(None, ["gnss.systems=[G,E]"])
+    p = tmp_path / "resolved.yaml"
+    p.write_text(dump_config(cfg))
+    assert load_config(p).model_dump() == cfg.model_dump()
