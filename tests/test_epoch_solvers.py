@@ -127,3 +127,17 @@ def test_too_few_satellites_is_a_status_not_an_exception() -> None:
     sol = solve_epochs(batch, cfg.gnss, cfg.solver, EpochSolverOptions(20.0, "unit"))
     assert "too_few_sats" in set(sol.status)
     assert np.all(np.isnan(sol.x_ecef_m[sol.status != "ok"]))
+
+
+def test_multi_gnss_with_glonass_parity_with_rtklib(dataset) -> None:  # type: ignore[no-untyped-def]
+    """u-blox F9 log via RTKLIB convbin: GPS + GLONASS (RK4 orbits, FDMA frequencies) + BeiDou.
+
+    The convbin nav holds no Galileo ephemeris, so Galileo is unused by both.
+    """
+    d = dataset("ubx")
+    _, batch, sol = _rtklib_run(
+        d / "f9p_rawx_sfrbx.convbin.obs", [d / "f9p_rawx_sfrbx.convbin.nav"], "[G,R,E,J,C]"
+    )
+    assert {"G", "R", "C"} <= set(batch.sys[batch.valid].tolist())
+    diff = _parity(batch, sol, d / "f9p_rawx_sfrbx.rtklib_spp_GREJC.pos")
+    assert np.median(diff) <= 0.06 and diff.max() <= 0.15

@@ -1,0 +1,111 @@
+#!/usr/bin/env python3
+"""fgnss benchmarks: prints every speed figure with its baseline measured in the same run.
+
+    python tools/bench.py [--data DIR] [--json FILE] [--repeat N]
+
+Sections skip (with a note) when their data is absent. Figures are medians over --repeat runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _median_time(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
+    times, out = [], None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
+
+
+def bench_gnss(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 2: reading the 1.9 MB tst2019 RINEX 3 file (vs georinex) and the whole drive."""
+    from fgnss.config import load_config
+    from fgnss.gnss.epoch_solvers import EpochSolverOptions, solve_epochs
+    from fgnss.gnss.observables import prepare_epochs
+    from fgnss.gnss.rinex import read_navs, read_obs
+
+    d = data / "tst2019"
+    obs_path = d / "COM3_190428_124409.obs"
+    navs = [d / "hksc1180.19n", d / "hksc1180.19b"]
+    if not obs_path.exists():
+        return {"skipped": f"{obs_path} not found"}
+    out: dict[str, Any] = {"file_mb": obs_path.stat().st_size / 1e6}
+    t_read, obs = _median_time(lambda: read_obs(obs_path), repeat)
+    out["read_obs_s"] = t_read
+    try:
+        import georinex
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            t_geo, _ = _median_time(lambda: georinex.load(obs_path), 1)
+        out["georinex_read_obs_s"] = t_geo
+        out["read_speedup_vs_georinex"] = t_geo / t_read
+    except ImportError:
+        out["georinex_read_obs_s"] = None
+    cfg = load_config(None, ["gnss.systems=[G,C]"])
+
+    def drive() -> int:
+        o = read_obs(obs_path)
+        nav = read_navs(navs)
+        batch = prepare_epochs(o, nav, cfg.gnss)
+        sol = solve_epochs(
+            batch,
+            cfg.gnss,
+            cfg.solver,
+            EpochSolverOptions(cfg.gnss.elevation_mask_deg, cfg.gnss.weighting),
+        )
+        return int((sol.status == "ok").sum())
+
+    t_drive, n_ok = _median_time(drive, repeat)
+    out["drive_epochs"] = obs.n_epochs
+    out["drive_solved"] = n_ok
+    out["drive_wls_ef_s"] = t_drive
+    out["drive_epochs_per_s"] = obs.n_epochs / t_drive
+    out["targets"] = {"drive_wls_ef_s": "<= 3", "read_obs_s": "<= 1"}
+    return out
+
+
+SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {"gnss": bench_gnss}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--data",
+        type=Path,
+        default=Path(os.environ.get("FGNSS_DATA", REPO.parent / "shared" / "data")),
+    )
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--only", default=None, help="comma-separated sections")
+    args = ap.parse_args()
+    only = set(args.only.split(",")) if args.only else set(SECTIONS)
+    results = {name: fn(args.data, args.repeat) for name, fn in SECTIONS.items() if name in only}
+    for name, res in results.items():
+        print(f"[{name}]")
+        for k, v in res.items():
+            if isinstance(v, float):
+                print(f"  {k:32s} {v:10.4f}")
+            else:
+                print(f"  {k:32s} {v}")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
