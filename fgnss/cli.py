@@ -175,6 +175,36 @@ def demo(
     out_console.print(f"results in {out}")
 
 
+@app.command()
+def simulate(
+    scenario: Annotated[
+        str, typer.Option("--scenario", help="static_busstop | dynamic_drive | FILE.yaml")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")],
+    seed: Annotated[int, typer.Option("--seed", help="Random seed (same seed, same files).")] = 0,
+    duration: Annotated[
+        float | None, typer.Option("--duration", help="Seconds (default: the scenario's).")
+    ] = None,
+    nav: Annotated[
+        list[Path] | None, typer.Option("--nav", help="Real RINEX nav for the constellation.")
+    ] = None,
+) -> None:
+    """Simulate an urban drive with buses: RINEX + ROS bag + truth + NLOS labels."""
+    from fgnss.sim.run import simulate as run_sim
+    from fgnss.sim.scenario import load_scenario
+
+    try:
+        sc = load_scenario(scenario, duration)
+        res = run_sim(sc, seed, out, list(nav) if nav else None, progress=sys.stderr.isatty())
+    except FgnssError as err:
+        _fail(err)
+    out_console.print(
+        f"{sc.name}: {res.n_epochs} GNSS epochs, {res.n_scans} scans, {res.n_obs} observations "
+        f"({', '.join(f'{k} {v}' for k, v in sorted(res.label_counts.items()))}) "
+        f"in {res.seconds:.1f} s -> {out}"
+    )
+
+
 def main() -> None:
     try:
         app()

@@ -248,6 +248,23 @@ class SatStates:
     reason: npt.NDArray[np.str_]
 
 
+def kepler_at(
+    kep: KeplerEphemerides, idx: IntArray, t_ns: npt.NDArray[np.int64], dt_s: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Position (n, 3), velocity (n, 3) and clock (s, with relativity) at GPST t_ns + dt_s."""
+    v = kep.values
+    tk_toc = (t_ns - kep.toc_ns[idx]).astype(np.float64) / NS_PER_S + dt_s
+    tk_toe = (t_ns - kep.toe_ns[idx]).astype(np.float64) / NS_PER_S + dt_s
+    pos, sin_e = kepler_orbit(kep, idx, tk_toe)
+    dt_vel = 1e-3
+    pos2, _ = kepler_orbit(kep, idx, tk_toe + dt_vel)
+    mu, _ = _system_constants(kep.sys[idx])
+    a = v["sqrta"][idx] ** 2
+    dts = v["af0"][idx] + v["af1"][idx] * tk_toc + v["af2"][idx] * tk_toc**2
+    dts = dts - 2.0 * np.sqrt(mu * a) * v["e"][idx] * sin_e / CLIGHT_MPS**2
+    return pos, (pos2 - pos) / dt_vel, dts
+
+
 def _kepler_states(
     kep: KeplerEphemerides, idx: IntArray, t_rx_ns: npt.NDArray[np.int64], pr_m: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -259,16 +276,7 @@ def _kepler_states(
     for _ in range(2):
         t = ts - (af0 + af1 * t + af2 * t * t)
     dt_poly = af0 + af1 * t + af2 * t * t
-    tk_toc = ts - dt_poly
-    tk_toe = (t_rx_ns - kep.toe_ns[idx]).astype(np.float64) / NS_PER_S - tau - dt_poly
-    pos, sin_e = kepler_orbit(kep, idx, tk_toe)
-    dt_vel = 1e-3
-    pos2, _ = kepler_orbit(kep, idx, tk_toe + dt_vel)
-    mu, _ = _system_constants(kep.sys[idx])
-    a = v["sqrta"][idx] ** 2
-    dts = af0 + af1 * tk_toc + af2 * tk_toc**2
-    dts = dts - 2.0 * np.sqrt(mu * a) * v["e"][idx] * sin_e / CLIGHT_MPS**2
-    return pos, (pos2 - pos) / dt_vel, dts
+    return kepler_at(kep, idx, t_rx_ns, -tau - dt_poly)
 
 
 def _glonass_deriv(x: FloatArray, acc: FloatArray) -> FloatArray:
