@@ -155,23 +155,27 @@ def solve(
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("out/demo"),
 ) -> None:
-    """Solve the bundled example (GEONET 0759, static) with every available method."""
+    """Solve the embedded simulated drives (generated on first use) with every available method."""
     from fgnss.config import load_config
-    from fgnss.io.truth import static_truth_ecef
+    from fgnss.datasets import DATASETS, ensure_dataset
+    from fgnss.io.truth import read_truth
     from fgnss.pipeline import epoch_methods, run_solve
 
-    d = DATASETS / "geonet0759"
     try:
-        cfg = load_config(None, ["gnss.systems=[G]", "gnss.elevation_mask_deg=15"])
-        truth = static_truth_ecef((-3976219.5082, 3382372.5671, 3652512.9849))
-        res = run_solve(
-            d / "07590920.05o", [d / "07590920.05n"], cfg, list(epoch_methods(cfg)), out, truth
-        )
+        cfg = load_config(None, [])
+        for name, spec in DATASETS.items():
+            d = ensure_dataset(name, progress=sys.stderr.isatty())
+            res = run_solve(
+                d / "rover.obs",
+                [d / "rover.nav"],
+                cfg,
+                list(epoch_methods(cfg)),
+                out / name,
+                read_truth(d / "truth.csv"),
+            )
+            out_console.print(metrics_table(f"{name}: {spec.description}", res.metrics))
     except FgnssError as err:
         _fail(err)
-    out_console.print(
-        metrics_table("GEONET 0759 (static, 1 h, GPS L1) vs the marker position", res.metrics)
-    )
     out_console.print(f"results in {out}")
 
 

@@ -132,12 +132,14 @@ def test_missing_file_names_it(tmp_path: Path) -> None:
     assert res.exit_code == 2 and "nope.obs: cannot read file" in res.output
 
 
-def test_demo_runs_on_the_bundled_example(tmp_path: Path) -> None:
+@pytest.mark.slow
+def test_demo_runs_on_the_embedded_drives(tmp_path: Path) -> None:
     res = runner.invoke(app, ["demo", "--out", str(tmp_path / "d")])
     assert res.exit_code == 0, res.output
-    m = json.loads((tmp_path / "d" / "metrics.json").read_text())["methods"]
-    assert m["wls-ef"]["rmse_h_m"] < 2.0 and m["ls"]["availability"] == 1.0
-    assert np.isfinite(m["ls-ef"]["mae_3d_m"])
+    for name in ("busstop_static", "hk_drive_dynamic"):
+        m = json.loads((tmp_path / "d" / name / "metrics.json").read_text())["methods"]
+        assert m["wls-ef"]["availability"] > 0.95
+        assert 10.0 <= m["wls-ef"]["mae_3d_m"] <= 50.0
 
 
 def test_version() -> None:

@@ -79,7 +79,44 @@ def bench_gnss(data: Path, repeat: int) -> dict[str, Any]:
     return out
 
 
-SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {"gnss": bench_gnss}
+def bench_sim(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 3: one simulated HDL-32E scan (57,600 rays, Embree ray casting), one GNSS epoch."""
+    del data
+    from fgnss.sim.constellation import IONO_BDS, IONO_GPS, synthetic_constellation
+    from fgnss.sim.gnss import GnssSimulator
+    from fgnss.sim.lidar import LidarSimulator
+    from fgnss.sim.run import _start_ns
+    from fgnss.sim.scenario import load_scenario
+    from fgnss.sim.scene import build_scene
+
+    sc = load_scenario("dynamic_drive")
+    scene = build_scene(sc, 4)
+    lsim = LidarSimulator(scene, 4)
+    times = []
+    n_pts = []
+    for k in range(max(repeat, 5) * 4):
+        t0 = time.perf_counter()
+        scan = lsim.scan(5.0 * k)
+        times.append(time.perf_counter() - t0)
+        n_pts.append(len(scan.points))
+    kep = synthetic_constellation(_start_ns(sc), 4, ["G", "C"])
+    gsim = GnssSimulator(scene, kep, {"GPS": IONO_GPS, "BDS": IONO_BDS}, 4)
+    gt = []
+    for k in range(20):
+        t0 = time.perf_counter()
+        gsim.epoch(float(k), _start_ns(sc) + k * 1_000_000_000)
+        gt.append(time.perf_counter() - t0)
+    return {
+        "rays_per_scan": int(lsim.dirs.shape[0]),
+        "points_per_scan_median": int(statistics.median(n_pts)),
+        "scan_s_median": statistics.median(times),
+        "scan_s_max": max(times),
+        "gnss_epoch_s_median": statistics.median(gt),
+        "targets": {"scan_s_median": "<= 0.3"},
+    }
+
+
+SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {"gnss": bench_gnss, "sim": bench_sim}
 
 
 def main() -> int:
