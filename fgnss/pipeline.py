@@ -19,13 +19,15 @@ import numpy.typing as npt
 
 from fgnss import __version__
 from fgnss.config import Config, dump_config
-from fgnss.errors import ConfigError, FgnssError
+from fgnss.errors import ConfigError, FgnssError, InputError
 from fgnss.eval.metrics import compute_metrics, enu_errors
+from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, solve_epochs
 from fgnss.gnss.observables import EpochBatch, prepare_epochs
-from fgnss.gnss.rinex import read_navs, read_obs
+from fgnss.gnss.rinex import ObsData, read_nav, read_navs, read_obs
 from fgnss.io.results import atomic_write, write_json, write_pos, write_solution_csv, write_text
 from fgnss.io.truth import Truth
+from fgnss.io.ubx import UbxLog, is_ubx, read_ubx
 
 log = logging.getLogger(__name__)
 
@@ -210,14 +212,11 @@ def run_solve(
 ) -> SolveResult:
     """Read the inputs, solve every method, write all outputs to `out_dir`."""
     check_methods(methods, cfg)
-    if not nav_paths:
-        raise FgnssError(f"{obs_path}: no navigation file given (--nav)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    obs = read_obs(obs_path)
-    nav = read_navs(list(nav_paths))
+    obs, nav, ubx = read_inputs(Path(obs_path), [Path(p) for p in nav_paths])
     timings["read_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     batch = prepare_epochs(obs, nav, cfg.gnss)
@@ -225,6 +224,8 @@ def run_solve(
     for w in batch.warnings:
         log.warning(w)
     write_text(out / "config.yaml", dump_config(cfg))
+    if ubx is not None:
+        write_receiver_outputs(out, ubx)
     inputs = [str(obs_path)] + [str(p) for p in nav_paths]
 
     def on_method(r: MethodResult) -> None:
@@ -250,6 +251,43 @@ def run_solve(
             doc["methods_on_rtklib_epochs"] = res.metrics_rtklib_subset
         write_json(out / "metrics.json", doc)
     return res
+
+
+def read_inputs(obs_path: Path, nav_paths: list[Path]) -> tuple[ObsData, NavData, UbxLog | None]:
+    """Observations from RINEX or a u-blox log (by content), ephemerides from the nav files
+    and/or the log's RXM-SFRBX."""
+    if not obs_path.exists():
+        raise InputError(obs_path, "observation file not found")
+    if is_ubx(obs_path):
+        ubx = read_ubx(obs_path)
+        if ubx.obs is None:
+            raise InputError(
+                obs_path, f"u-blox log holds no RXM-RAWX observations ({ubx.stats.by_type})"
+            )
+        parts = [ubx.nav] + [read_nav(p) for p in nav_paths]
+        nav = NavData.merge(parts)
+        if len(nav.kepler) == 0 and len(nav.glonass) == 0:
+            raise InputError(
+                obs_path, "no ephemeris: the log has no decodable RXM-SFRBX and no --nav was given"
+            )
+        return ubx.obs, nav, ubx
+    if not nav_paths:
+        raise FgnssError(f"{obs_path}: no navigation file given (--nav)")
+    return read_obs(obs_path), read_navs(list(nav_paths)), None
+
+
+def write_receiver_outputs(out: Path, ubx: UbxLog) -> None:
+    """receiver.csv (the receiver's own NAV-PVT fixes) and receiver.json (MON-VER, log stats)."""
+    if ubx.pvt:
+        keys = list(ubx.pvt[0])
+        with atomic_write(out / "receiver.csv") as f:
+            f.write(",".join(keys) + "\n")
+            for row in ubx.pvt:
+                f.write(",".join(str(row.get(k, "")) for k in keys) + "\n")
+    write_json(
+        out / "receiver.json",
+        {"receiver": ubx.receiver, "ubx": ubx.stats.as_dict(), "clock_resets": ubx.clock_resets},
+    )
 
 
 def rtklib_epochs(pos_path: Path, t_ns: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
