@@ -116,7 +116,49 @@ def bench_sim(data: Path, repeat: int) -> dict[str, Any]:
     }
 
 
-SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {"gnss": bench_gnss, "sim": bench_sim}
+def bench_ingest(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 4: UBX extraction (RAWX + SFRBX) vs a plain pyubx2 loop; PointCloud2 decoding."""
+    import numpy as np
+
+    from fgnss.io.rosbag import pointcloud2_msg, pointcloud2_to_array
+    from fgnss.io.ubx import read_ubx
+
+    out: dict[str, Any] = {}
+    f = data / "ubx" / "f9p_rawx_sfrbx.ubx"
+    if f.exists():
+        from pyubx2 import UBXReader
+
+        def pyubx2_loop() -> int:
+            n = 0
+            with f.open("rb") as fh:
+                for _raw, _msg in UBXReader(fh, protfilter=2):
+                    n += 1
+            return n
+
+        t_py, n_msgs = _median_time(pyubx2_loop, repeat)
+        t_ours, log = _median_time(lambda: read_ubx(f), repeat)
+        out["ubx_messages"] = n_msgs
+        out["pyubx2_loop_msgs_per_s"] = n_msgs / t_py
+        out["fgnss_ubx_msgs_per_s"] = log.stats.frames / t_ours
+        out["ubx_speedup_vs_pyubx2"] = (log.stats.frames / t_ours) / (n_msgs / t_py)
+    rng = np.random.default_rng(0)
+    dt = np.dtype({"names": ["x", "y", "z", "intensity", "ring"], "formats": ["<f4", "<f4", "<f4", "<f4", "<u2"],
+                   "offsets": [0, 4, 8, 16, 20], "itemsize": 32})  # fmt: skip
+    pts = np.zeros(64000, dtype=dt)
+    for k in ("x", "y", "z", "intensity"):
+        pts[k] = rng.normal(0, 10, pts.size)
+    msg = pointcloud2_msg(pts, 0, "velodyne")
+    t_pc, arr = _median_time(lambda: pointcloud2_to_array(msg), max(repeat, 20))
+    out["pointcloud2_64k_decode_ms"] = 1e3 * t_pc
+    out["targets"] = {"ubx_speedup_vs_pyubx2": ">= 10", "pointcloud2_64k_decode_ms": "<= 5"}
+    return out
+
+
+SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
+    "gnss": bench_gnss,
+    "sim": bench_sim,
+    "ingest": bench_ingest,
+}
 
 
 def main() -> int:
