@@ -124,6 +124,13 @@ def solve(
         Path | None,
         typer.Option("--rtklib-pos", help="Also score on the epochs of this RTKLIB .pos."),
     ] = None,
+    bag: Annotated[Path | None, typer.Option("--bag", help="ROS1 .bag or ROS2 bag folder.")] = None,
+    lidar_topic: Annotated[str, typer.Option("--lidar-topic")] = "/velodyne_points",
+    imu_topic: Annotated[str, typer.Option("--imu-topic")] = "/imu/data",
+    pcd_dir: Annotated[
+        Path | None, typer.Option("--pcd-dir", help="Timestamped .pcd scans.")
+    ] = None,
+    yaw_csv: Annotated[Path | None, typer.Option("--yaw-csv", help="CSV of yaw.")] = None,
 ) -> None:
     """Position every epoch of a drive with the chosen methods and write the results."""
     from fgnss.config import load_config
@@ -137,7 +144,16 @@ def solve(
         cfg = load_config(config, sets)
         meths = [m.strip() for m in methods.split(",")] if methods else cfg.output.methods
         tr = _truth(truth, truth_ecef, truth_llh)
-        res = run_solve(obs, list(nav or []), cfg, meths, out, tr, rtklib_pos)
+        drive = None
+        if bag is not None:
+            from fgnss.drive import BagDrive
+
+            drive = BagDrive(obs, list(nav or []), bag, lidar_topic, imu_topic)
+        elif pcd_dir is not None or yaw_csv is not None:
+            from fgnss.drive import FilesDrive
+
+            drive = FilesDrive(obs, list(nav or []), pcd_dir, yaw_csv)
+        res = run_solve(obs, list(nav or []), cfg, meths, out, tr, rtklib_pos, drive)
     except FgnssError as err:
         _fail(err)
     n = res.batch.n_epochs

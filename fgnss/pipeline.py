@@ -19,6 +19,7 @@ import numpy.typing as npt
 
 from fgnss import __version__
 from fgnss.config import Config, dump_config
+from fgnss.drive import DriveSource, PairingStats, iter_frames
 from fgnss.errors import ConfigError, FgnssError, InputError
 from fgnss.eval.metrics import compute_metrics, enu_errors
 from fgnss.gnss.ephemeris_types import NavData
@@ -209,9 +210,13 @@ def run_solve(
     out_dir: str | Path,
     truth: Truth | None = None,
     rtklib_pos: str | Path | None = None,
+    drive: DriveSource | None = None,
+    pairing_tolerance_s: float = 0.05,
 ) -> SolveResult:
     """Read the inputs, solve every method, write all outputs to `out_dir`."""
     check_methods(methods, cfg)
+    if drive is not None:
+        drive.validate()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -231,6 +236,8 @@ def run_solve(
     def on_method(r: MethodResult) -> None:
         write_method(out, batch, r, inputs)
 
+    if drive is not None:
+        timings["frames"] = write_frames_csv(out / "frames.csv", batch, drive, pairing_tolerance_s)
     results = solve_batch(batch, cfg, methods, on_method)
     for m, r in results.items():
         timings[f"{m}_s"] = r.seconds
@@ -288,6 +295,23 @@ def write_receiver_outputs(out: Path, ubx: UbxLog) -> None:
         out / "receiver.json",
         {"receiver": ubx.receiver, "ubx": ubx.stats.as_dict(), "clock_resets": ubx.clock_resets},
     )
+
+
+def write_frames_csv(
+    path: Path, batch: EpochBatch, drive: DriveSource, tolerance_s: float
+) -> float:
+    """Epoch-to-scan pairing of the drive (scans are not decoded here); returns the pairing rate."""
+    stats = PairingStats()
+    with atomic_write(path) as f:
+        f.write("gps_week,tow_s,scan_dt_ms,roll_deg,pitch_deg,yaw_deg,status\n")
+        for fr in iter_frames(
+            batch.t_ns, drive.scans(), drive.attitude(), tolerance_s, stats, load=False
+        ):
+            dt = "nan" if fr.scan_t_ns is None else f"{(fr.scan_t_ns - fr.t_ns) / 1e6:.3f}"
+            f.write(f"{int(batch.week[fr.epoch])},{batch.tow_s[fr.epoch]:.3f},{dt},"
+                    f"{np.degrees(fr.roll_rad):.3f},{np.degrees(fr.pitch_rad):.3f},{np.degrees(fr.yaw_rad):.3f},"
+                    f"{fr.status or 'ok'}\n")  # fmt: skip
+    return stats.with_scan / max(stats.epochs, 1)
 
 
 def rtklib_epochs(pos_path: Path, t_ns: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:

@@ -154,8 +154,12 @@ class BagMessage:
 
 
 def bag_topics(path: Path) -> dict[str, str]:
-    with AnyReader([path], default_typestore=TYPESTORE) as r:
-        return {c.topic: c.msgtype for c in r.connections}
+    """Topic -> message type of a bag."""
+    try:
+        with AnyReader([path], default_typestore=TYPESTORE) as r:
+            return {c.topic: c.msgtype for c in r.connections}
+    except Exception as err:  # rosbags raises several unrelated types for bad files
+        raise InputError(path, f"cannot open bag: {err}") from err
 
 
 def iter_messages(path: str | Path, topics: list[str]) -> Iterator[BagMessage]:
@@ -206,3 +210,64 @@ def rpy_to_quat(roll: float, pitch: float, yaw: float) -> FloatArray:
             cr * cp * cy + sr * sp * sy,
         ]
     )
+
+
+# NovAtel SPAN INSPVAX as recorded by the novatel_span_driver (UrbanNav ground truth). Users
+# with another driver version pass their own definition text to `register_msgdefs`.
+NOVATEL_MSGDEFS = {
+    "novatel_msgs/msg/CommonHeader": """
+uint8 port_address
+uint16 sequence
+uint8 idle_time
+uint8 gps_time_status
+uint16 gps_week_number
+uint32 gps_week_milliseconds
+uint32 receiver_status
+uint16 receiver_software_version
+""",
+    "novatel_msgs/msg/INSPVAX": """
+std_msgs/Header header
+novatel_msgs/CommonHeader novatel_msg_header
+uint32 ins_status
+uint32 position_type
+float64 latitude
+float64 longitude
+float64 altitude
+float32 undulation
+float64 north_velocity
+float64 east_velocity
+float64 up_velocity
+float64 roll
+float64 pitch
+float64 azimuth
+float32 latitude_std
+float32 longitude_std
+float32 altitude_std
+float32 north_velocity_std
+float32 east_velocity_std
+float32 up_velocity_std
+float32 roll_std
+float32 pitch_std
+float32 azimuth_std
+uint32 extended_status
+uint16 seconds_since_update
+""",
+}
+
+
+def register_msgdefs(defs: dict[str, str], typestore: Any = TYPESTORE) -> None:
+    """Register message types from their .msg text (e.g. NovAtel INSPVAX) in a typestore."""
+    from rosbags.typesys import get_types_from_msg
+
+    types: dict[str, Any] = {}
+    for name, text in defs.items():
+        types.update(get_types_from_msg(text, name))
+    typestore.register(types)
+
+
+register_msgdefs(NOVATEL_MSGDEFS)
+
+
+def message_time_ns(msg: Any) -> int:
+    st = msg.header.stamp
+    return int(st.sec) * 1_000_000_000 + int(st.nanosec)

@@ -1,0 +1,239 @@
+"""A drive: GNSS epochs paired with the nearest LiDAR scan and the attitude (+ truth).
+
+Sources are opened through a registry of `DriveSource` implementations (`sim`, `urbannav`,
+`files`). Scans are streamed: a bag or a PCD folder is read in time order and a scan is
+decoded only when it is paired, so an hour-long bag never sits in memory.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from fgnss.errors import InputError
+from fgnss.gnss.time import NS_PER_S, unix_to_gpst_ns
+from fgnss.io.pcd import iter_pcd_folder, read_pcd
+from fgnss.io.rosbag import bag_topics, iter_messages, pointcloud2_to_array, quat_to_rpy
+from fgnss.io.sources import YawSeries, interp_angle, read_yaw_csv
+from fgnss.io.truth import Truth, read_truth
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass
+class Attitude:
+    """Body->ENU attitude (rad) at GPST ns; yaw counter-clockwise from east (REP-103)."""
+
+    t_ns: npt.NDArray[np.int64]
+    roll: FloatArray
+    pitch: FloatArray
+    yaw: FloatArray
+
+    def at(
+        self, t_ns: npt.NDArray[np.int64], max_gap_s: float = 1.0
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        return (interp_angle(self.t_ns, self.roll, t_ns, max_gap_s),
+                interp_angle(self.t_ns, self.pitch, t_ns, max_gap_s),
+                interp_angle(self.t_ns, self.yaw, t_ns, max_gap_s))  # fmt: skip
+
+
+@dataclass
+class Frame:
+    """One GNSS epoch with its sensors; `scan` is None when no scan lies within tolerance."""
+
+    epoch: int
+    t_ns: int
+    scan: npt.NDArray[Any] | None
+    scan_t_ns: int | None
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    status: str = ""
+
+
+ScanLoader = Callable[[], npt.NDArray[Any]]
+
+
+class DriveSource(Protocol):
+    """What a dataset provides (all times GPST ns)."""
+
+    name: str
+
+    def gnss_paths(self) -> tuple[Path, list[Path]]: ...
+
+    def scans(self) -> Iterator[tuple[int, ScanLoader]]: ...
+
+    def attitude(self) -> Attitude | None: ...
+
+    def truth(self) -> Truth | None: ...
+
+    def validate(self) -> None:
+        """Raise InputError now (before any output is written) if a source is unusable."""
+
+
+@dataclass
+class BagDrive:
+    """RINEX/UBX + a ROS bag (PointCloud2 + Imu) + a truth file (UrbanNav layout, simulator)."""
+
+    obs: Path
+    navs: list[Path]
+    bag: Path
+    lidar_topic: str = "/velodyne_points"
+    imu_topic: str | None = "/imu/data"
+    truth_path: Path | None = None
+    time_offset_s: float = 0.0  # added to every bag stamp (sensor vs GNSS clock)
+    name: str = "urbannav"
+
+    def gnss_paths(self) -> tuple[Path, list[Path]]:
+        return self.obs, self.navs
+
+    def validate(self) -> None:
+        if not self.bag.exists():
+            raise InputError(self.bag, "bag not found")
+        have = bag_topics(self.bag)
+        for t in [self.lidar_topic] + ([self.imu_topic] if self.imu_topic else []):
+            if t not in have:
+                listing = ", ".join(f"{k} ({v})" for k, v in sorted(have.items()))
+                raise InputError(self.bag, f"topic {t} not in the bag; it has: {listing}")
+
+    def _t(self, stamp_utc_ns: int) -> int:
+        return unix_to_gpst_ns(stamp_utc_ns) + round(self.time_offset_s * NS_PER_S)
+
+    def scans(self) -> Iterator[tuple[int, ScanLoader]]:
+        for m in iter_messages(self.bag, [self.lidar_topic]):
+            yield self._t(m.t_ns), (lambda msg=m.msg: pointcloud2_to_array(msg))
+
+    def attitude(self) -> Attitude | None:
+        if self.imu_topic is None:
+            return None
+        t, q = [], []
+        for m in iter_messages(self.bag, [self.imu_topic]):
+            o = m.msg.pose.pose.orientation if hasattr(m.msg, "pose") else m.msg.orientation
+            t.append(self._t(m.t_ns))
+            q.append((o.x, o.y, o.z, o.w))
+        if not t:
+            return None
+        qa = np.array(q)
+        r, p, y = quat_to_rpy(qa[:, 0], qa[:, 1], qa[:, 2], qa[:, 3])
+        order = np.argsort(t)
+        return Attitude(np.array(t, dtype=np.int64)[order], r[order], p[order], y[order])
+
+    def truth(self) -> Truth | None:
+        return None if self.truth_path is None else read_truth(self.truth_path)
+
+
+@dataclass
+class FilesDrive:
+    """RINEX/UBX + a folder of timestamped PCD files + a CSV of yaw + a truth file."""
+
+    obs: Path
+    navs: list[Path]
+    pcd_dir: Path | None = None
+    yaw_csv: Path | None = None
+    yaw_convention: str = "enu"
+    truth_path: Path | None = None
+    time_offset_s: float = 0.0
+    name: str = "files"
+
+    def gnss_paths(self) -> tuple[Path, list[Path]]:
+        return self.obs, self.navs
+
+    def validate(self) -> None:
+        for p in (self.pcd_dir, self.yaw_csv):
+            if p is not None and not p.exists():
+                raise InputError(p, "not found")
+
+    def scans(self) -> Iterator[tuple[int, ScanLoader]]:
+        if self.pcd_dir is None:
+            return
+        for stamp, path in iter_pcd_folder(self.pcd_dir):
+            yield (
+                unix_to_gpst_ns(stamp) + round(self.time_offset_s * NS_PER_S),
+                (lambda p=path: read_pcd(p)),
+            )
+
+    def attitude(self) -> Attitude | None:
+        if self.yaw_csv is None:
+            return None
+        y: YawSeries = read_yaw_csv(self.yaw_csv, self.yaw_convention)
+        z = np.zeros_like(y.yaw_rad)
+        return Attitude(y.t_ns, z, z, y.yaw_rad)
+
+    def truth(self) -> Truth | None:
+        return None if self.truth_path is None else read_truth(self.truth_path)
+
+
+def sim_drive(folder: str | Path) -> BagDrive:
+    """A folder written by `fgnss simulate`."""
+    d = Path(folder)
+    if not (d / "scene.json").exists():
+        raise InputError(d, "not a simulator output folder (no scene.json)")
+    return BagDrive(d / "rover.obs", [d / "rover.nav"], d / "drive.bag", "/velodyne_points", "/imu/data",
+                    d / "truth.csv", name="sim")  # fmt: skip
+
+
+REGISTRY: dict[str, Callable[..., DriveSource]] = {
+    "sim": sim_drive,
+    "urbannav": BagDrive,
+    "files": FilesDrive,
+}
+
+
+def open_drive(kind: str, *args: Any, **kwargs: Any) -> DriveSource:
+    if kind not in REGISTRY:
+        raise InputError(None, f"unknown dataset kind {kind!r}; known: {', '.join(REGISTRY)}")
+    return REGISTRY[kind](*args, **kwargs)
+
+
+@dataclass
+class PairingStats:
+    epochs: int = 0
+    with_scan: int = 0
+    with_attitude: int = 0
+    scans_seen: int = 0
+    max_dt_s: float = 0.0
+    dts_s: list[float] = field(default_factory=list)
+
+
+def iter_frames(
+    epoch_t_ns: npt.NDArray[np.int64],
+    scans: Iterator[tuple[int, ScanLoader]],
+    attitude: Attitude | None,
+    tolerance_s: float = 0.05,
+    stats: PairingStats | None = None,
+    load: bool = True,
+) -> Iterator[Frame]:
+    """Merge-join epochs (sorted) with a time-ordered scan stream; O(1) scans in memory."""
+    tol = round(tolerance_s * NS_PER_S)
+    st = stats if stats is not None else PairingStats()
+    if attitude is not None:
+        roll, pitch, yaw = attitude.at(epoch_t_ns)
+    else:
+        roll = pitch = yaw = np.full(epoch_t_ns.shape, np.nan)
+    it = iter(scans)
+    prev: tuple[int, ScanLoader] | None = None
+    nxt = next(it, None)
+    for e, t in enumerate(epoch_t_ns.tolist()):
+        while nxt is not None and nxt[0] <= t:
+            prev = nxt
+            st.scans_seen += 1
+            nxt = next(it, None)
+        cands = [c for c in (prev, nxt) if c is not None and abs(c[0] - t) <= tol]
+        best = min(cands, key=lambda c: abs(c[0] - t)) if cands else None
+        status = "" if best is not None else "no_scan"
+        if np.isnan(yaw[e]):
+            status = (status + ",no_attitude").lstrip(",")
+        st.epochs += 1
+        if best is not None:
+            st.with_scan += 1
+            dt = abs(best[0] - t) / NS_PER_S
+            st.max_dt_s = max(st.max_dt_s, dt)
+        if not np.isnan(yaw[e]):
+            st.with_attitude += 1
+        yield Frame(e, t, best[1]() if (best is not None and load) else None,
+                    None if best is None else best[0], float(roll[e]), float(pitch[e]), float(yaw[e]), status)  # fmt: skip

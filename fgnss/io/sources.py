@@ -1,0 +1,142 @@
+"""Small side inputs: a CSV of yaw, and NovAtel SPAN truth text with DMS latitude/longitude."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from fgnss.errors import InputError, TruthError
+from fgnss.gnss.time import NS_PER_S, from_week_tow, unix_to_gpst_ns
+from fgnss.io.truth import Truth
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass
+class YawSeries:
+    """ENU yaw (rad, counter-clockwise from east) at GPST ns."""
+
+    t_ns: npt.NDArray[np.int64]
+    yaw_rad: FloatArray
+
+    def at(self, t_ns: npt.NDArray[np.int64], max_gap_s: float = 1.0) -> FloatArray:
+        """Yaw interpolated on the circle; NaN outside the series or across gaps."""
+        return interp_angle(self.t_ns, self.yaw_rad, t_ns, max_gap_s)
+
+
+def interp_angle(t_ref: npt.NDArray[np.int64], ang: FloatArray, t_q: npt.NDArray[np.int64],
+                 max_gap_s: float) -> FloatArray:  # fmt: skip
+    """Linear interpolation of angles (rad) on the circle (through the short way round)."""
+    out = np.full(t_q.shape, np.nan)
+    if t_ref.size == 0:
+        return out
+    j = np.searchsorted(t_ref, t_q, side="right")
+    lo = np.clip(j - 1, 0, t_ref.size - 1)
+    hi = np.clip(j, 0, t_ref.size - 1)
+    dt = (t_ref[hi] - t_ref[lo]).astype(np.float64)
+    inside = (t_q >= t_ref[lo]) & (t_q <= t_ref[hi]) & (dt <= max_gap_s * NS_PER_S)
+    w = np.where(dt > 0, (t_q - t_ref[lo]) / np.where(dt > 0, dt, 1.0), 0.0)
+    d = np.angle(np.exp(1j * (ang[hi] - ang[lo])))
+    val = np.angle(np.exp(1j * (ang[lo] + w * d)))
+    out[inside] = val[inside]
+    return out
+
+
+def read_yaw_csv(path: str | Path, convention: str = "enu") -> YawSeries:
+    """`t,yaw_deg` rows (header optional). t is GPS seconds of week with a `gps_week` column,
+    or Unix seconds (UTC). `convention`: `enu` (counter-clockwise from east) or `heading`
+    (clockwise from north, yaw = 90 deg - heading)."""
+    p = Path(path)
+    try:
+        lines = [ln.strip() for ln in p.read_text().splitlines() if ln.strip()]
+    except OSError as err:
+        raise InputError(p, f"cannot read: {err.strerror}") from err
+    if not lines:
+        raise InputError(p, "yaw file is empty")
+    head = [h.strip().lower() for h in lines[0].split(",")]
+    has_header = any(c.isalpha() for c in lines[0])
+    rows = []
+    for i, ln in enumerate(lines[1:] if has_header else lines, start=2 if has_header else 1):
+        try:
+            rows.append([float(x) for x in ln.split(",")])
+        except ValueError as err:
+            raise InputError(p, f"not a number in {ln[:50]!r}", i) from err
+    a = np.array(rows)
+    if has_header and "gps_week" in head:
+        t = from_week_tow(a[:, head.index("gps_week")].astype(np.int64), a[:, head.index("tow_s")])
+        yaw = a[:, head.index("yaw_deg") if "yaw_deg" in head else -1]
+    else:
+        t = np.array([unix_to_gpst_ns(round(x * NS_PER_S)) for x in a[:, 0]], dtype=np.int64)
+        yaw = a[:, 1]
+    if convention == "heading":
+        yaw = 90.0 - yaw
+    order = np.argsort(t)
+    return YawSeries(t[order], np.radians(yaw[order]))
+
+
+_DMS = re.compile(r"^\s*(-?\d+)\s+(\d+)\s+(\d+(?:\.\d*)?)\s*$")
+
+
+def dms_to_deg(text: str) -> float:
+    """'22 18 4.3406' (deg min sec, sign on degrees) to decimal degrees."""
+    m = _DMS.match(text)
+    if m is None:
+        return float(text)
+    d, mi, s = float(m.group(1)), float(m.group(2)), float(m.group(3))
+    sign = -1.0 if m.group(1).startswith("-") else 1.0
+    return sign * (abs(d) + mi / 60.0 + s / 3600.0)
+
+
+def read_span_truth(path: str | Path) -> Truth:
+    """NovAtel SPAN / Inertial Explorer text export as UrbanNav ships it: rows with GPS week,
+    GPS seconds, latitude and longitude in 'deg min sec' and ellipsoidal height; columns found
+    from the header line (names containing week, gps time/seconds, lat, lon/long, h-ell/height)."""
+    p = Path(path)
+    try:
+        lines = p.read_text(errors="replace").splitlines()
+    except OSError as err:
+        raise TruthError(p, f"cannot read: {err.strerror}") from err
+    hdr_i = next(
+        (
+            i
+            for i, ln in enumerate(lines)
+            if re.search(r"lat", ln, re.I) and re.search(r"lon", ln, re.I)
+        ),
+        None,
+    )
+    if hdr_i is None:
+        raise TruthError(p, "no header line naming latitude and longitude columns")
+    sep = "," if "," in lines[hdr_i] else None
+    names = [
+        h.strip().lower()
+        for h in (lines[hdr_i].split(sep) if sep else re.split(r"\s{2,}", lines[hdr_i].strip()))
+    ]
+
+    def col(*keys: str) -> int:
+        for k in keys:
+            for i, n in enumerate(names):
+                if k in n:
+                    return i
+        raise TruthError(p, f"no column named like {keys[0]!r} in the header", hdr_i + 1)
+
+    c_week, c_sow = col("week"), col("gpstime", "gps time", "seconds", "sow")
+    c_lat, c_lon, c_h = col("lat"), col("lon"), col("h-ell", "height", "hgt", "alt")
+    t, llh = [], []
+    for i, ln in enumerate(lines[hdr_i + 1 :], start=hdr_i + 2):
+        if not ln.strip() or ln.lstrip().startswith(("#", "(")):
+            continue
+        parts = [x.strip() for x in (ln.split(sep) if sep else re.split(r"\s{2,}|\t", ln.strip()))]
+        if len(parts) < len(names):
+            continue
+        try:
+            t.append(int(from_week_tow(int(float(parts[c_week])), float(parts[c_sow]))))
+            llh.append([dms_to_deg(parts[c_lat]), dms_to_deg(parts[c_lon]), float(parts[c_h])])
+        except ValueError as err:
+            raise TruthError(p, f"unreadable row {ln[:60]!r}", i) from err
+    if not t:
+        raise TruthError(p, "no data rows after the header", hdr_i + 1)
+    return Truth(np.array(t, dtype=np.int64), np.array(llh), str(p))
