@@ -128,7 +128,7 @@ def test_missing_file_names_it(tmp_path: Path) -> None:
             str(tmp_path / "o"),
         ],
     )
-    assert res.exit_code == 2 and "nope.obs: cannot read file" in res.output
+    assert res.exit_code == 2 and "nope.obs: observation file not found" in res.output
 
 
 @pytest.mark.slow
