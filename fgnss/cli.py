@@ -134,6 +134,7 @@ def solve(
 ) -> None:
     """Position every epoch of a drive with the chosen methods and write the results."""
     from fgnss.config import load_config
+    from fgnss.drive import DriveSource
     from fgnss.pipeline import run_solve
 
     try:
@@ -144,7 +145,7 @@ def solve(
         cfg = load_config(config, sets)
         meths = [m.strip() for m in methods.split(",")] if methods else cfg.output.methods
         tr = _truth(truth, truth_ecef, truth_llh)
-        drive = None
+        drive: DriveSource | None = None
         if bag is not None:
             from fgnss.drive import BagDrive
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -37,9 +38,11 @@ class Attitude:
     def at(
         self, t_ns: npt.NDArray[np.int64], max_gap_s: float = 1.0
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        return (interp_angle(self.t_ns, self.roll, t_ns, max_gap_s),
-                interp_angle(self.t_ns, self.pitch, t_ns, max_gap_s),
-                interp_angle(self.t_ns, self.yaw, t_ns, max_gap_s))  # fmt: skip
+        return (
+            interp_angle(self.t_ns, self.roll, t_ns, max_gap_s),
+            interp_angle(self.t_ns, self.pitch, t_ns, max_gap_s),
+            interp_angle(self.t_ns, self.yaw, t_ns, max_gap_s),
+        )
 
 
 @dataclass
@@ -106,7 +109,7 @@ class BagDrive:
 
     def scans(self) -> Iterator[tuple[int, ScanLoader]]:
         for m in iter_messages(self.bag, [self.lidar_topic]):
-            yield self._t(m.t_ns), (lambda msg=m.msg: pointcloud2_to_array(msg))
+            yield self._t(m.t_ns), partial(pointcloud2_to_array, m.msg)
 
     def attitude(self) -> Attitude | None:
         if self.imu_topic is None:
@@ -154,7 +157,7 @@ class FilesDrive:
         for stamp, path in iter_pcd_folder(self.pcd_dir):
             yield (
                 unix_to_gpst_ns(stamp) + round(self.time_offset_s * NS_PER_S),
-                (lambda p=path: read_pcd(p)),
+                partial(read_pcd, path),
             )
 
     def attitude(self) -> Attitude | None:
@@ -173,8 +176,15 @@ def sim_drive(folder: str | Path) -> BagDrive:
     d = Path(folder)
     if not (d / "scene.json").exists():
         raise InputError(d, "not a simulator output folder (no scene.json)")
-    return BagDrive(d / "rover.obs", [d / "rover.nav"], d / "drive.bag", "/velodyne_points", "/imu/data",
-                    d / "truth.csv", name="sim")  # fmt: skip
+    return BagDrive(
+        d / "rover.obs",
+        [d / "rover.nav"],
+        d / "drive.bag",
+        "/velodyne_points",
+        "/imu/data",
+        d / "truth.csv",
+        name="sim",
+    )
 
 
 REGISTRY: dict[str, Callable[..., DriveSource]] = {
@@ -235,5 +245,13 @@ def iter_frames(
             st.max_dt_s = max(st.max_dt_s, dt)
         if not np.isnan(yaw[e]):
             st.with_attitude += 1
-        yield Frame(e, t, best[1]() if (best is not None and load) else None,
-                    None if best is None else best[0], float(roll[e]), float(pitch[e]), float(yaw[e]), status)  # fmt: skip
+        yield Frame(
+            e,
+            t,
+            best[1]() if (best is not None and load) else None,
+            None if best is None else best[0],
+            float(roll[e]),
+            float(pitch[e]),
+            float(yaw[e]),
+            status,
+        )

@@ -308,9 +308,11 @@ def write_frames_csv(
             batch.t_ns, drive.scans(), drive.attitude(), tolerance_s, stats, load=False
         ):
             dt = "nan" if fr.scan_t_ns is None else f"{(fr.scan_t_ns - fr.t_ns) / 1e6:.3f}"
-            f.write(f"{int(batch.week[fr.epoch])},{batch.tow_s[fr.epoch]:.3f},{dt},"
-                    f"{np.degrees(fr.roll_rad):.3f},{np.degrees(fr.pitch_rad):.3f},{np.degrees(fr.yaw_rad):.3f},"
-                    f"{fr.status or 'ok'}\n")  # fmt: skip
+            f.write(
+                f"{int(batch.week[fr.epoch])},{batch.tow_s[fr.epoch]:.3f},{dt},"
+                f"{np.degrees(fr.roll_rad):.3f},{np.degrees(fr.pitch_rad):.3f},{np.degrees(fr.yaw_rad):.3f},"
+                f"{fr.status or 'ok'}\n"
+            )
     return stats.with_scan / max(stats.epochs, 1)
 
 

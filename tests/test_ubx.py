@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from fgnss.config import load_config
-from fgnss.gnss.epoch_solvers import EpochSolverOptions, solve_epochs
 from fgnss.gnss.ephemeris_types import KEPLER_FIELDS
+from fgnss.gnss.epoch_solvers import EpochSolverOptions, solve_epochs
 from fgnss.gnss.navmsg import bits_u, galileo_inav_word
 from fgnss.gnss.observables import prepare_epochs
 from fgnss.gnss.rinex import read_nav, read_obs
@@ -147,9 +145,12 @@ def test_mixed_rtcm_nmea_stream_counts_every_valid_frame(dataset) -> None:  # ty
 
 @pytest.mark.parametrize(
     "name,frames,field,count",
-    [("pygpsdata-BADCK2.log", 25, "bad_checksum", 2), ("pygpsdata-BADEOF1.log", 3, "truncated", 1),
-     ("pygpsdata-BADHDR.log", 2, "other_bytes", 100)],
-)  # fmt: skip
+    [
+        ("pygpsdata-BADCK2.log", 25, "bad_checksum", 2),
+        ("pygpsdata-BADEOF1.log", 3, "truncated", 1),
+        ("pygpsdata-BADHDR.log", 2, "other_bytes", 100),
+    ],
+)
 def test_corrupt_fixtures_are_handled_and_counted(
     dataset, name: str, frames: int, field: str, count: int
 ) -> None:  # type: ignore[no-untyped-def]
@@ -201,16 +202,39 @@ def test_beidou_d2_geo_pages_round_trip(dataset) -> None:  # type: ignore[no-unt
     i = int(np.flatnonzero((kep.sys == "C") & (kep.prn == 1))[0])
     v = {f: float(kep[f][i]) for f in KEPLER_FIELDS}
     scale = {
-        "af0": 2.0**-33, "af1": 2.0**-50, "af2": 2.0**-66, "crs": 2.0**-6, "deln": 2.0**-43 * PI_SC,
-        "m0": 2.0**-31 * PI_SC, "cuc": 2.0**-31, "e": 2.0**-33, "cus": 2.0**-31, "sqrta": 2.0**-19,
-        "cic": 2.0**-31, "omg0": 2.0**-31 * PI_SC, "cis": 2.0**-31, "i0": 2.0**-31 * PI_SC, "crc": 2.0**-6,
-        "omg": 2.0**-31 * PI_SC, "omgd": 2.0**-43 * PI_SC, "idot": 2.0**-43 * PI_SC, "tgd1_s": 1e-10,
+        "af0": 2.0**-33,
+        "af1": 2.0**-50,
+        "af2": 2.0**-66,
+        "crs": 2.0**-6,
+        "deln": 2.0**-43 * PI_SC,
+        "m0": 2.0**-31 * PI_SC,
+        "cuc": 2.0**-31,
+        "e": 2.0**-33,
+        "cus": 2.0**-31,
+        "sqrta": 2.0**-19,
+        "cic": 2.0**-31,
+        "omg0": 2.0**-31 * PI_SC,
+        "cis": 2.0**-31,
+        "i0": 2.0**-31 * PI_SC,
+        "crc": 2.0**-6,
+        "omg": 2.0**-31 * PI_SC,
+        "omgd": 2.0**-43 * PI_SC,
+        "idot": 2.0**-43 * PI_SC,
+        "tgd1_s": 1e-10,
         "tgd2_s": 1e-10,
-    }  # fmt: skip
+    }
     ints = {name.removesuffix("_s"): round(v[name] / sc) for name, sc in scale.items()}
-    ints.update({"aode": int(v["iode"]), "toe": round(v["toes"] / 8.0), "toc": round(v["toes"] / 8.0),
-                 "week": int(v["week"]), "ura": URA_NOMINAL_M.index(2.0), "svh": int(v["svh"]),
-                 "aodc": int(v["fit"])})  # fmt: skip
+    ints.update(
+        {
+            "aode": int(v["iode"]),
+            "toe": round(v["toes"] / 8.0),
+            "toc": round(v["toes"] / 8.0),
+            "week": int(v["week"]),
+            "ura": URA_NOMINAL_M.index(2.0),
+            "svh": int(v["svh"]),
+            "aodc": int(v["fit"]),
+        }
+    )
     split = {"af1": 18, "cuc": 4, "e": 22, "cic": 8, "i0": 11, "omgd": 5, "omg": 5}
     pages = {}
     sow1 = int(v["toes"]) + 30
@@ -237,9 +261,13 @@ def test_beidou_d2_geo_pages_round_trip(dataset) -> None:  # type: ignore[no-unt
     from fgnss.gnss.ephemeris_types import KeplerEphemerides
 
     dec = KeplerEphemerides(
-        np.array(["C"]), np.array([1], dtype=np.int16), np.array([rec.toc_ns]), np.array([rec.toe_ns]),
-        np.zeros(1, dtype=np.int32), {f: np.array([rec.values.get(f, 0.0)]) for f in KEPLER_FIELDS},
-    )  # fmt: skip
+        np.array(["C"]),
+        np.array([1], dtype=np.int16),
+        np.array([rec.toc_ns]),
+        np.array([rec.toe_ns]),
+        np.zeros(1, dtype=np.int32),
+        {f: np.array([rec.values.get(f, 0.0)]) for f in KEPLER_FIELDS},
+    )
     tk = np.array([600.0])
     p_dec, _ = kepler_orbit(dec, np.array([0]), tk)
     p_ref, _ = kepler_orbit(kep, np.array([i]), tk)

@@ -142,19 +142,98 @@ def bench_ingest(data: Path, repeat: int) -> dict[str, Any]:
         out["fgnss_ubx_msgs_per_s"] = log.stats.frames / t_ours
         out["ubx_speedup_vs_pyubx2"] = (log.stats.frames / t_ours) / (n_msgs / t_py)
     rng = np.random.default_rng(0)
-    dt = np.dtype({"names": ["x", "y", "z", "intensity", "ring"], "formats": ["<f4", "<f4", "<f4", "<f4", "<u2"],
-                   "offsets": [0, 4, 8, 16, 20], "itemsize": 32})  # fmt: skip
+    dt = np.dtype(
+        {
+            "names": ["x", "y", "z", "intensity", "ring"],
+            "formats": ["<f4", "<f4", "<f4", "<f4", "<u2"],
+            "offsets": [0, 4, 8, 16, 20],
+            "itemsize": 32,
+        }
+    )
     pts = np.zeros(64000, dtype=dt)
     for k in ("x", "y", "z", "intensity"):
         pts[k] = rng.normal(0, 10, pts.size)
     msg = pointcloud2_msg(pts, 0, "velodyne")
-    t_pc, arr = _median_time(lambda: pointcloud2_to_array(msg), max(repeat, 20))
+    t_pc, _ = _median_time(lambda: pointcloud2_to_array(msg), max(repeat, 20))
     out["pointcloud2_64k_decode_ms"] = 1e3 * t_pc
     out["targets"] = {"ubx_speedup_vs_pyubx2": ">= 10", "pointcloud2_64k_decode_ms": "<= 5"}
     return out
 
 
+def bench_drive_memory(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 4: an hour-long bag (36,000 scans at 10 Hz) streamed into 1 Hz frames: peak RSS."""
+    del data, repeat
+    import resource
+    import tempfile
+
+    import numpy as np
+
+    from fgnss.drive import BagDrive, PairingStats, iter_frames
+    from fgnss.gnss.time import NS_PER_S, unix_to_gpst_ns
+    from fgnss.io.rosbag import BagWriter, imu_msg, pointcloud2_msg
+
+    n_scans, n_pts = int(os.environ.get("FGNSS_BENCH_SCANS", "36000")), 2000
+    t0 = 1_556_426_674_000_000_000
+    with tempfile.TemporaryDirectory() as tmp:
+        bag = Path(tmp) / "hour.bag"
+        w = BagWriter(bag)
+        rng = np.random.default_rng(0)
+        dt = np.dtype(
+            [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2")]
+        )
+        base = np.zeros(n_pts, dtype=dt)
+        for k in ("x", "y", "z"):
+            base[k] = rng.normal(0, 20, n_pts)
+        q = np.array([0.0, 0.0, 0.0, 1.0])
+        t_write = time.perf_counter()
+        for i in range(n_scans):
+            t = t0 + i * 100_000_000
+            w.write(
+                "/velodyne_points",
+                "sensor_msgs/msg/PointCloud2",
+                t,
+                pointcloud2_msg(base, t, "velodyne", i),
+            )
+            w.write(
+                "/imu/data",
+                "sensor_msgs/msg/Imu",
+                t,
+                imu_msg(t, q, np.zeros(3), np.zeros(3), "imu", i),
+            )
+        w.close()
+        t_write = time.perf_counter() - t_write
+        size_mb = bag.stat().st_size / 1e6
+        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        epochs = np.arange(
+            unix_to_gpst_ns(t0),
+            unix_to_gpst_ns(t0) + n_scans * 100_000_000,
+            NS_PER_S,
+            dtype=np.int64,
+        )
+        drive = BagDrive(Path("-"), [], bag)
+        st = PairingStats()
+        t_read = time.perf_counter()
+        n_pts_seen = 0
+        for fr in iter_frames(epochs, drive.scans(), drive.attitude(), 0.05, st):
+            n_pts_seen += 0 if fr.scan is None else fr.scan.size
+        t_read = time.perf_counter() - t_read
+        rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {
+        "scans": n_scans,
+        "points_per_scan": n_pts,
+        "bag_mb": size_mb,
+        "write_s": t_write,
+        "frames": st.epochs,
+        "frames_with_scan": st.with_scan,
+        "stream_s": t_read,
+        "peak_rss_mb_before_streaming": rss0,
+        "peak_rss_mb_after_streaming": rss1,
+        "targets": {"peak_rss_mb_after_streaming": "<= 1500"},
+    }
+
+
 SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
+    "memory": bench_drive_memory,
     "gnss": bench_gnss,
     "sim": bench_sim,
     "ingest": bench_ingest,

@@ -14,8 +14,18 @@ import numpy.typing as npt
 from fgnss.errors import InputError
 from fgnss.io.rosbag import CLOUD_FIELDS
 
-_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4",
-          ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("U", 8): "u8", ("I", 8): "i8"}  # fmt: skip
+_TYPES = {
+    ("F", 4): "f4",
+    ("F", 8): "f8",
+    ("U", 1): "u1",
+    ("U", 2): "u2",
+    ("U", 4): "u4",
+    ("I", 1): "i1",
+    ("I", 2): "i2",
+    ("I", 4): "i4",
+    ("U", 8): "u8",
+    ("I", 8): "i8",
+}
 
 
 def read_pcd(path: str | Path, fields: tuple[str, ...] = CLOUD_FIELDS) -> npt.NDArray[Any]:

@@ -28,8 +28,9 @@ class YawSeries:
         return interp_angle(self.t_ns, self.yaw_rad, t_ns, max_gap_s)
 
 
-def interp_angle(t_ref: npt.NDArray[np.int64], ang: FloatArray, t_q: npt.NDArray[np.int64],
-                 max_gap_s: float) -> FloatArray:  # fmt: skip
+def interp_angle(
+    t_ref: npt.NDArray[np.int64], ang: FloatArray, t_q: npt.NDArray[np.int64], max_gap_s: float
+) -> FloatArray:
     """Linear interpolation of angles (rad) on the circle (through the short way round)."""
     out = np.full(t_q.shape, np.nan)
     if t_ref.size == 0:
@@ -75,7 +76,7 @@ def read_yaw_csv(path: str | Path, convention: str = "enu") -> YawSeries:
     if convention == "heading":
         yaw = 90.0 - yaw
     order = np.argsort(t)
-    return YawSeries(t[order], np.radians(yaw[order]))
+    return YawSeries(t[order], np.angle(np.exp(1j * np.radians(yaw[order]))))
 
 
 _DMS = re.compile(r"^\s*(-?\d+)\s+(\d+)\s+(\d+(?:\.\d*)?)\s*$")
