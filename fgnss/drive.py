@@ -17,7 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.errors import InputError
-from fgnss.gnss.time import NS_PER_S, unix_to_gpst_ns
+from fgnss.gnss.time import NS_PER_S, from_week_tow, unix_to_gpst_ns
 from fgnss.io.pcd import iter_pcd_folder, read_pcd
 from fgnss.io.rosbag import bag_topics, iter_messages, pointcloud2_to_array, quat_to_rpy
 from fgnss.io.sources import YawSeries, interp_angle, read_yaw_csv
@@ -90,6 +90,7 @@ class BagDrive:
     imu_topic: str | None = "/imu/data"
     truth_path: Path | None = None
     time_offset_s: float = 0.0  # added to every bag stamp (sensor vs GNSS clock)
+    truth_topic: str | None = None  # sensor_msgs/NavSatFix or novatel_msgs/INSPVAX in the bag
     name: str = "urbannav"
 
     def gnss_paths(self) -> tuple[Path, list[Path]]:
@@ -127,7 +128,26 @@ class BagDrive:
         return Attitude(np.array(t, dtype=np.int64)[order], r[order], p[order], y[order])
 
     def truth(self) -> Truth | None:
+        if self.truth_topic is not None:
+            return truth_from_bag(self.bag, self.truth_topic)
         return None if self.truth_path is None else read_truth(self.truth_path)
+
+
+def truth_from_bag(bag: Path, topic: str) -> Truth:
+    """Truth from NavSatFix (header stamp, UTC) or NovAtel INSPVAX (its GPS week/ms) messages."""
+    t, llh = [], []
+    for m in iter_messages(bag, [topic]):
+        msg = m.msg
+        if hasattr(msg, "novatel_msg_header"):
+            h = msg.novatel_msg_header
+            t.append(int(from_week_tow(h.gps_week_number, h.gps_week_milliseconds / 1000.0)))
+        else:
+            t.append(unix_to_gpst_ns(m.t_ns))
+        llh.append((msg.latitude, msg.longitude, msg.altitude))
+    if not t:
+        raise InputError(bag, f"no messages on {topic}")
+    order = np.argsort(t)
+    return Truth(np.array(t, dtype=np.int64)[order], np.array(llh)[order], f"{bag}:{topic}")
 
 
 @dataclass

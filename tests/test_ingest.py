@@ -332,3 +332,21 @@ def test_drive_pairing_nearest_within_tolerance_and_offset() -> None:
     assert frames[2].status == "no_scan"
     assert loaded == [9.98, 11.04, 13.02]  # only paired scans are decoded
     assert abs(frames[2].yaw_rad) < 1e-9  # halfway from 350 to 10 deg, through north
+
+
+def test_truth_from_bag_navsatfix_and_inspvax(tmp_path: Path) -> None:
+    from fgnss.drive import truth_from_bag
+
+    test_navsatfix_and_novatel_inspvax_from_text(tmp_path)
+    fix = truth_from_bag(tmp_path / "gt.bag", "/fix")
+    assert fix.t_ns is not None and int(fix.t_ns[0]) == unix_to_gpst_ns(T0)
+    ins = truth_from_bag(tmp_path / "gt.bag", "/novatel_data/inspvax")
+    assert ins.t_ns is not None and int(ins.t_ns[0]) == int(from_week_tow(2051, 45874.0))
+    np.testing.assert_allclose(ins.llh[0], [22.30115538, 114.17900033, 6.6])
+
+
+def test_read_truth_detects_span_text(tmp_path: Path) -> None:
+    from fgnss.io.truth import read_truth
+
+    test_span_truth_with_dms(tmp_path)
+    assert read_truth(tmp_path / "span.txt").has_height

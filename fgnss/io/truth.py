@@ -106,6 +106,13 @@ def read_truth(path: str | Path) -> Truth:
     lines = [(i, ln) for i, ln in lines if not ln.startswith(("#", "%"))]
     if not lines:
         raise TruthError(p, "truth file is empty")
+    head_text = [ln.lower() for _, ln in lines[:30]]
+    if not head_text[0].startswith("gps_week") and any(
+        "lat" in h and "lon" in h for h in head_text
+    ):
+        from fgnss.io.sources import read_span_truth
+
+        return read_span_truth(p)  # NovAtel SPAN / UrbanNav text export (DMS latitude/longitude)
     header: list[str] | None = None
     if any(c.isalpha() for c in lines[0][1].replace("e-", "").replace("E-", "")):
         header = [h.strip().lower() for h in lines[0][1].replace(";", ",").split(",")]
