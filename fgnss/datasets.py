@@ -19,6 +19,7 @@ from fgnss.errors import FgnssError
 from fgnss.sim.scenario import Scenario, load_scenario
 
 REPO = Path(__file__).resolve().parent.parent
+SIM_MODEL_VERSION = 2  # bump when the simulator's output for a given scenario changes
 
 
 @dataclass(frozen=True)
@@ -69,7 +70,8 @@ def cache_root() -> Path:
 
 def dataset_key(spec: DatasetSpec) -> str:
     blob = json.dumps(
-        [spec.scenario().model_dump(mode="json"), spec.seed, __version__], sort_keys=True
+        [spec.scenario().model_dump(mode="json"), spec.seed, __version__, SIM_MODEL_VERSION],
+        sort_keys=True,
     )
     return f"{spec.name}-{hashlib.sha256(blob.encode()).hexdigest()[:10]}"
 

@@ -266,36 +266,43 @@ def build_scene(sc: Scenario, seed: int) -> Scene:
             boxes.append(bus(xs - k * 14.0, -park_y, 0.0, 0.0))
         if bc.parked_per_stop:
             boxes.append(bus(xs + 30.0, park_y, np.pi, 0.0))
-    # moving buses in the lanes beside the ego lane, both directions
-    for k in range(bc.moving_count):
-        same = k % 2 == 0
-        lane = lanes_same[(k // 2) % len(lanes_same)] if same else lanes_opp[k % len(lanes_opp)]
-        yaw = 0.0 if same else np.pi
-        moving.append(bus(rng.uniform(0, L), lane, yaw, rng.uniform(*bc.speed_mps)))
-    # cars: half parked at the kerb, half moving
-    for k in range(sc.traffic.cars):
+    # moving traffic: every lane has one speed, so vehicles keep their gaps and never overlap
+    # (they wrap around the street); buses are spread over the lanes, cars fill large gaps
+    lanes = [(y, 0.0) for y in lanes_same] + [(y, np.pi) for y in lanes_opp]
+    n_parked_cars = sc.traffic.cars // 2
+    n_moving_cars = sc.traffic.cars - n_parked_cars
+    for li, (lane, yaw) in enumerate(lanes):
+        n_b = bc.moving_count // len(lanes) + (1 if li < bc.moving_count % len(lanes) else 0)
+        lengths = rng.uniform(*bc.length_m, size=n_b)
+        min_gap = 4.0
+        free = L - lengths.sum() - n_b * min_gap
+        while free < 0 and n_b > 0:
+            n_b -= 1
+            lengths = lengths[:n_b]
+            free = L - lengths.sum() - n_b * min_gap
+        if n_b == 0:
+            continue
+        gaps = min_gap + rng.dirichlet(np.ones(n_b)) * free
+        speed = float(rng.uniform(*bc.speed_mps))
+        rear = float(rng.uniform(0, L))
+        cars_here = n_moving_cars // len(lanes)
+        for bl, gap in zip(lengths, gaps, strict=True):
+            xb = (rear + bl / 2) % L
+            bh = rng.uniform(*bc.height_m)
+            moving.append(Box(len(boxes) + len(moving), "bus", float(bl), bc.width_m, float(bh), xb, lane,
+                              slope * xb, yaw, speed, "double_decker"))  # fmt: skip
+            if cars_here > 0 and gap > 4.5 + 2 * min_gap:
+                xc = (rear + bl + gap / 2) % L
+                moving.append(Box(len(boxes) + len(moving), "car", 4.5, 1.8, 1.5, xc, lane, slope * xc, yaw,
+                                  speed, "car"))  # fmt: skip
+                cars_here -= 1
+            rear += bl + gap
+    # parked cars at the kerbs (not at bus stops)
+    for _ in range(n_parked_cars):
         x = rng.uniform(0, L)
-        if k % 2 == 0:
-            y = rng.choice([-1, 1]) * (road_half - 1.1)
-            if any(abs(x - xs) < 40.0 for xs in bc.stops_x_m):
-                continue  # no parked cars at bus stops
-            add("car", 4.5, 1.8, 1.5, x, y, slope * x, 0.0, 0.0, "car")
-        else:
-            lane = float(rng.choice(lanes_opp))
-            moving.append(
-                Box(
-                    len(boxes) + len(moving),
-                    "car",
-                    4.5,
-                    1.8,
-                    1.5,
-                    x,
-                    lane,
-                    slope * x,
-                    np.pi,
-                    rng.uniform(5, 12),
-                    "car",
-                )
-            )
+        y = rng.choice([-1, 1]) * (road_half - 1.1)
+        if any(abs(x - xs) < 40.0 for xs in bc.stops_x_m):
+            continue
+        add("car", 4.5, 1.8, 1.5, x, y, slope * x, 0.0, 0.0, "car")
     ego = _ego_profile(sc)
     return Scene(sc, boxes, moving, facades, ego, {"seed": seed})

@@ -1,0 +1,265 @@
+"""Tall-vehicle detection in one LiDAR scan (Wen, Zhang & Hsu 2019, Section III), no I/O.
+
+Pipeline: sanitise (NaN/inf, units, size) -> range and ego crop -> ground removal -> Euclidean
+clustering -> oriented boxes -> classification (Alg. 2) -> height extension -> top edge E-F.
+
+- Ground removal: a local ground height per 1 m cell (the lowest point of the 5 x 5 cells
+  around it), so slopes and kerbs (lower than `ground_height_m`) are handled; points higher
+  than `max_height_m` above the ground are dropped (trees, upper facades).
+- Euclidean clustering (Alg. 1) as connected components of occupied `cluster_cell_m` cells
+  (8-connectivity): points closer than one cell end up in one cluster; scipy.ndimage.label does
+  it in a few milliseconds where a point-wise DBSCAN takes most of a second.
+- Boxes (eq. 1): the minimum-area rectangle of the cluster's convex hull (it finds the
+  orientation of a bus seen as an "L" or as one side), z from the local ground to the top.
+  A bus seen from one side is completed away from the sensor to the class width.
+- Classification (Alg. 2): footprint within a class's length/width ranges, enough points, a
+  point spread along the long axis above `min_spread_m` (eq. 2-3), and an observed height that
+  is plausible for a vehicle (not a facade). The class decides the true height ("height
+  extension"): the HDL-32E's +10.67 deg upper beam sees only ~2.5 m of a bus 3 m away, so a
+  long vehicle whose top is cut by the field of view takes `default_tall_class`.
+- The top edge E-F is the top edge of the box face that looks at the sensor.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from scipy import ndimage
+from scipy.spatial import ConvexHull, QhullError
+
+from fgnss.config import LidarConfig
+
+log = logging.getLogger(__name__)
+FloatArray = npt.NDArray[np.float64]
+TOP_BEAM_DEG = 10.67  # HDL-32E upper beam
+_ANGLES = np.radians(np.arange(0.0, 90.0, 0.5))
+_ROT = np.stack([np.cos(_ANGLES), np.sin(_ANGLES)])  # (2, A)
+_ROT_PERP = np.stack([-np.sin(_ANGLES), np.cos(_ANGLES)])
+
+
+@dataclass
+class Obstacle:
+    """A detected vehicle in the LiDAR frame (m, rad). `height_m` is after height extension."""
+
+    cls: str
+    score: float
+    center_m: FloatArray  # centre of the extended box
+    yaw_rad: float  # of the long axis, in (-pi/2, pi/2]
+    length_m: float
+    width_m: float
+    height_m: float
+    base_z_m: float
+    observed_height_m: float
+    n_points: int
+    spread_m: float
+    top_edge_m: FloatArray  # (2, 3): E and F
+    track_id: int = -1
+    predicted: bool = False
+
+    def corners_xy(self) -> FloatArray:
+        c, s = np.cos(self.yaw_rad), np.sin(self.yaw_rad)
+        hl, hw = self.length_m / 2, self.width_m / 2
+        local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
+        return self.center_m[:2] + local @ np.array([[c, s], [-s, c]])
+
+
+@dataclass
+class ScanResult:
+    obstacles: list[Obstacle]
+    n_points: int
+    n_ground: int
+    n_clusters: int
+    warnings: list[str] = field(default_factory=list)
+    clusters: list[dict[str, Any]] = field(default_factory=list)  # every box, for plots
+
+
+def sanitize(points: npt.NDArray[Any], cfg: LidarConfig) -> tuple[FloatArray, list[str]]:
+    """xyz (N, 3) float64 of the finite points, in metres; warnings for what was changed."""
+    warn: list[str] = []
+    if points.size == 0:
+        return np.zeros((0, 3)), ["empty scan"]
+    xyz = (
+        np.column_stack([points["x"], points["y"], points["z"]]).astype(np.float64)
+        if points.dtype.names
+        else np.asarray(points, dtype=np.float64)[:, :3]
+    )
+    ok = np.all(np.isfinite(xyz), axis=1)
+    if not np.all(ok):
+        warn.append(f"{int((~ok).sum())} NaN/inf points dropped")
+        xyz = xyz[ok]
+    if xyz.shape[0] == 0:
+        return xyz, warn + ["no finite points"]
+    med = float(np.median(np.linalg.norm(xyz[:, :2], axis=1)))
+    if cfg.units == "mm" or (cfg.units == "auto" and med > 500.0):
+        warn.append(
+            f"median range {med:.0f} looks like millimetres: scaled by 1e-3 (set lidar.units)"
+        )
+        xyz = xyz * 1e-3
+    if xyz.shape[0] > cfg.max_points:
+        step = int(np.ceil(xyz.shape[0] / cfg.max_points))
+        warn.append(f"{xyz.shape[0]} points > lidar.max_points: kept every {step}th")
+        xyz = xyz[::step]
+    return xyz, warn
+
+
+def crop(xyz: FloatArray, cfg: LidarConfig) -> FloatArray:
+    r = np.hypot(xyz[:, 0], xyz[:, 1])
+    x0, x1, y0, y1 = cfg.ego_box_m
+    ego = (xyz[:, 0] > x0) & (xyz[:, 0] < x1) & (xyz[:, 1] > y0) & (xyz[:, 1] < y1)
+    keep = (r >= cfg.min_range_m) & (r <= cfg.max_range_m) & ~ego
+    out = xyz[keep]
+    if cfg.voxel_m > 0 and out.shape[0]:
+        key = np.floor(out / cfg.voxel_m).astype(np.int64)
+        _, first = np.unique(key, axis=0, return_index=True)
+        out = out[np.sort(first)]
+    return out
+
+
+def ground_heights(xyz: FloatArray, cfg: LidarConfig) -> FloatArray:
+    """Local ground height (m) under every point."""
+    c = cfg.ground_cell_m
+    ij = np.floor(xyz[:, :2] / c).astype(np.int64)
+    lo = ij.min(axis=0)
+    ij -= lo
+    shape = tuple(ij.max(axis=0) + 1)
+    zmin = np.full(shape, np.inf)
+    np.minimum.at(zmin, (ij[:, 0], ij[:, 1]), xyz[:, 2])
+    ground = ndimage.minimum_filter(zmin, size=5, mode="constant", cval=np.inf)
+    g = ground[ij[:, 0], ij[:, 1]]
+    return np.where(np.isfinite(g), g, xyz[:, 2])
+
+
+def _min_area_rect(xy: FloatArray) -> tuple[float, float, float, float, float, float]:
+    """(yaw, u0, u1, v0, v1, area) of the minimum-area rectangle (0.5 deg search)."""
+    pts = xy
+    if xy.shape[0] > 3:
+        try:
+            pts = xy[ConvexHull(xy).vertices]
+        except QhullError:
+            pts = xy
+    u = pts @ _ROT
+    v = pts @ _ROT_PERP
+    du = u.max(axis=0) - u.min(axis=0)
+    dv = v.max(axis=0) - v.min(axis=0)
+    k = int(np.argmin(du * dv))
+    return (
+        float(_ANGLES[k]),
+        float(u[:, k].min()),
+        float(u[:, k].max()),
+        float(v[:, k].min()),
+        float(v[:, k].max()),
+        float(du[k] * dv[k]),
+    )
+
+
+def detect(points: npt.NDArray[Any], cfg: LidarConfig, lidar_height_m: float = 1.9) -> ScanResult:
+    """Detect tall vehicles in one scan (points in the LiDAR frame)."""
+    xyz, warn = sanitize(points, cfg)
+    n_in = xyz.shape[0]
+    if n_in == 0:
+        return ScanResult([], 0, 0, 0, warn)
+    xyz = crop(xyz, cfg)
+    if xyz.shape[0] == 0:
+        return ScanResult([], n_in, 0, 0, warn + ["no points after cropping"])
+    gz = ground_heights(xyz, cfg)
+    hag = xyz[:, 2] - gz
+    is_ground = hag < cfg.ground_height_m
+    keep = ~is_ground & (hag < cfg.max_height_m)
+    obj, obj_g = xyz[keep], gz[keep]
+    if obj.shape[0] == 0:
+        return ScanResult([], n_in, int(is_ground.sum()), 0, warn)
+    c = cfg.cluster_cell_m
+    ij = np.floor(obj[:, :2] / c).astype(np.int64)
+    ij -= ij.min(axis=0)
+    grid = np.zeros(tuple(ij.max(axis=0) + 1), dtype=bool)
+    grid[ij[:, 0], ij[:, 1]] = True
+    lab, n_lab = ndimage.label(grid, structure=np.ones((3, 3), dtype=bool))
+    pl = lab[ij[:, 0], ij[:, 1]]
+    counts = np.bincount(pl, minlength=n_lab + 1)
+    order = np.argsort(pl, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    obstacles: list[Obstacle] = []
+    clusters: list[dict[str, Any]] = []
+    tan_top = np.tan(np.radians(TOP_BEAM_DEG))
+    for k in np.flatnonzero(counts >= cfg.min_points):
+        if k == 0:
+            continue
+        idx = order[bounds[k] : bounds[k + 1]]
+        p = obj[idx]
+        ext = p[:, :2].max(axis=0) - p[:, :2].min(axis=0)
+        if np.hypot(*ext) > 20.0 or np.hypot(*ext) < 3.0:
+            clusters.append(
+                {"xy": p[:, :2].mean(axis=0), "bus": False, "len": float(np.hypot(*ext))}
+            )
+            continue
+        yaw, u0, u1, v0, v1, _ = _min_area_rect(p[:, :2])
+        du, dv = u1 - u0, v1 - v0
+        if dv > du:  # long axis
+            yaw += np.pi / 2
+            u0, u1, v0, v1 = v0, v1, -u1, -u0
+            du, dv = dv, du
+        base = float(np.median(obj_g[idx]))
+        top = float(p[:, 2].max())
+        obs_h = top - base
+        r_near = float(np.min(np.hypot(p[:, 0], p[:, 1])))
+        fov_top = lidar_height_m + r_near * tan_top  # highest z the top beam reaches there
+        cut = top > fov_top - 0.6
+        axis = np.array([np.cos(yaw), np.sin(yaw)])
+        s = p[:, :2] @ axis
+        spread = float(np.std(s))
+        cls = classify(du, dv, obs_h, cut, spread, idx.size, cfg)
+        box = {
+            "xy": p[:, :2].mean(axis=0),
+            "len": du,
+            "wid": dv,
+            "h": obs_h,
+            "yaw": yaw,
+            "bus": cls is not None,
+        }
+        clusters.append(box)
+        if cls is None:
+            continue
+        vc = cfg.classes[cls]
+        # complete the box away from the sensor to the class width; keep the observed length
+        perp = np.array([-np.sin(yaw), np.cos(yaw)])
+        width = max(dv, vc.width_m[0] + 0.5 * (vc.width_m[1] - vc.width_m[0]))
+        if abs(v0) <= abs(v1):  # face v0 is nearer the sensor
+            v1 = v0 + width if v1 > v0 else v0 - width
+            near_v = v0
+        else:
+            v0 = v1 - width
+            near_v = v1
+        vc_mid = 0.5 * (v0 + v1)
+        uc = 0.5 * (u0 + u1)
+        centre_xy = uc * axis + vc_mid * perp
+        height = vc.height_m
+        centre = np.array([centre_xy[0], centre_xy[1], base + height / 2])
+        e = near_v * perp + u0 * axis
+        f = near_v * perp + u1 * axis
+        top_edge = np.array([[e[0], e[1], base + height], [f[0], f[1], base + height]])
+        score = float(min(1.0, idx.size / 400.0) * min(1.0, du / vc.length_m[0]))
+        obstacles.append(Obstacle(cls, score, centre, float(np.angle(np.exp(2j * yaw)) / 2), float(du), float(width),
+                                  height, base, obs_h, int(idx.size), spread, top_edge))  # fmt: skip
+    return ScanResult(obstacles, n_in, int(is_ground.sum()), int(n_lab), warn, clusters)
+
+
+def classify(length: float, width: float, obs_height: float, top_cut: bool, spread: float, n: int,
+             cfg: LidarConfig) -> str | None:  # fmt: skip
+    """Alg. 2 with classes: None when not a tall vehicle."""
+    if n < cfg.min_points or spread < cfg.min_spread_m or obs_height > cfg.max_observed_height_m:
+        return None
+    if obs_height < 1.7:  # cars, kerbs, low walls
+        return None
+    for name in (cfg.default_tall_class, *[c for c in cfg.classes if c != cfg.default_tall_class]):
+        vc = cfg.classes[name]
+        if not (vc.length_m[0] * 0.4 <= length <= vc.length_m[1] and width <= vc.width_m[1] + 0.3):
+            continue
+        if obs_height >= vc.min_observed_height_m or (top_cut and name == cfg.default_tall_class):
+            return name
+        if not top_cut and abs(obs_height - vc.height_m) < 0.5 and vc.length_m[0] <= length:
+            return name
+    return None
