@@ -92,10 +92,16 @@ def _default_classes() -> dict[str, VehicleClass]:
     return {
         "double_decker": VehicleClass(
             length_m=(9.5, 13.5), width_m=(2.2, 2.9), height_m=4.5, min_observed_height_m=3.9
-        ),  # fmt: skip
-        "single_deck_bus": VehicleClass(length_m=(9.5, 13.5), width_m=(2.2, 2.9), height_m=3.2),
-        "truck": VehicleClass(length_m=(6.0, 9.5), width_m=(2.2, 2.8), height_m=3.8),
-        "tram": VehicleClass(length_m=(11.0, 13.0), width_m=(2.0, 2.4), height_m=4.3),
+        ),
+        "single_deck_bus": VehicleClass(
+            length_m=(9.5, 13.5), width_m=(2.2, 2.9), height_m=3.2, min_observed_height_m=2.8
+        ),
+        "truck": VehicleClass(
+            length_m=(6.0, 9.5), width_m=(2.2, 2.8), height_m=3.8, min_observed_height_m=3.0
+        ),
+        "tram": VehicleClass(
+            length_m=(11.0, 13.0), width_m=(2.0, 2.4), height_m=4.3, min_observed_height_m=3.5
+        ),
     }
 
 
@@ -103,7 +109,7 @@ class LidarConfig(_Model):
     """Detection of tall vehicles (Wen et al. 2019 Alg. 1-2, with the thresholds configurable)."""
 
     min_range_m: float = 1.5
-    max_range_m: float = 60.0
+    max_range_m: float = 40.0  # a bus farther away hides less than 4 deg of sky
     ego_box_m: tuple[float, float, float, float] = (
         -3.0,
         3.0,
@@ -115,14 +121,14 @@ class LidarConfig(_Model):
     max_height_m: float = 6.0  # above ground: higher points (trees, facades) are dropped
     cluster_cell_m: float = 0.35  # Euclidean clustering tolerance (grid connectivity)
     min_points: int = 30
-    min_spread_m: float = 1.5  # point spread along the long axis (eq. 2-3)
+    min_spread_m: float = 0.8  # point spread along the long axis (eq. 2-3)
     max_observed_height_m: float = 4.8  # taller objects are buildings
     classes: dict[str, VehicleClass] = Field(default_factory=_default_classes)
     # long vehicles whose top is above the LiDAR's field of view are assumed to be this class
     default_tall_class: str = "double_decker"
     voxel_m: float = 0.0  # 0 = no downsampling
     track_gate_m: float = 3.0
-    track_max_missed: int = 3
+    track_max_missed: int = 2
     max_points: int = 2_000_000
     units: Literal["m", "mm", "auto"] = "auto"
 

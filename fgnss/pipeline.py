@@ -237,7 +237,9 @@ def run_solve(
         write_method(out, batch, r, inputs)
 
     if drive is not None:
-        timings["frames"] = write_frames_csv(out / "frames.csv", batch, drive, pairing_tolerance_s)
+        timings["frames_with_scan"] = write_frames_and_detections(
+            out, batch, drive, cfg, pairing_tolerance_s
+        )
     results = solve_batch(batch, cfg, methods, on_method)
     for m, r in results.items():
         timings[f"{m}_s"] = r.seconds
@@ -297,22 +299,72 @@ def write_receiver_outputs(out: Path, ubx: UbxLog) -> None:
     )
 
 
-def write_frames_csv(
-    path: Path, batch: EpochBatch, drive: DriveSource, tolerance_s: float
+DETECTION_COLUMNS = (
+    "gps_week",
+    "tow_s",
+    "x_m",
+    "y_m",
+    "z_m",
+    "yaw_deg",
+    "length_m",
+    "width_m",
+    "height_m",
+    "class",
+    "score",
+    "track_id",
+)
+
+
+def write_frames_and_detections(
+    out: Path, batch: EpochBatch, drive: DriveSource, cfg: Config, tolerance_s: float
 ) -> float:
-    """Epoch-to-scan pairing of the drive (scans are not decoded here); returns the pairing rate."""
+    """One pass over the drive: frames.csv (pairing) and detections.csv (tall vehicles per
+    paired scan, tracked); a top-down plot of the scan with the most vehicles. Written as it
+    goes; returns the fraction of epochs with a scan."""
+    from fgnss.lidar.detect import detect
+    from fgnss.lidar.plots import plot_scan
+    from fgnss.lidar.tracking import Tracker
+
     stats = PairingStats()
-    with atomic_write(path) as f:
-        f.write("gps_week,tow_s,scan_dt_ms,roll_deg,pitch_deg,yaw_deg,status\n")
-        for fr in iter_frames(
-            batch.t_ns, drive.scans(), drive.attitude(), tolerance_s, stats, load=False
-        ):
+    tracker = Tracker(cfg.lidar.track_gate_m, cfg.lidar.track_max_missed)
+    best: tuple[int, Any, Any, str] | None = None
+    prev_yaw = np.nan
+    with atomic_write(out / "frames.csv") as ff, atomic_write(out / "detections.csv") as fd:
+        ff.write("gps_week,tow_s,scan_dt_ms,roll_deg,pitch_deg,yaw_deg,n_vehicles,status\n")
+        fd.write(",".join(DETECTION_COLUMNS) + "\n")
+        for fr in iter_frames(batch.t_ns, drive.scans(), drive.attitude(), tolerance_s, stats):
+            week, tow = int(batch.week[fr.epoch]), float(batch.tow_s[fr.epoch])
+            n_veh = 0
+            status = fr.status or "ok"
+            if fr.scan is not None:
+                res = detect(fr.scan, cfg.lidar)
+                if res.warnings:
+                    status = (status + ";" + ";".join(res.warnings)).replace(",", " ")
+                d_yaw = 0.0 if np.isnan(prev_yaw) or np.isnan(fr.yaw_rad) else fr.yaw_rad - prev_yaw
+                prev_yaw = fr.yaw_rad
+                obs = tracker.update(fr.t_ns / 1e9, res.obstacles, d_yaw)
+                n_veh = len(obs)
+                for o in obs:
+                    fd.write(
+                        f"{week},{tow:.3f},{o.center_m[0]:.3f},{o.center_m[1]:.3f},{o.center_m[2]:.3f},"
+                        f"{np.degrees(o.yaw_rad):.2f},{o.length_m:.3f},{o.width_m:.3f},{o.height_m:.3f},"
+                        f"{o.cls}{'*' if o.predicted else ''},{o.score:.3f},{o.track_id}\n"
+                    )
+                if best is None or n_veh > best[0]:
+                    best = (n_veh, fr.scan, res, f"{week} {tow:.1f}")
             dt = "nan" if fr.scan_t_ns is None else f"{(fr.scan_t_ns - fr.t_ns) / 1e6:.3f}"
-            f.write(
-                f"{int(batch.week[fr.epoch])},{batch.tow_s[fr.epoch]:.3f},{dt},"
-                f"{np.degrees(fr.roll_rad):.3f},{np.degrees(fr.pitch_rad):.3f},{np.degrees(fr.yaw_rad):.3f},"
-                f"{fr.status or 'ok'}\n"
+            ff.write(
+                f"{week},{tow:.3f},{dt},{np.degrees(fr.roll_rad):.3f},{np.degrees(fr.pitch_rad):.3f},"
+                f"{np.degrees(fr.yaw_rad):.3f},{n_veh},{status}\n"
             )
+    if best is not None:
+        (out / "plots").mkdir(exist_ok=True)
+        plot_scan(
+            best[1],
+            best[2],
+            out / "plots" / "scan_topdown.png",
+            f"scan at GPS {best[3]}: {best[0]} vehicles",
+        )
     return stats.with_scan / max(stats.epochs, 1)
 
 

@@ -232,7 +232,42 @@ def bench_drive_memory(data: Path, repeat: int) -> dict[str, Any]:
     }
 
 
+def bench_detection(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 5: the whole detection on the real 64,672-point HDL-32E frame vs open3d DBSCAN."""
+    import numpy as np
+    import open3d as o3d
+
+    from fgnss.config import load_config
+    from fgnss.io.pcd import read_pcd
+    from fgnss.lidar.detect import crop, detect, ground_heights, sanitize
+
+    f = data / "lidar" / "urbannav_hk_hdl32e_frame.pcd"
+    if not f.exists():
+        return {"skipped": f"{f} not found"}
+    cfg = load_config().lidar
+    pts = read_pcd(f)
+    detect(pts, cfg)
+    t_det, res = _median_time(lambda: detect(pts, cfg), max(repeat, 21))
+    xyz = crop(sanitize(pts, cfg)[0], cfg)
+    ng = xyz[(xyz[:, 2] - ground_heights(xyz, cfg)) >= cfg.ground_height_m]
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ng))
+    t_db, labels = _median_time(
+        lambda: np.asarray(pc.cluster_dbscan(eps=cfg.cluster_cell_m * 1.5, min_points=5)), 3
+    )
+    return {
+        "points": int(res.n_points),
+        "non_ground_points": int(ng.shape[0]),
+        "detect_ms_median": 1e3 * t_det,
+        "open3d_cluster_dbscan_ms": 1e3 * t_db,
+        "speedup_vs_open3d_dbscan_clustering_only": t_db / t_det,
+        "clusters_fgnss": int(res.n_clusters),
+        "clusters_open3d": int(labels.max() + 1),
+        "targets": {"detect_ms_median": "<= 30"},
+    }
+
+
 SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
+    "detection": bench_detection,
     "memory": bench_drive_memory,
     "gnss": bench_gnss,
     "sim": bench_sim,

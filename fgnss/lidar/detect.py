@@ -9,8 +9,9 @@ clustering -> oriented boxes -> classification (Alg. 2) -> height extension -> t
 - Euclidean clustering (Alg. 1) as connected components of occupied `cluster_cell_m` cells
   (8-connectivity): points closer than one cell end up in one cluster; scipy.ndimage.label does
   it in a few milliseconds where a point-wise DBSCAN takes most of a second.
-- Boxes (eq. 1): the minimum-area rectangle of the cluster's convex hull (it finds the
-  orientation of a bus seen as an "L" or as one side), z from the local ground to the top.
+- Boxes (eq. 1): the rectangle whose edges the points hug best (L-shape closeness criterion;
+  it finds the orientation of a bus seen as an "L" or as one side), z from the local ground to
+  the top.
   A bus seen from one side is completed away from the sensor to the class width.
 - Classification (Alg. 2): footprint within a class's length/width ranges, enough points, a
   point spread along the long axis above `min_spread_m` (eq. 2-3), and an observed height that
@@ -29,14 +30,13 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
-from scipy.spatial import ConvexHull, QhullError
 
 from fgnss.config import LidarConfig
 
 log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 TOP_BEAM_DEG = 10.67  # HDL-32E upper beam
-_ANGLES = np.radians(np.arange(0.0, 90.0, 0.5))
+_ANGLES = np.radians(np.arange(0.0, 90.0, 1.0))
 _ROT = np.stack([np.cos(_ANGLES), np.sin(_ANGLES)])  # (2, A)
 _ROT_PERP = np.stack([-np.sin(_ANGLES), np.cos(_ANGLES)])
 
@@ -92,7 +92,7 @@ def sanitize(points: npt.NDArray[Any], cfg: LidarConfig) -> tuple[FloatArray, li
         warn.append(f"{int((~ok).sum())} NaN/inf points dropped")
         xyz = xyz[ok]
     if xyz.shape[0] == 0:
-        return xyz, warn + ["no finite points"]
+        return xyz, [*warn, "no finite points"]
     med = float(np.median(np.linalg.norm(xyz[:, :2], axis=1)))
     if cfg.units == "mm" or (cfg.units == "auto" and med > 500.0):
         warn.append(
@@ -133,30 +133,25 @@ def ground_heights(xyz: FloatArray, cfg: LidarConfig) -> FloatArray:
     return np.where(np.isfinite(g), g, xyz[:, 2])
 
 
-def _min_area_rect(xy: FloatArray) -> tuple[float, float, float, float, float, float]:
-    """(yaw, u0, u1, v0, v1, area) of the minimum-area rectangle (0.5 deg search)."""
-    pts = xy
-    if xy.shape[0] > 3:
-        try:
-            pts = xy[ConvexHull(xy).vertices]
-        except QhullError:
-            pts = xy
+def _fit_rect(xy: FloatArray, max_points: int = 150) -> tuple[float, float, float, float, float]:
+    """(yaw, u0, u1, v0, v1) of the rectangle whose edges the points hug best.
+
+    The closeness criterion of L-shape fitting (Zhang et al., IV 2017): a LiDAR sees one or two
+    faces of a vehicle, so the right orientation puts the points on the rectangle's edges; the
+    minimum-area rectangle instead tilts towards the diagonal of an "L".
+    """
+    pts = xy if xy.shape[0] <= max_points else xy[:: int(np.ceil(xy.shape[0] / max_points))]
     u = pts @ _ROT
     v = pts @ _ROT_PERP
-    du = u.max(axis=0) - u.min(axis=0)
-    dv = v.max(axis=0) - v.min(axis=0)
-    k = int(np.argmin(du * dv))
-    return (
-        float(_ANGLES[k]),
-        float(u[:, k].min()),
-        float(u[:, k].max()),
-        float(v[:, k].min()),
-        float(v[:, k].max()),
-        float(du[k] * dv[k]),
-    )
+    du = np.minimum(u - u.min(axis=0), u.max(axis=0) - u)
+    dv = np.minimum(v - v.min(axis=0), v.max(axis=0) - v)
+    d = np.maximum(np.minimum(du, dv), 0.05)
+    k = int(np.argmax((1.0 / d).sum(axis=0)))
+    uu, vv = xy @ _ROT[:, k], xy @ _ROT_PERP[:, k]
+    return float(_ANGLES[k]), float(uu.min()), float(uu.max()), float(vv.min()), float(vv.max())
 
 
-def detect(points: npt.NDArray[Any], cfg: LidarConfig, lidar_height_m: float = 1.9) -> ScanResult:
+def detect(points: npt.NDArray[Any], cfg: LidarConfig) -> ScanResult:
     """Detect tall vehicles in one scan (points in the LiDAR frame)."""
     xyz, warn = sanitize(points, cfg)
     n_in = xyz.shape[0]
@@ -164,10 +159,14 @@ def detect(points: npt.NDArray[Any], cfg: LidarConfig, lidar_height_m: float = 1
         return ScanResult([], 0, 0, 0, warn)
     xyz = crop(xyz, cfg)
     if xyz.shape[0] == 0:
-        return ScanResult([], n_in, 0, 0, warn + ["no points after cropping"])
+        return ScanResult([], n_in, 0, 0, [*warn, "no points after cropping"])
     gz = ground_heights(xyz, cfg)
     hag = xyz[:, 2] - gz
     is_ground = hag < cfg.ground_height_m
+    near = is_ground & (np.hypot(xyz[:, 0], xyz[:, 1]) < 15.0)
+    ground_ref = (
+        float(np.median(xyz[near, 2])) if np.any(near) else float(np.percentile(xyz[:, 2], 5))
+    )
     keep = ~is_ground & (hag < cfg.max_height_m)
     obj, obj_g = xyz[keep], gz[keep]
     if obj.shape[0] == 0:
@@ -185,18 +184,34 @@ def detect(points: npt.NDArray[Any], cfg: LidarConfig, lidar_height_m: float = 1
     obstacles: list[Obstacle] = []
     clusters: list[dict[str, Any]] = []
     tan_top = np.tan(np.radians(TOP_BEAM_DEG))
-    for k in np.flatnonzero(counts >= cfg.min_points):
-        if k == 0:
-            continue
-        idx = order[bounds[k] : bounds[k + 1]]
+    # candidate clusters (stats for all clusters at once): not too large, standing on the road
+    srt = obj[order]
+    starts = bounds[:-1]
+    nonempty = counts > 0
+    st = starts[nonempty]
+    mins = np.minimum.reduceat(srt, st, axis=0)
+    maxs = np.maximum.reduceat(srt, st, axis=0)
+    sums = np.add.reduceat(srt[:, :2], st, axis=0)
+    labels_ne = np.flatnonzero(nonempty)
+    diag = np.hypot(*(maxs[:, :2] - mins[:, :2]).T)
+    mean_xy = sums / counts[nonempty][:, None]
+    floating = mins[:, 2] > ground_ref + 1.0 + 0.05 * np.hypot(mean_xy[:, 0], mean_xy[:, 1])
+    cand = (labels_ne > 0) & (counts[nonempty] >= 10) & (diag <= 20.0) & ~floating
+    for k in np.flatnonzero((labels_ne > 0) & (counts[nonempty] >= 10) & ~cand):
+        clusters.append(
+            {
+                "xy": mean_xy[k],
+                "bus": False,
+                "len": float(diag[k]),
+                "why": "floating" if floating[k] else "large",
+            }
+        )
+    segs = [order[bounds[k] : bounds[k + 1]] for k in labels_ne[cand]]
+    for idx in _merge_fragments(obj, segs):
         p = obj[idx]
-        ext = p[:, :2].max(axis=0) - p[:, :2].min(axis=0)
-        if np.hypot(*ext) > 20.0 or np.hypot(*ext) < 3.0:
-            clusters.append(
-                {"xy": p[:, :2].mean(axis=0), "bus": False, "len": float(np.hypot(*ext))}
-            )
+        if idx.size < cfg.min_points:
             continue
-        yaw, u0, u1, v0, v1, _ = _min_area_rect(p[:, :2])
+        yaw, u0, u1, v0, v1 = _fit_rect(p[:, :2])
         du, dv = u1 - u0, v1 - v0
         if dv > du:  # long axis
             yaw += np.pi / 2
@@ -205,50 +220,124 @@ def detect(points: npt.NDArray[Any], cfg: LidarConfig, lidar_height_m: float = 1
         base = float(np.median(obj_g[idx]))
         top = float(p[:, 2].max())
         obs_h = top - base
-        r_near = float(np.min(np.hypot(p[:, 0], p[:, 1])))
-        fov_top = lidar_height_m + r_near * tan_top  # highest z the top beam reaches there
-        cut = top > fov_top - 0.6
+        # the top beam hit the object: its true top may be higher than what is seen
+        cut = bool(np.any(p[:, 2] >= np.hypot(p[:, 0], p[:, 1]) * tan_top - 0.15))
         axis = np.array([np.cos(yaw), np.sin(yaw)])
-        s = p[:, :2] @ axis
-        spread = float(np.std(s))
+        spread = float(np.std(p[:, :2] @ axis))
         cls = classify(du, dv, obs_h, cut, spread, idx.size, cfg)
-        box = {
-            "xy": p[:, :2].mean(axis=0),
-            "len": du,
-            "wid": dv,
-            "h": obs_h,
-            "yaw": yaw,
-            "bus": cls is not None,
-        }
-        clusters.append(box)
+        clusters.append(
+            {
+                "xy": p[:, :2].mean(axis=0),
+                "len": du,
+                "wid": dv,
+                "h": obs_h,
+                "yaw": yaw,
+                "bus": cls is not None,
+            }
+        )
         if cls is None:
             continue
-        vc = cfg.classes[cls]
-        # complete the box away from the sensor to the class width; keep the observed length
-        perp = np.array([-np.sin(yaw), np.cos(yaw)])
-        width = max(dv, vc.width_m[0] + 0.5 * (vc.width_m[1] - vc.width_m[0]))
-        if abs(v0) <= abs(v1):  # face v0 is nearer the sensor
-            v1 = v0 + width if v1 > v0 else v0 - width
-            near_v = v0
-        else:
-            v0 = v1 - width
-            near_v = v1
-        vc_mid = 0.5 * (v0 + v1)
-        uc = 0.5 * (u0 + u1)
-        centre_xy = uc * axis + vc_mid * perp
-        height = vc.height_m
-        centre = np.array([centre_xy[0], centre_xy[1], base + height / 2])
-        e = near_v * perp + u0 * axis
-        f = near_v * perp + u1 * axis
-        top_edge = np.array([[e[0], e[1], base + height], [f[0], f[1], base + height]])
-        score = float(min(1.0, idx.size / 400.0) * min(1.0, du / vc.length_m[0]))
-        obstacles.append(Obstacle(cls, score, centre, float(np.angle(np.exp(2j * yaw)) / 2), float(du), float(width),
-                                  height, base, obs_h, int(idx.size), spread, top_edge))  # fmt: skip
+        obstacles.append(
+            _extended_box(cls, cfg, yaw, u0, u1, v0, v1, base, obs_h, idx.size, spread)
+        )
     return ScanResult(obstacles, n_in, int(is_ground.sum()), int(n_lab), warn, clusters)
 
 
-def classify(length: float, width: float, obs_height: float, top_cut: bool, spread: float, n: int,
-             cfg: LidarConfig) -> str | None:  # fmt: skip
+def _merge_fragments(
+    obj: FloatArray, segs: list[npt.NDArray[np.intp]]
+) -> list[npt.NDArray[np.intp]]:
+    """Join collinear pieces of one vehicle side (split by window gaps or grazing-angle sparsity):
+    same orientation within 6 deg, lateral offset under 0.5 m, end-to-end gap under 2 m."""
+    items = [(idx, _fit_rect(obj[idx, :2])) for idx in segs]
+    cent = [obj[idx, :2].mean(axis=0) for idx in segs]
+    merged = True
+    while merged:
+        merged = False
+        for a in range(len(items)):
+            ia, (ya, u0a, u1a, v0a, v1a) = items[a]
+            if u1a - u0a < v1a - v0a:
+                continue
+            ax = np.array([np.cos(ya), np.sin(ya)])
+            pe = np.array([-np.sin(ya), np.cos(ya)])
+            for b in range(a + 1, len(items)):
+                if float(np.hypot(*(cent[a] - cent[b]))) > 14.0:
+                    continue
+                ib, (yb, _u0b, _u1b, v0b, v1b) = items[b]
+                dyaw = abs(np.angle(np.exp(2j * (ya - yb)))) / 2
+                if dyaw > np.radians(6.0) and (v1b - v0b) > 0.6:
+                    continue
+                pb = obj[ib, :2]
+                ub, vb = pb @ ax, pb @ pe
+                lateral = max(v0a, vb.min()) - min(v1a, vb.max())  # > 0: gap across
+                gap = max(u0a - ub.max(), ub.min() - u1a)
+                if lateral < 0.5 and gap < 2.0 and (max(u1a, ub.max()) - min(u0a, ub.min())) < 14.0:
+                    idx = np.concatenate([ia, ib])
+                    items[a] = (idx, _fit_rect(obj[idx, :2]))
+                    cent[a] = obj[idx, :2].mean(axis=0)
+                    del items[b]
+                    del cent[b]
+                    merged = True
+                    break
+            if merged:
+                break
+    return [i for i, _ in items]
+
+
+def _extended_box(
+    cls: str,
+    cfg: LidarConfig,
+    yaw: float,
+    u0: float,
+    u1: float,
+    v0: float,
+    v1: float,
+    base: float,
+    obs_h: float,
+    n: int,
+    spread: float,
+) -> Obstacle:
+    """The class box: completed away from the sensor to the class width, class height."""
+    vc = cfg.classes[cls]
+    axis = np.array([np.cos(yaw), np.sin(yaw)])
+    perp = np.array([-np.sin(yaw), np.cos(yaw)])
+    width = max(v1 - v0, 0.5 * (vc.width_m[0] + vc.width_m[1]))
+    if abs(v0) <= abs(v1):  # the face at v0 looks at the sensor
+        near_v, v1 = v0, v0 + width
+    else:
+        near_v, v0 = v1, v1 - width
+    centre_xy = 0.5 * (u0 + u1) * axis + 0.5 * (v0 + v1) * perp
+    height = vc.height_m
+    centre = np.array([centre_xy[0], centre_xy[1], base + height / 2])
+    e = near_v * perp + u0 * axis
+    f = near_v * perp + u1 * axis
+    top_edge = np.array([[e[0], e[1], base + height], [f[0], f[1], base + height]])
+    score = float(min(1.0, n / 400.0) * min(1.0, (u1 - u0) / vc.length_m[0]))
+    yaw_n = float(np.angle(np.exp(2j * yaw)) / 2)
+    return Obstacle(
+        cls,
+        score,
+        centre,
+        yaw_n,
+        float(u1 - u0),
+        float(width),
+        height,
+        base,
+        obs_h,
+        int(n),
+        spread,
+        top_edge,
+    )
+
+
+def classify(
+    length: float,
+    width: float,
+    obs_height: float,
+    top_cut: bool,
+    spread: float,
+    n: int,
+    cfg: LidarConfig,
+) -> str | None:
     """Alg. 2 with classes: None when not a tall vehicle."""
     if n < cfg.min_points or spread < cfg.min_spread_m or obs_height > cfg.max_observed_height_m:
         return None
@@ -256,7 +345,9 @@ def classify(length: float, width: float, obs_height: float, top_cut: bool, spre
         return None
     for name in (cfg.default_tall_class, *[c for c in cfg.classes if c != cfg.default_tall_class]):
         vc = cfg.classes[name]
-        if not (vc.length_m[0] * 0.4 <= length <= vc.length_m[1] and width <= vc.width_m[1] + 0.3):
+        # a partly visible side is enough for the default (tall) class; others need 60 %
+        min_len = vc.length_m[0] * (0.4 if name == cfg.default_tall_class else 0.6)
+        if not (min_len <= length <= vc.length_m[1] and width <= vc.width_m[1] + 0.3):
             continue
         if obs_height >= vc.min_observed_height_m or (top_cut and name == cfg.default_tall_class):
             return name

@@ -152,7 +152,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "width_m": 50.0,
             "sidewalk_m": 6.0,
             "building_height_m": [30.0, 60.0],
-            "near_side_height_m": [4.0, 10.0],
+            "near_side_height_m": [6.0, 12.0],
             "gap_probability": 0.3,
         },
         "ego": {

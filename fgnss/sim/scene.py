@@ -289,12 +289,38 @@ def build_scene(sc: Scenario, seed: int) -> Scene:
         for bl, gap in zip(lengths, gaps, strict=True):
             xb = (rear + bl / 2) % L
             bh = rng.uniform(*bc.height_m)
-            moving.append(Box(len(boxes) + len(moving), "bus", float(bl), bc.width_m, float(bh), xb, lane,
-                              slope * xb, yaw, speed, "double_decker"))  # fmt: skip
+            moving.append(
+                Box(
+                    len(boxes) + len(moving),
+                    "bus",
+                    float(bl),
+                    bc.width_m,
+                    float(bh),
+                    xb,
+                    lane,
+                    slope * xb,
+                    yaw,
+                    speed,
+                    "double_decker",
+                )
+            )
             if cars_here > 0 and gap > 4.5 + 2 * min_gap:
                 xc = (rear + bl + gap / 2) % L
-                moving.append(Box(len(boxes) + len(moving), "car", 4.5, 1.8, 1.5, xc, lane, slope * xc, yaw,
-                                  speed, "car"))  # fmt: skip
+                moving.append(
+                    Box(
+                        len(boxes) + len(moving),
+                        "car",
+                        4.5,
+                        1.8,
+                        1.5,
+                        xc,
+                        lane,
+                        slope * xc,
+                        yaw,
+                        speed,
+                        "car",
+                    )
+                )
                 cars_here -= 1
             rear += bl + gap
     # parked cars at the kerbs (not at bus stops)
