@@ -131,6 +131,10 @@ def solve(
         Path | None, typer.Option("--pcd-dir", help="Timestamped .pcd scans.")
     ] = None,
     yaw_csv: Annotated[Path | None, typer.Option("--yaw-csv", help="CSV of yaw.")] = None,
+    obstacles: Annotated[
+        Path | None,
+        typer.Option("--obstacles", help="Static boxes (ENU at the antenna) to gate with."),
+    ] = None,
 ) -> None:
     """Position every epoch of a drive with the chosen methods and write the results."""
     from fgnss.config import load_config
@@ -154,7 +158,9 @@ def solve(
             from fgnss.drive import FilesDrive
 
             drive = FilesDrive(obs, list(nav or []), pcd_dir, yaw_csv)
-        res = run_solve(obs, list(nav or []), cfg, meths, out, tr, rtklib_pos, drive)
+        res = run_solve(
+            obs, list(nav or []), cfg, meths, out, tr, rtklib_pos, drive, obstacles_path=obstacles
+        )
     except FgnssError as err:
         _fail(err)
     n = res.batch.n_epochs
@@ -172,23 +178,26 @@ def solve(
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("out/demo"),
 ) -> None:
-    """Solve the embedded simulated drives (generated on first use) with every available method."""
+    """The paper's comparison on the embedded simulated drives (generated on first use):
+    LS, LS-EF, WLS-EF and WLS-EF-NE with the LiDAR bus gate."""
     from fgnss.config import load_config
     from fgnss.datasets import DATASETS, ensure_dataset
+    from fgnss.drive import sim_drive
     from fgnss.io.truth import read_truth
-    from fgnss.pipeline import epoch_methods, run_solve
+    from fgnss.pipeline import run_solve
 
     try:
-        cfg = load_config(None, [])
         for name, spec in DATASETS.items():
+            cfg = load_config(None, ["gating.detector=bus-ray", *spec.solve_sets])
             d = ensure_dataset(name, progress=sys.stderr.isatty())
             res = run_solve(
                 d / "rover.obs",
                 [d / "rover.nav"],
                 cfg,
-                list(epoch_methods(cfg)),
+                ["ls", "ls-ef", "wls-ef", "wls-ef-ne"],
                 out / name,
                 read_truth(d / "truth.csv"),
+                drive=sim_drive(d),
             )
             out_console.print(metrics_table(f"{name}: {spec.description}", res.metrics))
     except FgnssError as err:

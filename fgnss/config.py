@@ -138,10 +138,24 @@ class GatingConfig(_Model):
     policy: Literal["drop", "robust", "inflate"] = "drop"
     theta_thres_deg: float = 5.0
     s_threshold: float = 10.0
+    yaw_sigma_deg: float = 0.2  # bus-ray: yaw uncertainty -> `uncertain` margin
+    margin_m: float = 0.0  # bus-ray: extra box margin (m) for extrinsic/box uncertainty
+    panorama_window_deg: float = 2.0
+    panorama_threshold: float = 0.3
+    uncertain_as_nlos: bool = True
+    max_pdop: float = 10.0  # geometry guard: never drop below 4 + (systems - 1) or above this PDOP
 
 
 class GraphConfig(_Model):
     robust_kernel: Literal["huber", "cauchy", "dcs", "gm", "tukey", "none"] = "huber"
+
+
+class ExtrinsicsConfig(_Model):
+    """Sensor mounting in the body frame (REP-103: x forward, y left, z up; m, deg)."""
+
+    lidar_xyz_m: tuple[float, float, float] = (0.0, 0.0, 1.9)
+    lidar_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    antenna_xyz_m: tuple[float, float, float] = (0.0, 0.0, 1.9)
 
 
 class OutputConfig(_Model):
@@ -155,6 +169,7 @@ class Config(_Model):
     solver: SolverConfig = Field(default_factory=SolverConfig)
     gating: GatingConfig = Field(default_factory=GatingConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)
+    extrinsics: ExtrinsicsConfig = Field(default_factory=ExtrinsicsConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
 
 

@@ -30,6 +30,7 @@ class DatasetSpec:
     duration_s: float
     overrides: tuple[tuple[str, Any], ...] = ()
     description: str = ""
+    solve_sets: tuple[str, ...] = ()  # config overrides to process it (e.g. a static mount)
 
     def scenario(self) -> Scenario:
         sc = load_scenario(self.preset, self.duration_s)
@@ -52,6 +53,7 @@ DATASETS = {
         300.0,
         (("lidar.rate_hz", 1.0),),
         "the paper's static experiment: antenna at a bus stop, a double-decker always beside it",
+        ("lidar.ego_box_m=[0,0,0,0]", "lidar.min_range_m=0.3"),
     ),
     "hk_drive_dynamic": DatasetSpec(
         "hk_drive_dynamic",

@@ -22,6 +22,7 @@ from fgnss.config import Config, dump_config
 from fgnss.drive import DriveSource, PairingStats, iter_frames
 from fgnss.errors import ConfigError, FgnssError, InputError
 from fgnss.eval.metrics import compute_metrics, enu_errors
+from fgnss.gating.gate import EpochObstacles, GateResult, apply_policy, label_epochs
 from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, solve_epochs
 from fgnss.gnss.observables import EpochBatch, prepare_epochs
@@ -33,8 +34,8 @@ from fgnss.io.ubx import UbxLog, is_ubx, read_ubx
 log = logging.getLogger(__name__)
 
 # methods of later stages, named so that asking for them gives a clear answer
+NE_METHODS = {"wls-ef-ne": "wls-ef"}  # gated method -> its ungated reference
 PLANNED_METHODS = {
-    "wls-ef-ne": "the NLOS gate (gating.*)",
     "fgo-epoch": "the GTSAM factor-graph engine",
     "fgo": "the GTSAM factor-graph engine",
     "fgo-ne": "the GTSAM factor-graph engine and the NLOS gate",
@@ -51,6 +52,7 @@ def epoch_methods(cfg: Config) -> dict[str, EpochSolverOptions]:
         "ls": EpochSolverOptions(None, "unit"),
         "ls-ef": EpochSolverOptions(mask, "unit"),
         "wls-ef": EpochSolverOptions(mask, cfg.gnss.weighting),
+        "wls-ef-ne": EpochSolverOptions(mask, cfg.gnss.weighting),
     }
 
 
@@ -73,6 +75,7 @@ class MethodResult:
     sol: EpochSolutions
     n_excluded: npt.NDArray[np.int64]
     seconds: float
+    gate: GateResult | None = None
 
 
 @dataclass
@@ -89,19 +92,63 @@ def solve_batch(
     cfg: Config,
     methods: list[str],
     on_method: Callable[[MethodResult], None] | None = None,
+    obstacles: list[EpochObstacles | None] | None = None,
 ) -> dict[str, MethodResult]:
-    """Run the epoch methods on a prepared batch (no I/O)."""
+    """Run the epoch methods on a prepared batch (no I/O). Gated methods (`-ne`) need the
+    per-epoch `obstacles`; their ungated reference gives the satellites' az/el."""
     opts = epoch_methods(cfg)
     n_excl = np.sum(batch.reason == "user_excluded", axis=1).astype(np.int64)
-    out = {}
-    for m in methods:
+    out: dict[str, MethodResult] = {}
+    order = [m for m in methods if m not in NE_METHODS] + [m for m in methods if m in NE_METHODS]
+    for m in order:
         t0 = time.perf_counter()
-        sol = solve_epochs(batch, cfg.gnss, cfg.solver, opts[m])
-        res = MethodResult(m, sol, n_excl, time.perf_counter() - t0)
+        if m in NE_METHODS:
+            ref_name = NE_METHODS[m]
+            ref = (
+                out[ref_name].sol
+                if ref_name in out
+                else solve_epochs(batch, cfg.gnss, cfg.solver, opts[ref_name])
+            )
+            if obstacles is None:
+                raise ConfigError(
+                    f"method '{m}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) "
+                    "or --obstacles"
+                )
+            label, reason = label_epochs(batch, ref, obstacles, cfg)
+            gate = apply_policy(batch, label, reason, ref, cfg)
+            sol = solve_gated(batch, cfg, opts[m], gate)
+            res = MethodResult(
+                m, sol, n_excl + gate.exclude.sum(axis=1), time.perf_counter() - t0, gate
+            )
+        else:
+            sol = solve_epochs(batch, cfg.gnss, cfg.solver, opts[m])
+            res = MethodResult(m, sol, n_excl, time.perf_counter() - t0)
         out[m] = res
         if on_method is not None:
             on_method(res)
-    return out
+    return {m: out[m] for m in methods}
+
+
+HUBER_K = 1.345
+
+
+def solve_gated(
+    batch: EpochBatch, cfg: Config, opts: EpochSolverOptions, gate: GateResult
+) -> EpochSolutions:
+    """Drop / inflate per the gate; `robust` re-weights the gated observations with Huber's
+    kernel (IRLS, 3 passes) instead of dropping them."""
+    sol = solve_epochs(
+        batch, cfg.gnss, cfg.solver, opts, exclude=gate.exclude, var_scale=gate.var_scale
+    )
+    if cfg.gating.policy != "robust":
+        return sol
+    scale = gate.var_scale.copy()
+    for _ in range(3):
+        z = np.abs(np.nan_to_num(sol.residual_m)) / np.sqrt(sol.var_m2)
+        w = np.where(gate.gated & (z > HUBER_K), HUBER_K / np.maximum(z, 1e-9), 1.0)
+        scale = np.where(gate.gated, 1.0 / w, scale)
+        sol = solve_epochs(batch, cfg.gnss, cfg.solver, opts, exclude=gate.exclude, var_scale=scale)
+    return sol
 
 
 def evaluate_methods(
@@ -153,8 +200,18 @@ def write_satellites_csv(path: Path, batch: EpochBatch, results: dict[str, Metho
     with atomic_write(path) as f:
         f.write(",".join(head) + "\n")
         az, el = ref.sol.az_deg, ref.sol.el_deg
+        gate = next((r.gate for r in results.values() if r.gate is not None), None)
         for e, s in zip(e_idx.tolist(), s_idx.tolist(), strict=True):
             reason = batch.reason[e, s] or "ok"
+            label = "unknown"
+            if gate is not None and gate.label[e, s] != "unknown":
+                label = str(gate.label[e, s])
+                if gate.reason[e, s]:
+                    reason = (
+                        str(gate.reason[e, s])
+                        if reason == "ok"
+                        else f"{reason};{gate.reason[e, s]}"
+                    )
             cols = [
                 str(int(batch.week[e])),
                 f"{batch.tow_s[e]:.3f}",
@@ -166,7 +223,7 @@ def write_satellites_csv(path: Path, batch: EpochBatch, results: dict[str, Metho
                 str(batch.code[e, s]),
                 _fmt(batch.pr_m[e, s], ".3f"),
                 _fmt(ref.sol.residual_m[e, s], ".3f"),
-                "unknown",
+                label,
                 reason,
             ]
             cols += ["1" if results[m].sol.used[e, s] else "0" for m in names]
@@ -212,6 +269,7 @@ def run_solve(
     rtklib_pos: str | Path | None = None,
     drive: DriveSource | None = None,
     pairing_tolerance_s: float = 0.05,
+    obstacles_path: str | Path | None = None,
 ) -> SolveResult:
     """Read the inputs, solve every method, write all outputs to `out_dir`."""
     check_methods(methods, cfg)
@@ -236,11 +294,16 @@ def run_solve(
     def on_method(r: MethodResult) -> None:
         write_method(out, batch, r, inputs)
 
+    obstacles: list[EpochObstacles | None] | None = None
+    if obstacles_path is not None:
+        obstacles = read_obstacles_file(Path(obstacles_path), batch.n_epochs)
     if drive is not None:
-        timings["frames_with_scan"] = write_frames_and_detections(
+        timings["frames_with_scan"], obstacles = write_frames_and_detections(
             out, batch, drive, cfg, pairing_tolerance_s
         )
-    results = solve_batch(batch, cfg, methods, on_method)
+    results = solve_batch(batch, cfg, methods, on_method, obstacles)
+    if obstacles is not None:
+        plot_gated_skyplots(out, batch, results, obstacles)
     for m, r in results.items():
         timings[f"{m}_s"] = r.seconds
     write_satellites_csv(out / "satellites.csv", batch, results)
@@ -317,14 +380,20 @@ DETECTION_COLUMNS = (
 
 def write_frames_and_detections(
     out: Path, batch: EpochBatch, drive: DriveSource, cfg: Config, tolerance_s: float
-) -> float:
+) -> tuple[float, list[EpochObstacles | None]]:
     """One pass over the drive: frames.csv (pairing) and detections.csv (tall vehicles per
     paired scan, tracked); a top-down plot of the scan with the most vehicles. Written as it
-    goes; returns the fraction of epochs with a scan."""
+    goes; returns the fraction of epochs with a scan and the per-epoch obstacles (ENU boxes at
+    the antenna, and the panorama image when `gating.detector: panorama`)."""
+    from fgnss.gating.criteria import obstacles_to_enu, panorama_image
+    from fgnss.gating.skyplot import Extrinsics, to_enu
     from fgnss.lidar.detect import detect
     from fgnss.lidar.plots import plot_scan
     from fgnss.lidar.tracking import Tracker
 
+    ex = cfg.extrinsics
+    extr = Extrinsics(ex.lidar_xyz_m, tuple(np.radians(ex.lidar_rpy_deg)), ex.antenna_xyz_m)
+    per_epoch: list[EpochObstacles | None] = [None] * batch.n_epochs
     stats = PairingStats()
     tracker = Tracker(cfg.lidar.track_gate_m, cfg.lidar.track_max_missed)
     best: tuple[int, Any, Any, str] | None = None
@@ -344,6 +413,15 @@ def write_frames_and_detections(
                 prev_yaw = fr.yaw_rad
                 obs = tracker.update(fr.t_ns / 1e9, res.obstacles, d_yaw)
                 n_veh = len(obs)
+                if not np.isnan(fr.yaw_rad):
+                    r, t = extr.lidar_to_antenna_enu(fr.roll_rad, fr.pitch_rad, fr.yaw_rad)
+                    pano = None
+                    if cfg.gating.detector == "panorama":
+                        xyz = np.column_stack([fr.scan["x"], fr.scan["y"], fr.scan["z"]]).astype(
+                            np.float64
+                        )
+                        pano = panorama_image(to_enu(xyz[np.all(np.isfinite(xyz), axis=1)], r, t))
+                    per_epoch[fr.epoch] = EpochObstacles(obstacles_to_enu(obs, r, t), pano)
                 for o in obs:
                     fd.write(
                         f"{week},{tow:.3f},{o.center_m[0]:.3f},{o.center_m[1]:.3f},{o.center_m[2]:.3f},"
@@ -365,7 +443,73 @@ def write_frames_and_detections(
             out / "plots" / "scan_topdown.png",
             f"scan at GPS {best[3]}: {best[0]} vehicles",
         )
-    return stats.with_scan / max(stats.epochs, 1)
+    return stats.with_scan / max(stats.epochs, 1), per_epoch
+
+
+def plot_gated_skyplots(
+    out: Path,
+    batch: EpochBatch,
+    results: dict[str, MethodResult],
+    obstacles: list[EpochObstacles | None],
+    n: int = 3,
+) -> None:
+    """plots/skyplot_<tow>.png for the epochs where the gate excluded the most satellites."""
+    from fgnss.gating.plots import plot_skyplot
+
+    gated = next((r for r in results.values() if r.gate is not None), None)
+    if gated is None or gated.gate is None:
+        return
+    count = (gated.gate.exclude | gated.gate.gated).sum(axis=1)
+    (out / "plots").mkdir(exist_ok=True)
+    for e in np.argsort(-count, kind="stable")[:n].tolist():
+        ob = obstacles[e]
+        if count[e] == 0 or ob is None:
+            continue
+        m = batch.valid[e]
+        names = [f"{s}{int(p):02d}" for s, p in zip(batch.sys[e][m], batch.prn[e][m], strict=True)]
+        tow = float(batch.tow_s[e])
+        plot_skyplot(
+            out / "plots" / f"skyplot_{tow:.0f}.png",
+            f"GPS week {int(batch.week[e])} TOW {tow:.1f}: "
+            f"{int(gated.gate.gated[e].sum())} gated ({gated.name})",
+            names,
+            gated.sol.az_deg[e][m],
+            gated.sol.el_deg[e][m],
+            gated.gate.gated[e][m],
+            ob.boxes,
+        )
+
+
+def read_obstacles_file(path: Path, n_epochs: int) -> list[EpochObstacles | None]:
+    """Static boxes for every epoch: CSV `e_m,n_m,u_m,length_m,width_m,height_m,yaw_deg` (base
+    centre in ENU relative to the antenna, yaw of the long axis counter-clockwise from east)."""
+    from fgnss.gating.criteria import BoxENU
+
+    try:
+        rows = [ln for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    except OSError as err:
+        raise InputError(path, f"cannot read obstacles: {err.strerror}") from err
+    boxes = []
+    for i, ln in enumerate(rows, start=1):
+        if any(c.isalpha() for c in ln):
+            continue
+        try:
+            e, n, u, ln_m, w, h, yaw = (float(x) for x in ln.split(","))
+        except ValueError as err:
+            raise InputError(
+                path, f"expected e_m,n_m,u_m,length_m,width_m,height_m,yaw_deg: {ln!r}", i
+            ) from err
+        yr = np.radians(yaw)
+        perp = np.array([-np.sin(yr), np.cos(yr)])
+        side = 1.0 if float(np.dot([e, n], perp)) >= 0 else -1.0  # the antenna is on the other side
+        near = np.array([e, n]) - side * w / 2 * perp
+        ax = np.array([np.cos(yr), np.sin(yr)]) * ln_m / 2
+        edge = np.array([[*(near - ax), u + h], [*(near + ax), u + h]])
+        boxes.append(BoxENU(np.array([e, n, u + h / 2]), float(yr), ln_m, w, u, u + h, edge))
+    if not boxes:
+        raise InputError(path, "no obstacle rows")
+    ob = EpochObstacles(boxes)
+    return [ob] * n_epochs
 
 
 def rtklib_epochs(pos_path: Path, t_ns: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:

@@ -93,7 +93,7 @@ def test_failed_epochs_are_rows_with_status(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     "args,message",
     [
-        (["--methods", "wls-ef-ne"], "needs the NLOS gate"),
+        (["--methods", "wls-ef-ne"], "needs obstacles: a LiDAR drive"),
         (["--methods", "magic"], "unknown method 'magic'"),
         (["--set", "gnss.elevation_mask=5"], "did you mean 'gnss.elevation_mask_deg'"),
     ],
@@ -139,6 +139,7 @@ def test_demo_runs_on_the_embedded_drives(tmp_path: Path) -> None:
         m = json.loads((tmp_path / "d" / name / "metrics.json").read_text())["methods"]
         assert m["wls-ef"]["availability"] > 0.95
         assert 10.0 <= m["wls-ef"]["mae_3d_m"] <= 50.0
+        assert m["wls-ef-ne"]["mae_3d_m"] <= 0.5 * m["wls-ef"]["mae_3d_m"]
 
 
 def test_version() -> None:

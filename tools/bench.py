@@ -266,7 +266,37 @@ def bench_detection(data: Path, repeat: int) -> dict[str, Any]:
     }
 
 
+def bench_gating(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 6: gating all satellites of an epoch (20) against all obstacles (10)."""
+    del data
+    import numpy as np
+
+    from fgnss.gating.criteria import BoxENU, paper_criterion, ray_criterion
+
+    rng = np.random.default_rng(0)
+    boxes = []
+    for _ in range(10):
+        c = np.array([rng.uniform(-20, 20), rng.uniform(-20, 20), 0.35])
+        yaw = rng.uniform(0, np.pi)
+        ax = np.array([np.cos(yaw), np.sin(yaw), 0.0]) * 6.0
+        boxes.append(
+            BoxENU(c, yaw, 12.0, 2.55, -1.9, 2.6, [*np.array([c - ax, c + ax]), 0, 0, 2.25])
+        )
+    az, el = rng.uniform(0, 360, 20), rng.uniform(5, 85, 20)
+    cn0 = rng.uniform(25, 50, 20)
+    t_ray, _ = _median_time(lambda: ray_criterion(az, el, boxes), max(repeat, 200))
+    t_paper, _ = _median_time(lambda: paper_criterion(az, el, cn0, boxes), max(repeat, 200))
+    return {
+        "satellites": 20,
+        "obstacles": 10,
+        "bus_ray_ms": 1e3 * t_ray,
+        "bus_paper_ms": 1e3 * t_paper,
+        "targets": {"bus_ray_ms": "<= 1", "bus_paper_ms": "<= 1"},
+    }
+
+
 SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
+    "gating": bench_gating,
     "detection": bench_detection,
     "memory": bench_drive_memory,
     "gnss": bench_gnss,

@@ -85,8 +85,10 @@ def evaluate(
     gnss: GnssConfig,
     opts: EpochSolverOptions,
     exclude: BoolArray | None = None,
+    var_scale: FloatArray | None = None,
 ) -> Evaluation:
-    """Residuals, Jacobian and variances for `epochs` at states `x` (n, 3 + K)."""
+    """Residuals, Jacobian and variances for `epochs` at states `x` (n, 3 + K); `var_scale`
+    (n, S) multiplies the variances (NLOS `inflate`/`robust` policies)."""
     n_clk = len(batch.clock_systems)
     pos = x[:, :3]
     sv = batch.x_sv_ecef_m[epochs]
@@ -153,6 +155,8 @@ def evaluate(
         )
     else:
         raise ValueError(f"unknown weighting {opts.weighting!r}")
+    if var_scale is not None:
+        var = var * var_scale
     return Evaluation(v, jac, var, used, az, el, los, iono, tropo)
 
 
@@ -218,8 +222,10 @@ def solve_epochs(
     opts: EpochSolverOptions,
     exclude: BoolArray | None = None,
     x0: FloatArray | None = None,
+    var_scale: FloatArray | None = None,
 ) -> EpochSolutions:
-    """Solve every epoch of `batch`; `exclude` (E, S) removes observations (e.g. NLOS)."""
+    """Solve every epoch of `batch`; `exclude` (E, S) removes observations (e.g. NLOS) and
+    `var_scale` (E, S) inflates their variances."""
     n_ep = batch.n_epochs
     n_clk = len(batch.clock_systems)
     n_x = 3 + n_clk
@@ -234,6 +240,7 @@ def solve_epochs(
     status[no_obs] = "no_valid_obs"
     active &= ~no_obs
     exc = exclude
+    vs = var_scale
     # Coarse phase: from the Earth's centre (or x0) without the elevation mask until the step
     # is below COARSE_STEP_M, so that the mask is first applied near the solution (RTKLIB
     # gets the same effect by starting from the previous epoch's fix).
@@ -243,7 +250,15 @@ def solve_epochs(
         idx = np.flatnonzero(coarse)
         if idx.size == 0:
             break
-        ev = evaluate(batch, idx, x[idx], gnss, coarse_opts, None if exc is None else exc[idx])
+        ev = evaluate(
+            batch,
+            idx,
+            x[idx],
+            gnss,
+            coarse_opts,
+            None if exc is None else exc[idx],
+            None if vs is None else vs[idx],
+        )
         n_mat, b, _ = _normal_equations(ev, n_clk)
         dx, ok = _solve(n_mat, b)
         x[idx[ok]] += dx[ok]
@@ -253,7 +268,15 @@ def solve_epochs(
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
-        ev = evaluate(batch, idx, x[idx], gnss, opts, None if exc is None else exc[idx])
+        ev = evaluate(
+            batch,
+            idx,
+            x[idx],
+            gnss,
+            opts,
+            None if exc is None else exc[idx],
+            None if vs is None else vs[idx],
+        )
         n_mat, b, has_clk = _normal_equations(ev, n_clk)
         few = ev.used.sum(axis=1) < _min_sats(has_clk)
         status[idx[few]] = "too_few_sats"
@@ -270,14 +293,14 @@ def solve_epochs(
         active[idk[ok][conv]] = False
     # Levenberg-Marquardt fallback for epochs that did not converge
     for i in np.flatnonzero(active).tolist():
-        x[i], st, nit = _levenberg_marquardt(batch, i, x[i], gnss, solver, opts, exc)
+        x[i], st, nit = _levenberg_marquardt(batch, i, x[i], gnss, solver, opts, exc, vs)
         status[i] = st
         n_iter[i] += nit
 
     # final evaluation at the solutions
     all_idx = np.arange(n_ep)
     x_eval = np.where(np.isfinite(x), x, 0.0)
-    ev = evaluate(batch, all_idx, x_eval, gnss, opts, exc)
+    ev = evaluate(batch, all_idx, x_eval, gnss, opts, exc, vs)
     dop_all = dops(ev.los_enu, ev.used, batch.clock_col, n_clk)
     # RTKLIB 2.4.3 checks a GDOP computed with one receiver clock for all systems
     gate = (
@@ -324,13 +347,15 @@ def _levenberg_marquardt(
     solver: SolverConfig,
     opts: EpochSolverOptions,
     exclude: BoolArray | None,
+    var_scale: FloatArray | None = None,
 ) -> tuple[FloatArray, str, int]:
     """Solve one epoch with LM from `x`; returns state, status and iterations."""
     n_clk = len(batch.clock_systems)
     idx = np.array([i])
     exc = None if exclude is None else exclude[idx]
+    vsc = None if var_scale is None else var_scale[idx]
     xk = np.where(np.isfinite(x), x, 0.0)
-    ev = evaluate(batch, idx, xk[None], gnss, opts, exc)
+    ev = evaluate(batch, idx, xk[None], gnss, opts, exc, vsc)
     n_mat, b, has_clk = _normal_equations(ev, n_clk)
     if ev.used.sum() < _min_sats(has_clk)[0]:
         return xk, "too_few_sats", 0
@@ -347,7 +372,7 @@ def _levenberg_marquardt(
         if np.linalg.norm(h) <= eps * (np.linalg.norm(xk) + eps):
             return xk, "ok", it
         x_new = xk + h
-        ev_new = evaluate(batch, idx, x_new[None], gnss, opts, exc)
+        ev_new = evaluate(batch, idx, x_new[None], gnss, opts, exc, vsc)
         cost_new = _cost(ev_new)
         denom = float(h @ (lam * h + b[0]))
         rho = (cost - cost_new) / denom if denom > 0 else -1.0

@@ -1,0 +1,1 @@
+"""NLOS gating: obstacles into the skyplot, per-satellite labels, exclusion policies."""

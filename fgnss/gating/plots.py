@@ -1,0 +1,65 @@
+"""Skyplot of one epoch (as the paper's Figs. 4/6/9): satellites used / excluded with PRNs and
+the obstacles' outlines and top edges E-F."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from fgnss.gating.criteria import BoxENU
+from fgnss.gating.skyplot import enu_azel_deg
+
+
+def _box_outline_azel(
+    b: BoxENU, n: int = 24
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Azimuth/elevation along the top outline of the box (sampled edges)."""
+    c, s = np.cos(b.yaw_rad), np.sin(b.yaw_rad)
+    hl, hw = b.length_m / 2, b.width_m / 2
+    corners = [(hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw), (hl, hw)]
+    pts = []
+    for (x0, y0), (x1, y1) in itertools.pairwise(corners):
+        for t in np.linspace(0, 1, n):
+            x, y = x0 + t * (x1 - x0), y0 + t * (y1 - y0)
+            pts.append([b.center[0] + c * x - s * y, b.center[1] + s * x + c * y, b.z_top_m])
+    return enu_azel_deg(np.array(pts))
+
+
+def plot_skyplot(
+    path: Path,
+    title: str,
+    names: list[str],
+    az_deg: npt.NDArray[np.float64],
+    el_deg: npt.NDArray[np.float64],
+    excluded: npt.NDArray[np.bool_],
+    boxes: list[BoxENU],
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(6, 6), dpi=110)
+    ax: Any = fig.add_subplot(projection="polar")
+    ax.set_theta_zero_location("N")
+    ax.set_theta_direction(-1)
+    ax.set_rlim(90, 0)
+    for b in boxes:
+        a, e = _box_outline_azel(b)
+        ax.fill(np.radians(a), e, color="tab:orange", alpha=0.25)
+        t = np.linspace(0.0, 1.0, 40)[:, None]
+        ea, ee = enu_azel_deg(b.top_edge[0] + t * (b.top_edge[1] - b.top_edge[0]))  # the true curve
+        ax.plot(np.radians(ea), ee, color="k", lw=2)
+    for nm, a, e, x in zip(names, az_deg, el_deg, excluded, strict=True):
+        if not np.isfinite(e):
+            continue
+        ax.plot(np.radians(a), e, "o", color="tab:red" if x else "tab:green", ms=7)
+        ax.annotate(nm, (np.radians(a), e), fontsize=7, xytext=(4, 4), textcoords="offset points")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,78 @@
+"""LiDAR frame -> local ENU at the antenna (Wen et al. 2019 eq. 5-6), and azimuth/elevation.
+
+p_body = R_lidar->body p_lidar + t_lidar (extrinsics); p_enu = R_body->ENU (p_body - t_antenna)
+with R_body->ENU = Rz(yaw) Ry(pitch) Rx(roll) from the INS (REP-103: yaw counter-clockwise from
+east). Azimuth is clockwise from north, as in a GNSS skyplot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def rot_rpy(roll: float, pitch: float, yaw: float) -> FloatArray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll) (radians)."""
+    cr, sr, cp, sp, cy, sy = (
+        np.cos(roll),
+        np.sin(roll),
+        np.cos(pitch),
+        np.sin(pitch),
+        np.cos(yaw),
+        np.sin(yaw),
+    )
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+@dataclass(frozen=True)
+class Extrinsics:
+    """LiDAR pose in the body frame and the antenna position in the body frame (m, rad)."""
+
+    lidar_xyz_m: tuple[float, float, float] = (0.0, 0.0, 1.9)
+    lidar_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    antenna_xyz_m: tuple[float, float, float] = (0.0, 0.0, 1.9)
+
+    def lidar_to_antenna_enu(
+        self, roll: float, pitch: float, yaw: float
+    ) -> tuple[FloatArray, FloatArray]:
+        """(R, t) with p_enu_rel_antenna = R p_lidar + t."""
+        r_bn = rot_rpy(roll, pitch, yaw)
+        r_lb = rot_rpy(*self.lidar_rpy_rad)
+        t = r_bn @ (np.array(self.lidar_xyz_m) - np.array(self.antenna_xyz_m))
+        return r_bn @ r_lb, t
+
+
+def to_enu(points_lidar: FloatArray, r: FloatArray, t: FloatArray) -> FloatArray:
+    return np.asarray(points_lidar, dtype=np.float64) @ r.T + t
+
+
+def enu_azel_deg(v: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Azimuth (clockwise from north, [0, 360)) and elevation (deg) of ENU vectors (..., 3)."""
+    az = np.degrees(np.arctan2(v[..., 0], v[..., 1])) % 360.0
+    el = np.degrees(np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1])))
+    return az, el
+
+
+def azel_to_enu(az_deg: npt.ArrayLike, el_deg: npt.ArrayLike) -> FloatArray:
+    az, el = (
+        np.radians(np.asarray(az_deg, dtype=np.float64)),
+        np.radians(np.asarray(el_deg, dtype=np.float64)),
+    )
+    return np.stack([np.cos(el) * np.sin(az), np.cos(el) * np.cos(az), np.sin(el)], axis=-1)
+
+
+def skyplot_xy(az_deg: npt.ArrayLike, el_deg: npt.ArrayLike) -> FloatArray:
+    """Polar skyplot coordinates (deg): radius 90 - el, x east, y north."""
+    az = np.radians(np.asarray(az_deg, dtype=np.float64))
+    r = 90.0 - np.asarray(el_deg, dtype=np.float64)
+    return np.stack([r * np.sin(az), r * np.cos(az)], axis=-1)
