@@ -194,7 +194,7 @@ def demo(
                 d / "rover.obs",
                 [d / "rover.nav"],
                 cfg,
-                ["ls", "ls-ef", "wls-ef", "wls-ef-ne"],
+                ["ls", "ls-ef", "wls-ef", "wls-ef-ne", "fgo-ne", "isam2-ne"],
                 out / name,
                 read_truth(d / "truth.csv"),
                 drive=sim_drive(d),

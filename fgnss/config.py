@@ -147,7 +147,26 @@ class GatingConfig(_Model):
 
 
 class GraphConfig(_Model):
+    """The factor-graph engine: kernels, motion and clock models, online modes."""
+
     robust_kernel: Literal["huber", "cauchy", "dcs", "gm", "tukey", "none"] = "huber"
+    robust_all: bool = True  # drive graphs: the kernel on every pseudorange, not only gated ones
+    accel_psd_m2ps3: float = 1.0  # constant-velocity model: white-acceleration PSD
+    clock_rw_m: float = 1.0  # receiver clock random walk (m / sqrt(s))
+    drift_rw_mps: float = 0.1  # clock drift random walk (m/s / sqrt(s))
+    clock_jump_m: float = 1000.0  # a clock step larger than this (vs the drift) is a jump
+    prior_pos_m: float = 100.0  # first epoch: position prior sigma about the WLS fix
+    prior_vel_mps: float = 30.0
+    lag_s: float = 10.0  # fixed-lag smoother window
+    relinearize_threshold: float = 0.1  # iSAM2 (m, m/s)
+    online_extra_updates: int = 0  # online: relinearisation passes per epoch after its update
+    covariance: bool = True  # batch: marginal covariances per epoch
+    batch_rel_tol: float = 1e-5  # LM stop: relative cost decrease (1e-10 for um agreement)
+    motion: Literal["auto", "static", "dynamic"] = (
+        "auto"  # auto: static when the WLS fixes stay put
+    )
+    static_spread_m: float = 30.0  # auto: 68 % of WLS fixes within this of their median (m)
+    zero_velocity_mps: float = 0.01  # static: zero-velocity factor sigma
 
 
 class ExtrinsicsConfig(_Model):

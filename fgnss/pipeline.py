@@ -27,22 +27,31 @@ from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, solve_epochs
 from fgnss.gnss.observables import EpochBatch, prepare_epochs
 from fgnss.gnss.rinex import ObsData, read_nav, read_navs, read_obs
+from fgnss.graph.engine import (
+    GraphRun,
+    drive_inputs,
+    solve_batch_graph,
+    solve_online,
+    to_solutions,
+)
+from fgnss.graph.epoch import solve_epoch_graphs
 from fgnss.io.results import atomic_write, write_json, write_pos, write_solution_csv, write_text
 from fgnss.io.truth import Truth
 from fgnss.io.ubx import UbxLog, is_ubx, read_ubx
 
 log = logging.getLogger(__name__)
 
-# methods of later stages, named so that asking for them gives a clear answer
-NE_METHODS = {"wls-ef-ne": "wls-ef"}  # gated method -> its ungated reference
-PLANNED_METHODS = {
-    "fgo-epoch": "the GTSAM factor-graph engine",
-    "fgo": "the GTSAM factor-graph engine",
-    "fgo-ne": "the GTSAM factor-graph engine and the NLOS gate",
-    "isam2": "the GTSAM factor-graph engine",
-    "isam2-ne": "the GTSAM factor-graph engine and the NLOS gate",
-    "fixed-lag-ne": "the GTSAM factor-graph engine and the NLOS gate",
+NE_METHODS = {"wls-ef-ne": "wls-ef"}  # gated epoch method -> its ungated reference
+# graph methods: (mode, gated); all start from and are labelled with the `wls-ef` solution
+GRAPH_METHODS = {
+    "fgo-epoch": ("epoch", False),
+    "fgo": ("batch", False),
+    "fgo-ne": ("batch", True),
+    "isam2": ("isam2", False),
+    "isam2-ne": ("isam2", True),
+    "fixed-lag-ne": ("fixed-lag", True),
 }
+GRAPH_REF = "wls-ef"
 
 
 def epoch_methods(cfg: Config) -> dict[str, EpochSolverOptions]:
@@ -57,16 +66,10 @@ def epoch_methods(cfg: Config) -> dict[str, EpochSolverOptions]:
 
 
 def check_methods(methods: list[str], cfg: Config) -> None:
-    known = epoch_methods(cfg)
+    known = list(epoch_methods(cfg)) + list(GRAPH_METHODS)
     for m in methods:
-        if m in known:
-            continue
-        if m in PLANNED_METHODS:
-            raise ConfigError(
-                f"method '{m}' needs {PLANNED_METHODS[m]}, which this version does not have yet; "
-                f"available: {', '.join(known)}"
-            )
-        raise ConfigError(f"unknown method '{m}'; available: {', '.join(known)}")
+        if m not in known:
+            raise ConfigError(f"unknown method '{m}'; available: {', '.join(known)}")
 
 
 @dataclass
@@ -76,6 +79,7 @@ class MethodResult:
     n_excluded: npt.NDArray[np.int64]
     seconds: float
     gate: GateResult | None = None
+    graph: GraphRun | None = None  # graph modes: velocities, latencies, smoothed states
 
 
 @dataclass
@@ -94,28 +98,46 @@ def solve_batch(
     on_method: Callable[[MethodResult], None] | None = None,
     obstacles: list[EpochObstacles | None] | None = None,
 ) -> dict[str, MethodResult]:
-    """Run the epoch methods on a prepared batch (no I/O). Gated methods (`-ne`) need the
+    """Run the methods on a prepared batch (no I/O). Gated methods (`-ne`) need the
     per-epoch `obstacles`; their ungated reference gives the satellites' az/el."""
     opts = epoch_methods(cfg)
     n_excl = np.sum(batch.reason == "user_excluded", axis=1).astype(np.int64)
     out: dict[str, MethodResult] = {}
-    order = [m for m in methods if m not in NE_METHODS] + [m for m in methods if m in NE_METHODS]
+    refs: dict[str, EpochSolutions] = {}
+    gates: dict[str, GateResult] = {}
+
+    def ref_of(name: str) -> EpochSolutions:
+        if name not in refs:
+            refs[name] = (
+                out[name].sol
+                if name in out
+                else solve_epochs(batch, cfg.gnss, cfg.solver, opts[name])
+            )
+        return refs[name]
+
+    def gate_of(m: str, ref_name: str) -> GateResult:
+        if obstacles is None:
+            raise ConfigError(
+                f"method '{m}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) or --obstacles"
+            )
+        if ref_name not in gates:
+            ref = ref_of(ref_name)
+            label, reason = label_epochs(batch, ref, obstacles, cfg)
+            gates[ref_name] = apply_policy(batch, label, reason, ref, cfg)
+        return gates[ref_name]
+
+    gated_names = set(NE_METHODS) | {m for m, (_, g) in GRAPH_METHODS.items() if g}
+    order = [m for m in methods if m not in gated_names] + [m for m in methods if m in gated_names]
     for m in order:
         t0 = time.perf_counter()
-        if m in NE_METHODS:
-            ref_name = NE_METHODS[m]
-            ref = (
-                out[ref_name].sol
-                if ref_name in out
-                else solve_epochs(batch, cfg.gnss, cfg.solver, opts[ref_name])
-            )
-            if obstacles is None:
-                raise ConfigError(
-                    f"method '{m}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) "
-                    "or --obstacles"
-                )
-            label, reason = label_epochs(batch, ref, obstacles, cfg)
-            gate = apply_policy(batch, label, reason, ref, cfg)
+        if m in GRAPH_METHODS:
+            mode, gated = GRAPH_METHODS[m]
+            gate = gate_of(m, GRAPH_REF) if gated else None
+            sol, run = solve_graph(batch, cfg, opts[GRAPH_REF], ref_of(GRAPH_REF), mode, gate)
+            n_ex = n_excl if gate is None else n_excl + gate.exclude.sum(axis=1)
+            res = MethodResult(m, sol, n_ex, time.perf_counter() - t0, gate, run)
+        elif m in NE_METHODS:
+            gate = gate_of(m, NE_METHODS[m])
             sol = solve_gated(batch, cfg, opts[m], gate)
             res = MethodResult(
                 m, sol, n_excl + gate.exclude.sum(axis=1), time.perf_counter() - t0, gate
@@ -127,6 +149,32 @@ def solve_batch(
         if on_method is not None:
             on_method(res)
     return {m: out[m] for m in methods}
+
+
+def solve_graph(
+    batch: EpochBatch,
+    cfg: Config,
+    opts: EpochSolverOptions,
+    ref: EpochSolutions,
+    mode: str,
+    gate: GateResult | None = None,
+) -> tuple[EpochSolutions, GraphRun | None]:
+    """One graph mode (`epoch`, `batch`, `isam2`, `fixed-lag`) on the batch, gated or not."""
+    exclude = None if gate is None else gate.exclude
+    var_scale = None if gate is None else gate.var_scale
+    if mode == "epoch":
+        return solve_epoch_graphs(batch, cfg, opts, ref, exclude, var_scale), None
+    gated = None if gate is None or cfg.gating.policy != "robust" else gate.gated
+    inputs = drive_inputs(batch, cfg, opts, ref, exclude, var_scale, gated)
+    n_clk = len(batch.clock_systems)
+    if mode == "batch":
+        run = solve_batch_graph(inputs, cfg, n_clk)
+    else:
+        run = solve_online(inputs, cfg, n_clk, mode)
+    n_jump = int(np.sum(run.status == "clock_jump"))
+    if n_jump:
+        log.warning("%d receiver clock jump(s) detected; the clock link was cut there", n_jump)
+    return to_solutions(run, batch, cfg, opts, exclude, var_scale), run
 
 
 HUBER_K = 1.345

@@ -295,6 +295,50 @@ def bench_gating(data: Path, repeat: int) -> dict[str, Any]:
     }
 
 
+def bench_graph(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 7: the batch smoother on tst2019 (1760 epochs) vs the numpy WLS of the same
+    drive, and the online iSAM2 per-epoch update latency, with the peak RSS."""
+    import resource
+
+    import numpy as np
+
+    from fgnss.config import load_config
+    from fgnss.gnss.epoch_solvers import solve_epochs
+    from fgnss.gnss.observables import prepare_epochs
+    from fgnss.gnss.rinex import read_navs, read_obs
+    from fgnss.pipeline import GRAPH_REF, epoch_methods, solve_graph
+
+    d = data / "tst2019"
+    obs_path = d / "COM3_190428_124409.obs"
+    if not obs_path.exists():
+        return {"skipped": f"{obs_path} not found"}
+    cfg = load_config(None)
+    batch = prepare_epochs(
+        read_obs(obs_path), read_navs([d / "hksc1180.19n", d / "hksc1180.19b"]), cfg.gnss
+    )
+    opts = epoch_methods(cfg)[GRAPH_REF]
+    t_wls, ref = _median_time(lambda: solve_epochs(batch, cfg.gnss, cfg.solver, opts), repeat)
+    rep = max(1, min(repeat, 3))
+    t_fgo, _ = _median_time(lambda: solve_graph(batch, cfg, opts, ref, "batch"), rep)
+    t_isam, (_, run) = _median_time(lambda: solve_graph(batch, cfg, opts, ref, "isam2"), 1)
+    lat = run.latency_s[np.isfinite(run.latency_s)] * 1e3
+    return {
+        "epochs": batch.n_epochs,
+        "wls_ef_s": t_wls,
+        "fgo_batch_s": t_fgo,
+        "fgo_vs_wls_ratio": t_fgo / t_wls,
+        "isam2_drive_s": t_isam,
+        "isam2_update_median_ms": float(np.median(lat)),
+        "isam2_update_p99_ms": float(np.percentile(lat, 99)),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "targets": {
+            "fgo_batch_s": "<= 5",
+            "isam2_update_median_ms": "<= 5",
+            "isam2_update_p99_ms": "<= 30",
+        },
+    }
+
+
 SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
     "gating": bench_gating,
     "detection": bench_detection,
@@ -302,6 +346,7 @@ SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
     "gnss": bench_gnss,
     "sim": bench_sim,
     "ingest": bench_ingest,
+    "graph": bench_graph,
 }
 
 

@@ -33,6 +33,21 @@ gating:
   s_threshold: 10.0
 graph:
   robust_kernel: huber       # huber | cauchy | dcs | gm | tukey | none
+  robust_all: true           # drive graphs: kernel on every pseudorange (else only gated ones)
+  accel_psd_m2ps3: 1.0       # constant velocity, white-noise acceleration PSD
+  clock_rw_m: 1.0            # receiver clock random walk (m/sqrt(s))
+  drift_rw_mps: 0.1          # clock drift random walk (m/s/sqrt(s))
+  clock_jump_m: 1000.0       # larger clock steps are treated as receiver clock jumps
+  prior_pos_m: 100.0         # first-epoch priors about the WLS fix
+  prior_vel_mps: 30.0
+  lag_s: 10.0                # fixed-lag-ne window (s)
+  relinearize_threshold: 0.1 # iSAM2
+  online_extra_updates: 0    # online: extra relinearisation passes per epoch
+  covariance: true           # batch: per-epoch marginal covariances
+  batch_rel_tol: 1.0e-5      # LM stop (relative cost decrease); 1e-10 for um-level agreement
+  motion: auto               # auto | static | dynamic (zero-velocity factors when static)
+  static_spread_m: 30.0      # auto: static when 68 % of WLS fixes lie within this of their median
+  zero_velocity_mps: 0.01
 output:
   methods: [ls, ls-ef, wls-ef]
   truth_max_gap_s: 1.5       # truth is interpolated across gaps no longer than this (s)

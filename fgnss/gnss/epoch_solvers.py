@@ -20,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import GnssConfig, SolverConfig
-from fgnss.gnss.constants import RE_WGS84_M
+from fgnss.gnss.constants import CLIGHT_MPS, OMGE_GPS_RADPS, RE_WGS84_M
 from fgnss.gnss.corrections import klobuchar_bds_m, klobuchar_gps_m, saastamoinen_m, sagnac_m
 from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation, enu_to_azel
 from fgnss.gnss.observables import IONO_BDS, EpochBatch
@@ -137,6 +137,9 @@ def evaluate(
         used &= el >= opts.elevation_mask_deg
     jac = np.zeros((*el.shape, 3 + n_clk))
     jac[..., :3] = -e
+    if gnss.compat != "rtklib":  # the exact Jacobian, with the Sagnac term's (as GTSAM's)
+        jac[..., 0] -= OMGE_GPS_RADPS * sv[..., 1] / CLIGHT_MPS
+        jac[..., 1] += OMGE_GPS_RADPS * sv[..., 0] / CLIGHT_MPS
     np.put_along_axis(jac[..., 3:], clk_col[..., None], 1.0, axis=2)
 
     if opts.weighting == "unit":
@@ -297,7 +300,27 @@ def solve_epochs(
         status[i] = st
         n_iter[i] += nit
 
-    # final evaluation at the solutions
+    return finalize(batch, x, status, n_iter, gnss, solver, opts, exc, vs)
+
+
+def finalize(
+    batch: EpochBatch,
+    x: FloatArray,
+    status: npt.NDArray[np.str_],
+    n_iter: npt.NDArray[np.int64],
+    gnss: GnssConfig,
+    solver: SolverConfig,
+    opts: EpochSolverOptions,
+    exc: BoolArray | None = None,
+    vs: FloatArray | None = None,
+    cov_ecef_m2: FloatArray | None = None,
+    gdop_gate: bool = True,
+) -> EpochSolutions:
+    """Residuals, DOPs, the GDOP gate and covariances at the states `x` (E, 3 + K) in m;
+    epochs whose `status` is not `ok` (or `bridged`, kept as is) get NaN states."""
+    n_ep = batch.n_epochs
+    n_clk = len(batch.clock_systems)
+    status = status.copy()
     all_idx = np.arange(n_ep)
     x_eval = np.where(np.isfinite(x), x, 0.0)
     ev = evaluate(batch, all_idx, x_eval, gnss, opts, exc, vs)
@@ -308,16 +331,21 @@ def solve_epochs(
         if gnss.compat != "rtklib"
         else dops(ev.los_enu, ev.used, np.zeros_like(batch.clock_col), 1)
     )
-    status[(status == "ok") & ~(gate[:, 0] <= solver.max_gdop)] = "high_gdop"
+    if gdop_gate:
+        status[(status == "ok") & ~(gate[:, 0] <= solver.max_gdop)] = "high_gdop"
     good = status == "ok"
     used = ev.used & good[:, None]
-    n_mat, _, _ = _normal_equations(ev, n_clk)
-    cov = np.full((n_ep, 3, 3), np.nan)
-    if np.any(good):
-        ok_c = np.linalg.cond(n_mat[good]) < 1e14
-        gi = np.flatnonzero(good)[ok_c]
-        cov[gi] = np.linalg.inv(n_mat[gi])[:, :3, :3]
-    x_out = np.where(good[:, None], x, np.nan)
+    if cov_ecef_m2 is None:
+        n_mat, _, _ = _normal_equations(ev, n_clk)
+        cov = np.full((n_ep, 3, 3), np.nan)
+        if np.any(good):
+            ok_c = np.linalg.cond(n_mat[good]) < 1e14
+            gi = np.flatnonzero(good)[ok_c]
+            cov[gi] = np.linalg.inv(n_mat[gi])[:, :3, :3]
+    else:
+        cov = cov_ecef_m2
+    keep = good | (status == "bridged")
+    x_out = np.where(keep[:, None], x, np.nan)
     return EpochSolutions(
         x_ecef_m=x_out[:, :3],
         clock_m=x_out[:, 3:],

@@ -1,0 +1,195 @@
+"""Factor-graph building blocks (GTSAM 4.3): keys, noise models, motion factors, and the
+per-epoch pseudorange factors that use exactly the numpy WLS measurement model."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+import numpy.typing as npt
+
+from fgnss.config import Config
+from fgnss.gnss.epoch_solvers import EpochSolverOptions, evaluate
+from fgnss.gnss.observables import EpochBatch
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def key_pos(k: int) -> int:
+    return int(gtsam.symbol("x", k))
+
+
+def key_drift(k: int) -> int:
+    return int(gtsam.symbol("d", k))
+
+
+def key_clk(sys_index: int, k: int) -> int:
+    return int(gtsam.symbol(chr(ord("a") + sys_index), k))
+
+
+ROBUST_KERNELS = ("huber", "cauchy", "dcs", "gm", "tukey")
+
+
+def robust(kernel: str, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+    """Wrap a noise model in an M-estimator (tuning constants in sigma units: Huber 1.345,
+    Cauchy 0.1 as in GTSAM's examples is too tight for pseudoranges, so 2.385; DCS 1,
+    Geman-McClure 1, Tukey 4.685)."""
+    m = gtsam.noiseModel.mEstimator
+    make = {
+        "huber": lambda: m.Huber.Create(1.345),
+        "cauchy": lambda: m.Cauchy.Create(2.385),
+        "dcs": lambda: m.DCS.Create(1.0),
+        "gm": lambda: m.GemanMcClure.Create(1.0),
+        "tukey": lambda: m.Tukey.Create(4.685),
+    }
+    if kernel not in make:
+        raise ValueError(f"unknown robust kernel {kernel!r}; known: {', '.join(make)}")
+    return gtsam.noiseModel.Robust.Create(make[kernel](), base)
+
+
+@dataclass
+class EpochMeasurements:
+    """One epoch's pseudoranges in the factor's terms: measured = P_corr - I - T (m), the
+    satellite positions, clock-system index and sigma (m), from the numpy model evaluated at
+    the reference solution (so the graph and the WLS minimise the same cost)."""
+
+    pr_m: FloatArray
+    sat_ecef_m: FloatArray
+    sys_index: npt.NDArray[np.intp]
+    sigma_m: FloatArray
+    slots: npt.NDArray[np.intp]
+
+
+def epoch_measurements(
+    batch: EpochBatch,
+    cfg: Config,
+    opts: EpochSolverOptions,
+    x_m: FloatArray,
+    e: int,
+    exclude: npt.NDArray[np.bool_] | None = None,
+    var_scale: FloatArray | None = None,
+) -> EpochMeasurements | None:
+    """Epoch `e`'s pseudorange factors' inputs, with the elevation mask, weights and
+    iono/tropo delays of the numpy model evaluated at `x_m` = (x, y, z, clocks...) in m."""
+    if not np.all(np.isfinite(x_m[:3])):
+        return None
+    x = np.nan_to_num(np.asarray(x_m, dtype=float))[None]
+    idx = np.array([e])
+    ev = evaluate(
+        batch,
+        idx,
+        x,
+        cfg.gnss,
+        opts,
+        None if exclude is None else exclude[idx],
+        None if var_scale is None else var_scale[idx],
+    )
+    used = ev.used[0]
+    if not np.any(used):
+        return None
+    s = np.flatnonzero(used)
+    # residual v = pr_corr - (rho + clk + I + T) -> pr_corr - I - T = v + rho + clk
+    meas = batch.pr_corr_m[e, s] - ev.iono_m[0, s] - ev.tropo_m[0, s]
+    return EpochMeasurements(
+        meas, batch.x_sv_ecef_m[e, s], batch.clock_col[e, s], np.sqrt(ev.var_m2[0, s]), s
+    )
+
+
+def pseudorange_factors(
+    graph: gtsam.NonlinearFactorGraph,
+    m: EpochMeasurements,
+    k: int,
+    kernel: str | None,
+    robust_mask: npt.NDArray[np.bool_] | None = None,
+) -> None:
+    """Add one PseudorangeFactor per measurement (clock keys in s); `kernel` (an M-estimator
+    name) wraps the noise of the measurements where `robust_mask` is true (all if None)."""
+    for j, (pr, sv, si, sg) in enumerate(
+        zip(m.pr_m, m.sat_ecef_m, m.sys_index, m.sigma_m, strict=True)
+    ):
+        noise: gtsam.noiseModel.Base = gtsam.noiseModel.Isotropic.Sigma(1, float(sg))
+        if kernel is not None and (robust_mask is None or robust_mask[j]):
+            noise = robust(kernel, noise)
+        graph.add(
+            gtsam.PseudorangeFactor(key_pos(k), key_clk(int(si), k), float(pr), sv, 0.0, noise)
+        )
+
+
+def key_state(k: int) -> int:
+    """Vector6 (position ECEF m, velocity ECEF m/s) carrying the motion model."""
+    return int(gtsam.symbol("s", k))
+
+
+def key_dim(key: int) -> int:
+    """Tangent dimension of one of our keys: x -> 3, s -> 6, clocks and drift -> 1."""
+    return {"x": 3, "s": 6}.get(chr(gtsam.Symbol(key).chr()), 1)
+
+
+def jacobian_factor(terms: list[tuple[int, FloatArray]], b: FloatArray) -> gtsam.JacobianFactor:
+    """A whitened (unit-noise) JacobianFactor of 1-3 (key, A) terms."""
+    args: list[object] = []
+    for key, a in terms:
+        args += [key, a]
+    unit = gtsam.noiseModel.Unit.Create(len(b))
+    return gtsam.JacobianFactor(*args, b, unit)  # type: ignore[call-overload]
+
+
+def linear_factor(
+    terms: list[tuple[int, FloatArray]], sqrt_info: FloatArray
+) -> gtsam.LinearContainerFactor:
+    """The linear residual sqrt_info @ sum(A_i x_i) (zero mean) as a C++ nonlinear factor, so
+    that no Python callback runs inside GTSAM's (multi-threaded) linearisation."""
+    lp = gtsam.Values()
+    for key, _ in terms:
+        dim = key_dim(key)
+        if dim == 3:
+            lp.insert(key, gtsam.Point3(0.0, 0.0, 0.0))
+        elif dim == 6:
+            lp.insert(key, np.zeros(6))
+        else:
+            lp.insert(key, 0.0)
+    jf = jacobian_factor([(k, sqrt_info @ a) for k, a in terms], np.zeros(sqrt_info.shape[0]))
+    return gtsam.LinearContainerFactor(jf, lp)
+
+
+def _sqrt_info(cov: FloatArray) -> FloatArray:
+    """W with W^T W = cov^-1."""
+    return np.asarray(np.linalg.cholesky(np.linalg.inv(cov)).T)
+
+
+def cv_factor(k: int, dt: float, q_acc: float) -> gtsam.LinearContainerFactor:
+    """Constant velocity with white-noise acceleration of PSD q_acc (m^2/s^3) between the
+    states s_{k-1} and s_k: s_k - F s_{k-1}."""
+    eye = np.eye(3)
+    f = np.block([[eye, dt * eye], [0 * eye, eye]])
+    q = np.block(
+        [
+            [q_acc * dt**3 / 3 * eye, q_acc * dt**2 / 2 * eye],
+            [q_acc * dt**2 / 2 * eye, q_acc * dt * eye],
+        ]
+    )
+    return linear_factor([(key_state(k - 1), -f), (key_state(k), np.eye(6))], _sqrt_info(q))
+
+
+def tie_factor(k: int, sigma_m: float = 1e-3) -> gtsam.LinearContainerFactor:
+    """x_k (the pseudorange factors' Point3) equals the position part of s_k."""
+    a = np.hstack([np.eye(3), np.zeros((3, 3))])
+    return linear_factor([(key_pos(k), np.eye(3)), (key_state(k), -a)], np.eye(3) / sigma_m)
+
+
+def zero_velocity_factor(k: int, sigma_mps: float) -> gtsam.LinearContainerFactor:
+    """The velocity part of s_k is zero (stationary receiver)."""
+    a = np.hstack([np.zeros((3, 3)), np.eye(3)])
+    return linear_factor([(key_state(k), a)], np.eye(3) / sigma_mps)
+
+
+def clock_factor(sys_index: int, k: int, dt: float, sigma_s: float) -> gtsam.LinearContainerFactor:
+    """Clock random walk driven by the drift: c_k - c_{k-1} - d_{k-1} dt (s)."""
+    w = np.array([[1.0 / (sigma_s * np.sqrt(dt))]])
+    terms = [
+        (key_clk(sys_index, k - 1), np.array([[-1.0]])),
+        (key_drift(k - 1), np.array([[-dt]])),
+        (key_clk(sys_index, k), np.array([[1.0]])),
+    ]
+    return linear_factor(terms, w)
