@@ -47,6 +47,7 @@ GRAPH_METHODS = {
     "fgo-epoch": ("epoch", False),
     "fgo": ("batch", False),
     "fgo-ne": ("batch", True),
+    "fgo-gnc": ("gnc", False),  # LiDAR-free: graduated non-convexity instead of the gate
     "isam2": ("isam2", False),
     "isam2-ne": ("isam2", True),
     "fixed-lag-ne": ("fixed-lag", True),
@@ -167,8 +168,8 @@ def solve_graph(
     gated = None if gate is None or cfg.gating.policy != "robust" else gate.gated
     inputs = drive_inputs(batch, cfg, opts, ref, exclude, var_scale, gated)
     n_clk = len(batch.clock_systems)
-    if mode == "batch":
-        run = solve_batch_graph(inputs, cfg, n_clk)
+    if mode in ("batch", "gnc"):
+        run = solve_batch_graph(inputs, cfg, n_clk, gnc=mode == "gnc")
     else:
         run = solve_online(inputs, cfg, n_clk, mode)
     n_jump = int(np.sum(run.status == "clock_jump"))

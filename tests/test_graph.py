@@ -61,9 +61,10 @@ def test_fgo_epoch_equals_wls_tst2019(dataset) -> None:  # type: ignore[no-untyp
 
 def test_fgo_static_geonet_halves_wls_rms(dataset) -> None:  # type: ignore[no-untyped-def]
     cfg, b = _geonet(dataset)
-    res = solve_batch(b, cfg, ["wls-ef", "fgo"])
+    res = solve_batch(b, cfg, ["wls-ef", "fgo", "fgo-gnc"])
     m = evaluate_methods(b, res, static_truth_ecef(GEONET_XYZ), 1.5)
     assert m["fgo"]["rmse_3d_m"] <= 0.5 * m["wls-ef"]["rmse_3d_m"]
+    assert m["fgo-gnc"]["rmse_3d_m"] <= 0.5 * m["wls-ef"]["rmse_3d_m"]
     # marginal covariances: a static antenna over an hour is known to a few dm (1 sigma)
     sig = np.sqrt(np.trace(res["fgo"].sol.cov_ecef_m2[60]))
     assert 0.05 < sig < 2.0

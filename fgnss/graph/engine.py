@@ -69,6 +69,7 @@ class EpochUpdate:
     values: gtsam.Values
     keys: list[int]
     status: str
+    n_pr: int = 0  # the last n_pr factors of `graph` are pseudoranges
 
 
 @dataclass
@@ -87,13 +88,17 @@ class Fix:
 class DriveGraphBuilder:
     """Turns epochs, one at a time, into new factors and initial values (no optimisation)."""
 
-    def __init__(self, cfg: Config, n_clk: int, predict_init: bool = False) -> None:
+    def __init__(
+        self, cfg: Config, n_clk: int, predict_init: bool = False, kernels: bool = True
+    ) -> None:
         """`predict_init`: start each new epoch from the motion model's prediction rather
         than from its WLS fix (online modes, whose state is current; NLOS-biased fixes make
         poor linearisation points for the one update an epoch gets)."""
         self.predict_init = predict_init
         self.g = cfg.graph
-        self.kernel = None if cfg.graph.robust_kernel == "none" else cfg.graph.robust_kernel
+        self.kernel = (
+            None if cfg.graph.robust_kernel == "none" or not kernels else cfg.graph.robust_kernel
+        )
         self.n_clk = n_clk
         self.k = -1
         self.t_prev = 0.0
@@ -214,7 +219,7 @@ class DriveGraphBuilder:
         values.insert(key_drift(k), float(self.drift))
         keys = [key_pos(k), key_state(k), key_drift(k)] + [key_clk(c, k) for c in range(self.n_clk)]
         self.k, self.t_prev = k, inp.t_s
-        return EpochUpdate(graph, values, keys, status)
+        return EpochUpdate(graph, values, keys, status, n_meas)
 
 
 def read_state(
@@ -367,25 +372,41 @@ def optimize(
     return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
 
 
-def solve_batch_graph(inputs: DriveInputs, cfg: Config, n_clk: int) -> GraphRun:
-    """`fgo`: all epochs in one graph, Levenberg-Marquardt, marginal covariances per epoch."""
+def solve_batch_graph(inputs: DriveInputs, cfg: Config, n_clk: int, gnc: bool = False) -> GraphRun:
+    """`fgo`: all epochs in one graph, Levenberg-Marquardt, marginal covariances per epoch.
+    `gnc`: Gaussian pseudoranges and GTSAM's graduated non-convexity (truncated least
+    squares) instead of M-estimators; the motion and clock factors are known inliers."""
     n_ep = len(inputs.epochs)
     run = _empty(n_ep, n_clk)
-    builder = DriveGraphBuilder(cfg, n_clk)
+    builder = DriveGraphBuilder(cfg, n_clk, kernels=not gnc)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     rows: dict[int, int] = {}
+    inliers: list[int] = []
     for e, (inp, mask) in enumerate(zip(inputs.epochs, inputs.robust_masks, strict=True)):
         up = builder.add(inp, mask)
         if up is None:
             continue
+        n0 = graph.size()
+        inliers += range(n0, n0 + up.graph.size() - up.n_pr)
         graph.push_back(up.graph)
         values.insert(up.values)
         rows[builder.k] = e
         run.status[e] = up.status
     if not rows:
         return run
-    result = optimize(graph, values, cfg.graph.batch_rel_tol)
+    if gnc:
+        lm = gtsam.LevenbergMarquardtParams()
+        lm.setLinearSolverType(LINEAR_SOLVER)
+        params = gtsam.GncLMParams(lm)
+        params.setLossType(gtsam.GncLossType.TLS)
+        params.setAllowNonNoiseModelFactors(True)
+        params.setKnownInliers(inliers)
+        opt = gtsam.GncLMOptimizer(graph, values, params)
+        opt.setInlierCostThresholdsAtProbability(0.99)
+        result = opt.optimize()
+    else:
+        result = optimize(graph, values, cfg.graph.batch_rel_tol)
     for k, e in rows.items():
         _store(run, e, result, k, n_clk)
     if cfg.graph.covariance:
