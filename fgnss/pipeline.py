@@ -356,6 +356,9 @@ def run_solve(
     for m, r in results.items():
         timings[f"{m}_s"] = r.seconds
     write_satellites_csv(out / "satellites.csv", batch, results)
+    consistency = online_consistency(results)
+    if consistency:
+        write_json(out / "online_consistency.json", consistency)
     res = SolveResult(batch, results, timings_s=timings)
     if truth is not None:
         res.metrics = evaluate_methods(batch, results, truth, cfg.output.truth_max_gap_s)
@@ -372,6 +375,47 @@ def run_solve(
             doc["methods_on_rtklib_epochs"] = res.metrics_rtklib_subset
         write_json(out / "metrics.json", doc)
     return res
+
+
+def _dist_stats(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> dict[str, float]:
+    d = np.linalg.norm(a[:, :3] - b[:, :3], axis=1)
+    d = d[np.isfinite(d)]
+    if d.size == 0:
+        return {"n": 0}
+    return {
+        "n": int(d.size),
+        "median_m": float(np.median(d)),
+        "p95_m": float(np.percentile(d, 95)),
+        "max_m": float(d.max()),
+    }
+
+
+def online_consistency(results: dict[str, MethodResult]) -> dict[str, Any]:
+    """Batch-vs-online check: per online method, its causal fixes against its own smoothed
+    end state and against the batch method on the same factors (`fgo` / `fgo-ne`), plus
+    the per-epoch update latency."""
+    out: dict[str, Any] = {}
+    for m, r in results.items():
+        if r.graph is None or not np.any(np.isfinite(r.graph.latency_s)):
+            continue
+        lat = r.graph.latency_s[np.isfinite(r.graph.latency_s)] * 1e3
+        doc: dict[str, Any] = {
+            "latency_ms": {
+                "median": float(np.median(lat)),
+                "p99": float(np.percentile(lat, 99)),
+                "max": float(lat.max()),
+            },
+        }
+        batch_name = "fgo-ne" if m.endswith("-ne") else "fgo"
+        if r.graph.smoothed_x_m is not None:
+            doc["causal_vs_smoothed"] = _dist_stats(r.graph.x_m, r.graph.smoothed_x_m)
+        b = results.get(batch_name)
+        if b is not None and b.graph is not None:
+            doc[f"causal_vs_{batch_name}"] = _dist_stats(r.graph.x_m, b.graph.x_m)
+            if r.graph.smoothed_x_m is not None:
+                doc[f"smoothed_vs_{batch_name}"] = _dist_stats(r.graph.smoothed_x_m, b.graph.x_m)
+        out[m] = doc
+    return out
 
 
 def read_inputs(obs_path: Path, nav_paths: list[Path]) -> tuple[ObsData, NavData, UbxLog | None]:

@@ -14,7 +14,14 @@ from fgnss.gnss.observables import EpochBatch, prepare_epochs
 from fgnss.gnss.rinex import read_navs, read_obs
 from fgnss.graph.engine import OnlineEngine, drive_inputs
 from fgnss.io.truth import read_truth, static_truth_ecef
-from fgnss.pipeline import GRAPH_REF, epoch_methods, evaluate_methods, solve_batch, solve_graph
+from fgnss.pipeline import (
+    GRAPH_REF,
+    epoch_methods,
+    evaluate_methods,
+    online_consistency,
+    solve_batch,
+    solve_graph,
+)
 
 GEONET_XYZ = (-3976219.5082, 3382372.5671, 3652512.9849)
 
@@ -82,6 +89,10 @@ def test_isam2_smoothed_equals_batch_geonet(dataset) -> None:  # type: ignore[no
     causal = res["isam2"].graph.x_m[:, :3]  # type: ignore[union-attr]
     dc = np.linalg.norm(causal - batch_x, axis=1)
     assert np.nanmedian(dc) < 5.0 and np.nanmax(dc) > 1e-3
+    rep = online_consistency(res)["isam2"]
+    assert rep["smoothed_vs_fgo"]["max_m"] <= 0.01
+    assert rep["causal_vs_fgo"]["median_m"] == pytest.approx(float(np.nanmedian(dc)))
+    assert rep["latency_ms"]["median"] > 0
 
 
 @pytest.mark.slow
