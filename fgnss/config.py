@@ -159,6 +159,7 @@ class GraphConfig(_Model):
     prior_vel_mps: float = 30.0
     lag_s: float = 10.0  # fixed-lag smoother window
     relinearize_threshold: float = 0.1  # iSAM2 (m, m/s)
+    relinearize_skip: int = 10  # iSAM2: check for relinearisation every this many updates
     online_extra_updates: int = 0  # online: relinearisation passes per epoch after its update
     covariance: bool = True  # batch: marginal covariances per epoch
     batch_rel_tol: float = 1e-5  # LM stop: relative cost decrease (1e-10 for um agreement)

@@ -97,7 +97,7 @@ def test_isam2_smoothed_equals_batch_geonet(dataset) -> None:  # type: ignore[no
 
 @pytest.mark.slow
 def test_fgo_tst2019_accuracy_and_isam2_equivalence(dataset) -> None:  # type: ignore[no-untyped-def]
-    cfg, b, d = _tst(dataset, ["graph.batch_rel_tol=1e-10"])
+    cfg, b, d = _tst(dataset, ["graph.batch_rel_tol=1e-12"])
     res = solve_batch(b, cfg, ["wls-ef", "fgo", "isam2"])
     m = evaluate_methods(b, res, read_truth(d / "groundTruth_TST.csv"), 1.5)
     assert m["fgo"]["rmse_h_m"] <= 0.7 * m["wls-ef"]["rmse_h_m"]

@@ -42,6 +42,7 @@ graph:
   prior_vel_mps: 30.0
   lag_s: 10.0                # fixed-lag-ne window (s)
   relinearize_threshold: 0.1 # iSAM2
+  relinearize_skip: 10       # iSAM2: relinearisation check every N updates (1: 11.7 ms, 10: 1.5 ms median)
   online_extra_updates: 0    # online: extra relinearisation passes per epoch
   covariance: true           # batch: per-epoch marginal covariances
   batch_rel_tol: 1.0e-5      # LM stop (relative cost decrease); 1e-10 for um-level agreement

@@ -366,10 +366,17 @@ def optimize(
     """Levenberg-Marquardt with QR (see LINEAR_SOLVER) until the cost falls by less than
     the fraction `rel_tol` (robust kernels make the tail slow: 1e-5 gets cm, 1e-10 um)."""
     params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(100)
+    params.setMaxIterations(1000)  # the tolerance decides; robust tails are slow
     params.setRelativeErrorTol(rel_tol)
     params.setLinearSolverType(LINEAR_SOLVER)
-    return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    if rel_tol < 1e-8:  # LM can stall at its lambda bound near kernel kinks: finish with GN
+        gn = gtsam.GaussNewtonParams()
+        gn.setLinearSolverType(LINEAR_SOLVER)
+        gn.setRelativeErrorTol(rel_tol)
+        gn.setMaxIterations(50)
+        result = gtsam.GaussNewtonOptimizer(graph, result, gn).optimize()
+    return result
 
 
 def solve_batch_graph(inputs: DriveInputs, cfg: Config, n_clk: int, gnc: bool = False) -> GraphRun:
@@ -438,7 +445,7 @@ class OnlineEngine:
         self.builder = DriveGraphBuilder(cfg, n_clk, predict_init=True)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(cfg.graph.relinearize_threshold)
-        params.relinearizeSkip = 1
+        params.relinearizeSkip = cfg.graph.relinearize_skip
         params.setFactorization("QR")
         if mode == "isam2":
             self.isam: gtsam.ISAM2 | None = gtsam.ISAM2(params)
@@ -459,7 +466,12 @@ class OnlineEngine:
             self.isam.update(up.graph, up.values)
             for _ in range(self.cfg.graph.online_extra_updates):
                 self.isam.update()
-            est = self.isam.calculateEstimate()
+            # only this epoch's states: the full estimate grows with the drive
+            isam = self.isam
+            x = np.asarray(isam.calculateEstimatePoint3(key_pos(k)))
+            v = np.asarray(isam.calculateEstimateVector(key_state(k)))[3:]
+            c = np.array([isam.calculateEstimateDouble(key_clk(i, k)) for i in range(self.n_clk)])
+            d = float(isam.calculateEstimateDouble(key_drift(k)))
         else:
             assert self.lag is not None
             stamps = gtsam.FixedLagSmootherKeyTimestampMap()
@@ -468,8 +480,7 @@ class OnlineEngine:
             self.lag.update(up.graph, up.values, stamps)
             for _ in range(self.cfg.graph.online_extra_updates):
                 self.lag.update()
-            est = self.lag.calculateEstimate()
-        x, v, c, d = read_state(est, k, self.n_clk)
+            x, v, c, d = read_state(self.lag.calculateEstimate(), k, self.n_clk)
         self.builder.set_state(x, v, c, d)
         return Fix(k, inp.t_s, x, v, c * CLIGHT_MPS, up.status, time.perf_counter() - t0)
 
