@@ -339,6 +339,76 @@ def bench_graph(data: Path, repeat: int) -> dict[str, Any]:
     }
 
 
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def bench_online_memory(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 7: a synthetic 1-hour 1 Hz drive (a 500 m circle at 10 m/s, 10 satellites,
+    3 m noise) through the online engine: RSS after 10, 30 and 60 min for fixed-lag (must
+    stay flat) and iSAM2 (grows; target peak <= 1 GB), and the update latency."""
+    del data, repeat
+    import numpy as np
+
+    from fgnss.config import load_config
+    from fgnss.gnss.constants import CLIGHT_MPS
+    from fgnss.gnss.corrections import sagnac_m
+    from fgnss.gnss.frames import enu_rotation, geodetic_to_ecef
+    from fgnss.graph.engine import EpochInput, OnlineEngine
+    from fgnss.graph.factors import EpochMeasurements
+
+    rng = np.random.default_rng(1)
+    lat, lon = 22.3, 114.17
+    x0 = np.asarray(geodetic_to_ecef(np.array([[lat, lon, 10.0]]))[0])
+    rot = enu_rotation(np.array([lat]), np.array([lon]))[0]  # ECEF -> ENU rows
+    az = np.radians(rng.uniform(0, 360, 10))
+    el = np.radians(rng.uniform(15, 85, 10))
+    los_enu = np.stack([np.cos(el) * np.sin(az), np.cos(el) * np.cos(az), np.sin(el)], axis=1)
+    sats = x0 + 2.2e7 * (los_enu @ rot)
+    cfg = load_config(None)
+    out: dict[str, Any] = {"epochs": 3600}
+    for mode in ("fixed-lag", "isam2"):
+        eng = OnlineEngine(cfg, 1, mode)
+        lat_ms, err, rss = [], [], {}
+        rss0 = _rss_mb()
+        for k in range(3600):
+            ang = 10.0 * k / 500.0
+            enu = np.array([500 * np.cos(ang), 500 * np.sin(ang), 0.0])
+            x = x0 + rot.T @ enu
+            clk_m = CLIGHT_MPS * (1e-4 + 1e-8 * k)
+            pr = np.linalg.norm(sats - x, axis=1) + sagnac_m(sats, x) + clk_m
+            pr += rng.normal(0, 3.0, len(pr))
+            meas = EpochMeasurements(
+                pr, sats, np.zeros(10, np.intp), np.full(10, 3.0), np.arange(10)
+            )
+            x_init = x + rng.normal(0, 5.0, 3) if k == 0 else None
+            clk0 = np.array([clk_m]) if k == 0 else None
+            fix = eng.step(EpochInput(float(k), meas, x_init, clk0))
+            assert fix is not None
+            lat_ms.append(fix.latency_s * 1e3)
+            err.append(float(np.linalg.norm(fix.x_ecef_m - x)))
+            if k + 1 in (600, 1800, 3600):
+                rss[k + 1] = _rss_mb() - rss0
+        key = mode.replace("-", "_")
+        out[f"{key}_rss_growth_mb_10_30_60min"] = [round(rss[n], 1) for n in (600, 1800, 3600)]
+        out[f"{key}_update_median_ms"] = float(np.median(lat_ms))
+        out[f"{key}_update_p99_ms"] = float(np.percentile(lat_ms, 99))
+        out[f"{key}_error_median_m"] = float(np.median(err[60:]))
+    out["peak_rss_mb"] = _peak_rss_mb()
+    out["targets"] = {"fixed_lag": "flat RSS", "isam2 peak RSS": "<= 1024 MB"}
+    return out
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
     "gating": bench_gating,
     "detection": bench_detection,
@@ -347,6 +417,7 @@ SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
     "sim": bench_sim,
     "ingest": bench_ingest,
     "graph": bench_graph,
+    "online_memory": bench_online_memory,
 }
 
 
