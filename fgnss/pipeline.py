@@ -28,7 +28,9 @@ from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, solve_e
 from fgnss.gnss.observables import EpochBatch, prepare_epochs
 from fgnss.gnss.rinex import ObsData, read_nav, read_navs, read_obs
 from fgnss.graph.engine import (
+    DriveInputs,
     GraphRun,
+    check_yaw_convention,
     drive_inputs,
     solve_batch_graph,
     solve_online,
@@ -134,7 +136,10 @@ def solve_batch(
         if m in GRAPH_METHODS:
             mode, gated = GRAPH_METHODS[m]
             gate = gate_of(m, GRAPH_REF) if gated else None
-            sol, run = solve_graph(batch, cfg, opts[GRAPH_REF], ref_of(GRAPH_REF), mode, gate)
+            yaw = None
+            if obstacles is not None and cfg.graph.heading_factor:
+                yaw = np.array([np.nan if o is None else o.yaw_rad for o in obstacles])
+            sol, run = solve_graph(batch, cfg, opts[GRAPH_REF], ref_of(GRAPH_REF), mode, gate, yaw)
             n_ex = n_excl if gate is None else n_excl + gate.exclude.sum(axis=1)
             res = MethodResult(m, sol, n_ex, time.perf_counter() - t0, gate, run)
         elif m in NE_METHODS:
@@ -159,6 +164,7 @@ def solve_graph(
     ref: EpochSolutions,
     mode: str,
     gate: GateResult | None = None,
+    yaw_rad: npt.NDArray[np.float64] | None = None,
 ) -> tuple[EpochSolutions, GraphRun | None]:
     """One graph mode (`epoch`, `batch`, `isam2`, `fixed-lag`) on the batch, gated or not."""
     exclude = None if gate is None else gate.exclude
@@ -166,12 +172,27 @@ def solve_graph(
     if mode == "epoch":
         return solve_epoch_graphs(batch, cfg, opts, ref, exclude, var_scale), None
     gated = None if gate is None or cfg.gating.policy != "robust" else gate.gated
-    inputs = drive_inputs(batch, cfg, opts, ref, exclude, var_scale, gated)
+    inputs = drive_inputs(batch, cfg, opts, ref, exclude, var_scale, gated, yaw_rad)
     n_clk = len(batch.clock_systems)
-    if mode in ("batch", "gnc"):
-        run = solve_batch_graph(inputs, cfg, n_clk, gnc=mode == "gnc")
-    else:
-        run = solve_online(inputs, cfg, n_clk, mode)
+
+    def run_mode(inp: DriveInputs) -> GraphRun:
+        if mode in ("batch", "gnc"):
+            return solve_batch_graph(inp, cfg, n_clk, gnc=mode == "gnc")
+        return solve_online(inp, cfg, n_clk, mode)
+
+    run = run_mode(inputs)
+    if yaw_rad is not None:
+        verdict = check_yaw_convention(run, yaw_rad)
+        if verdict != "ok":
+            log.warning(
+                "%s: the INS yaw disagrees with the GNSS velocity (%s); solved again without "
+                "heading factors. Yaw must be ENU (counter-clockwise from East); heading from "
+                "north is 90 deg - yaw",
+                mode,
+                verdict,
+            )
+            run = run_mode(drive_inputs(batch, cfg, opts, ref, exclude, var_scale, gated, None))
+            run.status = np.where(run.status == "ok", "ok_yaw_rejected", run.status)
     n_jump = int(np.sum(run.status == "clock_jump"))
     if n_jump:
         log.warning("%d receiver clock jump(s) detected; the clock link was cut there", n_jump)
@@ -200,6 +221,12 @@ def solve_gated(
     return sol
 
 
+def is_fix(status: npt.NDArray[np.str_]) -> npt.NDArray[np.bool_]:
+    """Epochs with a GNSS fix: `ok` and its graph variants (`ok_yaw_rejected`, `clock_jump`);
+    not `bridged` (motion model only) nor failures."""
+    return np.asarray(np.char.startswith(status, "ok") | (status == "clock_jump"))
+
+
 def evaluate_methods(
     batch: EpochBatch,
     results: dict[str, MethodResult],
@@ -215,7 +242,7 @@ def evaluate_methods(
         has_truth &= subset
     out = {}
     for m, r in results.items():
-        solved = r.sol.status == "ok"
+        solved = is_fix(r.sol.status)
         err = np.full((batch.n_epochs, 3), np.nan)
         rows = has_truth & solved
         if np.any(rows):
@@ -514,7 +541,9 @@ def write_frames_and_detections(
                             np.float64
                         )
                         pano = panorama_image(to_enu(xyz[np.all(np.isfinite(xyz), axis=1)], r, t))
-                    per_epoch[fr.epoch] = EpochObstacles(obstacles_to_enu(obs, r, t), pano)
+                    per_epoch[fr.epoch] = EpochObstacles(
+                        obstacles_to_enu(obs, r, t), pano, yaw_rad=float(fr.yaw_rad)
+                    )
                 for o in obs:
                     fd.write(
                         f"{week},{tow:.3f},{o.center_m[0]:.3f},{o.center_m[1]:.3f},{o.center_m[2]:.3f},"

@@ -201,3 +201,56 @@ def test_graph_on_simulated_drives(
     assert m["fgo-ne"]["mae_3d_m"] <= ratio_ne * m["wls-ef-ne"]["mae_3d_m"]
     assert m["isam2-ne"]["mae_3d_m"] <= ratio_online * m["fgo-ne"]["mae_3d_m"]
     assert (out / "fgo-ne.pos").exists() and (out / "isam2-ne.csv").exists()
+
+
+def test_yaw_convention_check_against_gnss_course() -> None:
+    from fgnss.gnss.frames import enu_rotation, geodetic_to_ecef
+    from fgnss.graph.engine import GraphRun, check_yaw_convention
+
+    n = 60
+    x0 = np.asarray(geodetic_to_ecef(np.array([[22.3, 114.17, 10.0]]))[0])
+    rot = enu_rotation(np.array([22.3]), np.array([114.17]))[0]
+    course = np.linspace(0.2, 2.5, n)  # ENU yaw of a car turning left, rad
+    v_enu = 8.0 * np.stack([np.cos(course), np.sin(course), np.zeros(n)], axis=1)
+    run = GraphRun(
+        np.tile(np.r_[x0, 0.0], (n, 1)),
+        v_enu @ rot,
+        np.full(n, "ok"),
+        np.full((n, 3, 3), np.nan),
+        np.full(n, np.nan),
+    )
+    noisy = course + np.radians(np.random.default_rng(0).normal(0, 2.0, n))
+    assert check_yaw_convention(run, noisy) == "ok"
+    verdict = check_yaw_convention(run, np.pi / 2 - noisy)  # heading from north given as yaw
+    assert "heading from north" in verdict
+    assert check_yaw_convention(run, noisy + np.pi) != "ok"  # a flipped IMU
+
+
+@pytest.mark.slow
+def test_heading_factor_and_wrong_yaw_convention_tst2019(dataset) -> None:  # type: ignore[no-untyped-def]
+    from scipy.interpolate import interp1d
+
+    from fgnss.gnss.frames import enu_rotation, geodetic_to_ecef
+    from fgnss.pipeline import MethodResult
+
+    cfg, b, d = _tst(dataset)
+    truth = read_truth(d / "groundTruth_TST.csv")
+    llh = truth.resolve_week(b.t_ns).at(b.t_ns, 1.5)
+    rows = np.flatnonzero(np.all(np.isfinite(llh), axis=1))
+    xyz = geodetic_to_ecef(
+        interp1d(rows, llh[rows], axis=0, bounds_error=False)(np.arange(b.n_epochs))
+    )
+    mid = np.nanmedian(llh, axis=0)
+    v = np.gradient(xyz, axis=0) @ enu_rotation(np.array([mid[0]]), np.array([mid[1]]))[0].T
+    yaw = np.where(np.hypot(v[:, 0], v[:, 1]) > 1.0, np.arctan2(v[:, 1], v[:, 0]), np.nan)
+    opts = epoch_methods(cfg)[GRAPH_REF]
+    ref = solve_epochs(b, cfg.gnss, cfg.solver, opts)
+    res = {}
+    for name, y in [("none", None), ("yaw", yaw), ("heading", np.pi / 2 - yaw)]:
+        sol, _ = solve_graph(b, cfg, opts, ref, "batch", None, y)
+        res[name] = MethodResult(name, sol, np.zeros(b.n_epochs, np.int64), 0.0)
+    m = evaluate_methods(b, res, truth, 1.5)
+    assert m["yaw"]["rmse_h_m"] < 0.95 * m["none"]["rmse_h_m"]  # the INS yaw helps
+    # a heading-from-north given as ENU yaw is caught and left out, not trusted
+    assert np.sum(res["heading"].sol.status == "ok_yaw_rejected") > 1000
+    assert m["heading"]["rmse_h_m"] == pytest.approx(m["none"]["rmse_h_m"], rel=1e-6)

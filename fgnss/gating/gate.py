@@ -25,6 +25,7 @@ class EpochObstacles:
     boxes: list[BoxENU]
     panorama: npt.NDArray[np.bool_] | None = None  # elevation x azimuth occupancy (1 deg)
     available: bool = True  # False: no scan or no attitude at this epoch
+    yaw_rad: float = float("nan")  # INS yaw (ENU, counter-clockwise from East) at the epoch
 
 
 @dataclass

@@ -23,11 +23,13 @@ import numpy.typing as npt
 from fgnss.config import Config
 from fgnss.gnss.constants import CLIGHT_MPS
 from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, evaluate, finalize
+from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation
 from fgnss.gnss.observables import EpochBatch
 from fgnss.graph.factors import (
     EpochMeasurements,
     clock_factor,
     cv_factor,
+    heading_factor,
     jacobian_factor,
     key_clk,
     key_dim,
@@ -61,6 +63,7 @@ class EpochInput:
     x0_ecef_m: FloatArray | None  # (3,) WLS position or None
     clock0_m: FloatArray | None  # (K,) WLS clocks or None
     stationary: bool = False  # add a zero-velocity factor
+    left_ecef: FloatArray | None = None  # INS yaw: the vehicle's left axis (unit, ECEF)
 
 
 @dataclass
@@ -205,6 +208,8 @@ class DriveGraphBuilder:
         graph.add(tie_factor(k))
         if inp.stationary:
             graph.add(zero_velocity_factor(k, self.g.zero_velocity_mps))
+        elif inp.left_ecef is not None:
+            graph.add(heading_factor(k, inp.left_ecef, self.g.heading_lateral_mps))
         n_meas = 0
         if inp.meas is not None:
             pseudorange_factors(graph, inp.meas, k, self.kernel, robust_mask)
@@ -251,6 +256,7 @@ def drive_inputs(
     exclude: BoolArray | None = None,
     var_scale: FloatArray | None = None,
     gated: BoolArray | None = None,
+    yaw_rad: FloatArray | None = None,
 ) -> DriveInputs:
     """Measurements of every epoch, evaluated at the WLS fix `ref` (or, without one, at the
     last fix: the elevation mask and delays hardly move over an outage). Under
@@ -282,6 +288,7 @@ def drive_inputs(
                 pr, batch.x_sv_ecef_m[e, sl], batch.clock_col[e, sl], np.sqrt(ev.var_m2[j, sl]), sl
             )
     static = is_static(ref, cfg)
+    left = None if yaw_rad is None else _left_axes_ecef(ref, yaw_rad)
     out: list[EpochInput] = []
     masks: list[BoolArray | None] = []
     for e in range(batch.n_epochs):
@@ -293,6 +300,7 @@ def drive_inputs(
                 ref.x_ecef_m[e].copy() if ok[e] else None,
                 ref.clock_m[e].copy() if ok[e] else None,
                 static,
+                None if left is None or not np.all(np.isfinite(left[e])) else left[e],
             )
         )
         mask = None  # None: the kernel on all
@@ -300,6 +308,51 @@ def drive_inputs(
             mask = np.zeros(len(meas.pr_m), bool) if gated is None else gated[e, meas.slots]
         masks.append(mask)
     return DriveInputs(out, masks, ref)
+
+
+def _left_axes_ecef(ref: EpochSolutions, yaw_rad: FloatArray) -> FloatArray:
+    """(E, 3) the vehicle's left axis in ECEF from the ENU yaw, at the drive's median fix."""
+    x = ref.x_ecef_m[ref.status == "ok"]
+    if len(x) == 0:
+        return np.full((len(yaw_rad), 3), np.nan)
+    llh = ecef_to_geodetic(np.median(x, axis=0)[None])[0]
+    rot = enu_rotation(np.array([llh[0]]), np.array([llh[1]]))[0]
+    left_enu = np.stack([-np.sin(yaw_rad), np.cos(yaw_rad), np.zeros_like(yaw_rad)], axis=1)
+    return np.asarray(left_enu @ rot)
+
+
+YAW_CHECK_MIN_SPEED_MPS = 2.0
+YAW_CHECK_MAX_DEG = 20.0
+
+
+def check_yaw_convention(run: GraphRun, yaw_rad: FloatArray) -> str:
+    """`ok`, or why the yaw disagrees with the solution's course over ground (median over
+    epochs faster than 2 m/s): e.g. a heading from north given where ENU yaw is expected."""
+    v = run.v_ecef_mps
+    good = np.all(np.isfinite(v), axis=1) & np.isfinite(yaw_rad)
+    x = run.x_m[good, :3]
+    if len(x) < 10:
+        return "ok"
+    llh = ecef_to_geodetic(np.median(x, axis=0)[None])[0]
+    rot = enu_rotation(np.array([llh[0]]), np.array([llh[1]]))[0]
+    v_enu = v[good] @ rot.T
+    fast = np.hypot(v_enu[:, 0], v_enu[:, 1]) > YAW_CHECK_MIN_SPEED_MPS
+    if fast.sum() < 10:
+        return "ok"
+    course = np.arctan2(v_enu[fast, 1], v_enu[fast, 0])
+    yaw = yaw_rad[good][fast]
+
+    def spread(a: FloatArray) -> float:
+        d = np.angle(np.exp(1j * (a - course)))
+        return float(np.degrees(np.median(np.abs(d))))
+
+    err = spread(yaw)
+    if err <= YAW_CHECK_MAX_DEG:
+        return "ok"
+    alt = spread(np.pi / 2 - yaw)
+    if alt <= YAW_CHECK_MAX_DEG:
+        return f"median {err:.0f} deg off; as a heading from north it fits ({alt:.0f} deg)"
+    return f"median {err:.0f} deg off the course"
 
 
 def is_static(ref: EpochSolutions, cfg: Config) -> bool:
@@ -535,7 +588,7 @@ def to_solutions(
     """Residuals, DOPs and per-satellite outputs at the graph's states (no GDOP gate: the
     motion model carries weak geometry)."""
     status = run.status.copy()
-    status[np.char.startswith(status, "clock_jump")] = "ok"
+    status[(status == "clock_jump") | (status == "ok_yaw_rejected")] = "ok"
     n_iter = np.zeros(batch.n_epochs, dtype=np.int64)
     sol = finalize(
         batch,
@@ -550,5 +603,6 @@ def to_solutions(
         cov_ecef_m2=run.cov_ecef_m2,
         gdop_gate=False,
     )
-    sol.status = np.where(run.status == "clock_jump", "clock_jump", sol.status)
+    flagged = (run.status == "clock_jump") | (run.status == "ok_yaw_rejected")
+    sol.status = np.where(flagged & (sol.status == "ok"), run.status, sol.status)
     return sol

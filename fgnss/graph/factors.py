@@ -184,6 +184,13 @@ def zero_velocity_factor(k: int, sigma_mps: float) -> gtsam.LinearContainerFacto
     return linear_factor([(key_state(k), a)], np.eye(3) / sigma_mps)
 
 
+def heading_factor(k: int, left_ecef: FloatArray, sigma_mps: float) -> gtsam.LinearContainerFactor:
+    """The INS yaw as a linear constraint: the velocity along the vehicle's left axis
+    (`left_ecef`, unit, ECEF) is ~0 (a car does not slide sideways)."""
+    a = np.hstack([np.zeros((1, 3)), left_ecef.reshape(1, 3)])
+    return linear_factor([(key_state(k), a)], np.eye(1) / sigma_mps)
+
+
 def clock_factor(sys_index: int, k: int, dt: float, sigma_s: float) -> gtsam.LinearContainerFactor:
     """Clock random walk driven by the drift: c_k - c_{k-1} - d_{k-1} dt (s)."""
     w = np.array([[1.0 / (sigma_s * np.sqrt(dt))]])
