@@ -168,6 +168,8 @@ class GraphConfig(_Model):
     )
     static_spread_m: float = 30.0  # auto: 68 % of WLS fixes within this of their median (m)
     zero_velocity_mps: float = 0.01  # static: zero-velocity factor sigma
+    doppler: bool = True  # GTSAM DopplerFactors when the observations carry Doppler
+    doppler_sigma_mps: float = 0.2  # range-rate sigma (m/s)
     heading_factor: bool = True  # INS yaw as a lateral-velocity factor (when a drive gives yaw)
     heading_lateral_mps: float = 0.3  # its sigma: lateral velocity in the yaw's frame (m/s)
 

@@ -49,6 +49,8 @@ graph:
   motion: auto               # auto | static | dynamic (zero-velocity factors when static)
   static_spread_m: 30.0      # auto: static when 68 % of WLS fixes lie within this of their median
   zero_velocity_mps: 0.01
+  doppler: true              # GTSAM DopplerFactors when the observations carry Doppler
+  doppler_sigma_mps: 0.2     # range-rate sigma (m/s)
   heading_factor: true       # INS yaw: velocity across the heading is ~0 (non-holonomic + yaw)
   heading_lateral_mps: 0.3
 output:

@@ -29,6 +29,7 @@ from fgnss.graph.factors import (
     EpochMeasurements,
     clock_factor,
     cv_factor,
+    doppler_factors,
     heading_factor,
     jacobian_factor,
     key_clk,
@@ -36,8 +37,10 @@ from fgnss.graph.factors import (
     key_drift,
     key_pos,
     key_state,
+    key_vel,
     pseudorange_factors,
     tie_factor,
+    velocity_tie_factor,
     zero_velocity_factor,
 )
 
@@ -206,6 +209,9 @@ class DriveGraphBuilder:
                 )
             )
         graph.add(tie_factor(k))
+        graph.add(velocity_tie_factor(k))
+        if k > 0 and status != "clock_jump" and inp.meas is not None and self.g.doppler:
+            doppler_factors(graph, inp.meas, k, dt, self.g.doppler_sigma_mps, self.kernel)
         if inp.stationary:
             graph.add(zero_velocity_factor(k, self.g.zero_velocity_mps))
         elif inp.left_ecef is not None:
@@ -219,10 +225,13 @@ class DriveGraphBuilder:
             status = "bridged"
         values.insert(key_pos(k), gtsam.Point3(*self.x))
         values.insert(key_state(k), np.r_[self.x, self.v])
+        values.insert(key_vel(k), self.v.copy())
         for c in range(self.n_clk):
             values.insert(key_clk(c, k), float(self.clk_s[c]))
         values.insert(key_drift(k), float(self.drift))
-        keys = [key_pos(k), key_state(k), key_drift(k)] + [key_clk(c, k) for c in range(self.n_clk)]
+        keys = [key_pos(k), key_state(k), key_vel(k), key_drift(k)] + [
+            key_clk(c, k) for c in range(self.n_clk)
+        ]
         self.k, self.t_prev = k, inp.t_s
         return EpochUpdate(graph, values, keys, status, n_meas)
 
@@ -285,7 +294,15 @@ def drive_inputs(
         if sl.size:
             pr = batch.pr_corr_m[e, sl] - ev.iono_m[j, sl] - ev.tropo_m[j, sl]
             meas_of[e] = EpochMeasurements(
-                pr, batch.x_sv_ecef_m[e, sl], batch.clock_col[e, sl], np.sqrt(ev.var_m2[j, sl]), sl
+                pr,
+                batch.x_sv_ecef_m[e, sl],
+                batch.clock_col[e, sl],
+                np.sqrt(ev.var_m2[j, sl]),
+                sl,
+                batch.doppler_hz[e, sl],
+                CLIGHT_MPS / batch.freq_hz[e, sl],
+                batch.v_sv_ecef_mps[e, sl],
+                x_eval[j, :3].copy(),
             )
     static = is_static(ref, cfg)
     left = None if yaw_rad is None else _left_axes_ecef(ref, yaw_rad)

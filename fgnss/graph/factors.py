@@ -59,6 +59,10 @@ class EpochMeasurements:
     sys_index: npt.NDArray[np.intp]
     sigma_m: FloatArray
     slots: npt.NDArray[np.intp]
+    doppler_hz: FloatArray | None = None
+    wavelength_m: FloatArray | None = None
+    v_sv_ecef_mps: FloatArray | None = None
+    x_eval_ecef_m: FloatArray | None = None  # where the model was evaluated (Doppler line of sight)
 
 
 def epoch_measurements(
@@ -116,6 +120,11 @@ def pseudorange_factors(
         )
 
 
+def key_vel(k: int) -> int:
+    """Vector3 velocity (ECEF m/s) for GTSAM's DopplerFactor, tied to s_k[3:]."""
+    return int(gtsam.symbol("v", k))
+
+
 def key_state(k: int) -> int:
     """Vector6 (position ECEF m, velocity ECEF m/s) carrying the motion model."""
     return int(gtsam.symbol("s", k))
@@ -123,7 +132,7 @@ def key_state(k: int) -> int:
 
 def key_dim(key: int) -> int:
     """Tangent dimension of one of our keys: x -> 3, s -> 6, clocks and drift -> 1."""
-    return {"x": 3, "s": 6}.get(chr(gtsam.Symbol(key).chr()), 1)
+    return {"x": 3, "v": 3, "s": 6}.get(chr(gtsam.Symbol(key).chr()), 1)
 
 
 def jacobian_factor(terms: list[tuple[int, FloatArray]], b: FloatArray) -> gtsam.JacobianFactor:
@@ -143,8 +152,10 @@ def linear_factor(
     lp = gtsam.Values()
     for key, _ in terms:
         dim = key_dim(key)
-        if dim == 3:
+        if dim == 3 and chr(gtsam.Symbol(key).chr()) == "x":
             lp.insert(key, gtsam.Point3(0.0, 0.0, 0.0))
+        elif dim == 3:
+            lp.insert(key, np.zeros(3))
         elif dim == 6:
             lp.insert(key, np.zeros(6))
         else:
@@ -176,6 +187,59 @@ def tie_factor(k: int, sigma_m: float = 1e-3) -> gtsam.LinearContainerFactor:
     """x_k (the pseudorange factors' Point3) equals the position part of s_k."""
     a = np.hstack([np.eye(3), np.zeros((3, 3))])
     return linear_factor([(key_pos(k), np.eye(3)), (key_state(k), -a)], np.eye(3) / sigma_m)
+
+
+def velocity_tie_factor(k: int, sigma_mps: float = 1e-3) -> gtsam.LinearContainerFactor:
+    """v_k (the Doppler factors' Vector3) equals the velocity part of s_k."""
+    a = np.hstack([np.zeros((3, 3)), np.eye(3)])
+    return linear_factor([(key_vel(k), np.eye(3)), (key_state(k), -a)], np.eye(3) / sigma_mps)
+
+
+def doppler_factors(
+    graph: gtsam.NonlinearFactorGraph,
+    m: EpochMeasurements,
+    k: int,
+    dt: float,
+    sigma_mps: float,
+    kernel: str | None,
+) -> int:
+    """GTSAM DopplerFactors (RINEX Doppler in Hz: positive when approaching; error
+    = range rate + c * (clock_k - clock_{k-1}) / dt + wavelength * D, in m/s), with the line
+    of sight from the model's evaluation point (so batch and online get the same factors);
+    returns how many were added."""
+    n = 0
+    if (
+        m.doppler_hz is None
+        or m.wavelength_m is None
+        or m.v_sv_ecef_mps is None
+        or m.x_eval_ecef_m is None
+    ):
+        return 0
+    for j in range(len(m.pr_m)):
+        d, lam = m.doppler_hz[j], m.wavelength_m[j]
+        if not (np.isfinite(d) and np.isfinite(lam)):
+            continue
+        noise: gtsam.noiseModel.Base = gtsam.noiseModel.Isotropic.Sigma(1, sigma_mps)
+        if kernel is not None:
+            noise = robust(kernel, noise)
+        si = int(m.sys_index[j])
+        graph.add(
+            gtsam.DopplerFactor(
+                key_vel(k),
+                key_clk(si, k - 1),
+                key_clk(si, k),
+                float(d),
+                float(lam),
+                m.sat_ecef_m[j],
+                m.v_sv_ecef_mps[j],
+                m.x_eval_ecef_m,
+                dt,
+                0.0,
+                noise,
+            )
+        )
+        n += 1
+    return n
 
 
 def zero_velocity_factor(k: int, sigma_mps: float) -> gtsam.LinearContainerFactor:
