@@ -327,13 +327,18 @@ def drive_inputs(
     return DriveInputs(out, masks, ref)
 
 
+def _enu_rotation_at(x_ecef_m: FloatArray) -> FloatArray:
+    """ECEF -> ENU rotation at the median of the fixes `x_ecef_m` (N, 3)."""
+    llh = ecef_to_geodetic(np.median(x_ecef_m, axis=0)[None])[0]
+    return np.asarray(enu_rotation(np.array([llh[0]]), np.array([llh[1]]))[0])
+
+
 def _left_axes_ecef(ref: EpochSolutions, yaw_rad: FloatArray) -> FloatArray:
     """(E, 3) the vehicle's left axis in ECEF from the ENU yaw, at the drive's median fix."""
     x = ref.x_ecef_m[ref.status == "ok"]
     if len(x) == 0:
         return np.full((len(yaw_rad), 3), np.nan)
-    llh = ecef_to_geodetic(np.median(x, axis=0)[None])[0]
-    rot = enu_rotation(np.array([llh[0]]), np.array([llh[1]]))[0]
+    rot = _enu_rotation_at(x)
     left_enu = np.stack([-np.sin(yaw_rad), np.cos(yaw_rad), np.zeros_like(yaw_rad)], axis=1)
     return np.asarray(left_enu @ rot)
 
@@ -350,8 +355,7 @@ def check_yaw_convention(run: GraphRun, yaw_rad: FloatArray) -> str:
     x = run.x_m[good, :3]
     if len(x) < 10:
         return "ok"
-    llh = ecef_to_geodetic(np.median(x, axis=0)[None])[0]
-    rot = enu_rotation(np.array([llh[0]]), np.array([llh[1]]))[0]
+    rot = _enu_rotation_at(x)
     v_enu = v[good] @ rot.T
     fast = np.hypot(v_enu[:, 0], v_enu[:, 1]) > YAW_CHECK_MIN_SPEED_MPS
     if fast.sum() < 10:
