@@ -235,6 +235,51 @@ def simulate(
     )
 
 
+@app.command()
+def live(
+    obs: Annotated[
+        str, typer.Option("--obs", help="tcp://HOST:PORT (u-blox stream), UBX log or RINEX obs.")
+    ],
+    nav: Annotated[
+        list[Path] | None, typer.Option("--nav", help="RINEX nav file (repeatable).")
+    ] = None,
+    mode: Annotated[str, typer.Option("--mode", help="isam2 | fixed-lag")] = "isam2",
+    pace: Annotated[
+        float, typer.Option("--pace", help="Replay speed for files (1 = real time, 0 = max).")
+    ] = 1.0,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Folder for live-<mode>.csv and .json.")
+    ] = None,
+    max_epochs: Annotated[int, typer.Option("--max-epochs", help="Stop after N epochs.")] = 0,
+    config: Annotated[str | None, typer.Option("--config", help="YAML file or preset.")] = None,
+    sets: Annotated[list[str] | None, typer.Option("--set", help="key=value (YAML value).")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No line per fix.")] = False,
+) -> None:
+    """Online positioning as epochs arrive (iSAM2 or fixed-lag): a live u-blox stream over
+    TCP or a file replayed at real-time pace; one line per fix with its latency."""
+    from fgnss.config import load_config
+    from fgnss.io.live import iter_epochs
+    from fgnss.live import LivePositioner, run_live
+
+    try:
+        cfg = load_config(config, list(sets or []))
+        pos = LivePositioner(cfg, mode)
+        summary = run_live(
+            pos,
+            iter_epochs(obs, list(nav or []), pace),
+            out,
+            max_epochs,
+            None if quiet else out_console.print,
+        )
+    except FgnssError as err:
+        _fail(err)
+    lat = summary["latency_ms"]
+    out_console.print(
+        f"{summary['n_epochs']} epochs, {summary['n_fixes']} fixes; latency per epoch "
+        f"median {lat['median']:.1f} ms, p99 {lat['p99']:.1f} ms"
+    )
+
+
 def main() -> None:
     try:
         app()

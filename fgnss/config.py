@@ -158,7 +158,7 @@ class GraphConfig(_Model):
     prior_pos_m: float = 100.0  # first epoch: position prior sigma about the WLS fix
     prior_vel_mps: float = 30.0
     lag_s: float = 10.0  # fixed-lag smoother window
-    relinearize_threshold: float = 0.1  # iSAM2 (m, m/s)
+    relinearize_threshold: float = 2.0  # iSAM2 (m, m/s, rad): see docs/graph.md
     relinearize_skip: int = 10  # iSAM2: check for relinearisation every this many updates
     online_extra_updates: int = 0  # online: relinearisation passes per epoch after its update
     covariance: bool = True  # batch: marginal covariances per epoch
@@ -170,8 +170,14 @@ class GraphConfig(_Model):
     zero_velocity_mps: float = 0.01  # static: zero-velocity factor sigma
     doppler: bool = True  # GTSAM DopplerFactors when the observations carry Doppler
     doppler_sigma_mps: float = 0.2  # range-rate sigma (m/s)
-    heading_factor: bool = True  # INS yaw as a lateral-velocity factor (when a drive gives yaw)
+    heading_factor: bool = True  # use the INS yaw (when a drive gives one): attitude prior
+    attitude_sigma_deg: tuple[float, float, float] = (2.0, 2.0, 0.5)  # roll, pitch, yaw prior
+    nonholonomic: bool = True  # with a yaw: the lateral velocity is ~0
     heading_lateral_mps: float = 0.3  # its sigma: lateral velocity in the yaw's frame (m/s)
+    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # antenna in the body frame
+    stationary_detection: bool = True  # dynamic drives: zero velocity where the car stands
+    stationary_speed_mps: float = 0.2  # Doppler speed below this ...
+    stationary_min_s: float = 3.0  # ... for at least this long is a stop
 
 
 class ExtrinsicsConfig(_Model):

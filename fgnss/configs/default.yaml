@@ -41,18 +41,26 @@ graph:
   prior_pos_m: 100.0         # first-epoch priors about the WLS fix
   prior_vel_mps: 30.0
   lag_s: 10.0                # fixed-lag-ne window (s)
-  relinearize_threshold: 0.1 # iSAM2
-  relinearize_skip: 10       # iSAM2: relinearisation check every N updates (1: 11.7 ms, 10: 1.5 ms median)
+  relinearize_threshold: 2.0 # iSAM2: relinearise a state that moved more (m, m/s, rad); pseudoranges
+                             # are linear to 1e-7 m over metres, 0.1 put tst2019's p99 update at 190 ms
+  relinearize_skip: 10       # iSAM2: relinearisation check every N updates
   online_extra_updates: 0    # online: extra relinearisation passes per epoch
   covariance: true           # batch: per-epoch marginal covariances
   batch_rel_tol: 1.0e-5      # LM stop (relative cost decrease); 1e-10 for um-level agreement
   motion: auto               # auto | static | dynamic (zero-velocity factors when static)
   static_spread_m: 30.0      # auto: static when 68 % of WLS fixes lie within this of their median
-  zero_velocity_mps: 0.01
+  zero_velocity_mps: 0.01    # zero-velocity factor sigma (static drives and detected stops)
+  stationary_detection: true # moving drives: stops = Doppler speed below stationary_speed_mps ...
+  stationary_speed_mps: 0.2
+  stationary_min_s: 3.0      # ... for at least this long
   doppler: true              # GTSAM DopplerFactors when the observations carry Doppler
   doppler_sigma_mps: 0.2     # range-rate sigma (m/s)
-  heading_factor: true       # INS yaw: velocity across the heading is ~0 (non-holonomic + yaw)
-  heading_lateral_mps: 0.3
+  heading_factor: true       # use the INS yaw: attitude prior on the body pose
+  attitude_sigma_deg: [2.0, 2.0, 0.5]  # roll, pitch (level vehicle assumed), yaw
+  nonholonomic: true         # with a yaw: velocity across the heading is ~0
+  heading_lateral_mps: 0.3   # its sigma (m/s)
+  lever_arm_m: [0.0, 0.0, 0.0]  # GNSS antenna in the body frame (x fwd, y left, z up; m): the
+                             # graph estimates the body origin (e.g. the truth's IMU), not the antenna
 output:
   methods: [ls, ls-ef, wls-ef]
   truth_max_gap_s: 1.5       # truth is interpolated across gaps no longer than this (s)

@@ -85,6 +85,24 @@ class ObsData:
     def n_epochs(self) -> int:
         return int(self.epoch_time_ns.shape[0])
 
+    def epoch(self, e: int) -> ObsData:
+        """Epoch `e` alone, as a one-epoch ObsData (live replay)."""
+        rows = self.sat_epoch == e
+        return ObsData(
+            self.path,
+            self.header,
+            self.epoch_time_ns[e : e + 1].copy(),
+            self.epoch_flag[e : e + 1].copy(),
+            self.epoch_line[e : e + 1].copy(),
+            self.epoch_status[e : e + 1],
+            np.zeros(int(rows.sum()), dtype=np.int32),
+            self.sat_sys[rows],
+            self.sat_prn[rows],
+            self.sat_line[rows],
+            self.types,
+            self.values[rows],
+        )
+
     def column(self, obs_type: str) -> npt.NDArray[np.float64]:
         """One observation type for every row (NaN where absent)."""
         if obs_type not in self.types:

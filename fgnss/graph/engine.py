@@ -1,11 +1,15 @@
 """The drive graph: one set of per-epoch factors shared by the batch smoother (`fgo`), the
 online iSAM2 engine (`isam2`) and the fixed-lag smoother (`fixed-lag-ne`).
 
-States per epoch k: position x_k (ECEF Point3, m), velocity v_k (ECEF, m/s), one receiver
-clock per system a_k, b_k, ... (s) and a shared clock drift d_k (s/s). Factors: GTSAM
-PseudorangeFactors (the numpy model's weights, mask and delays, robust kernels per config),
-constant velocity with white-noise acceleration, clock random walk driven by the drift,
-drift random walk, and priors at the first epoch. Epochs without enough satellites are
+States per epoch k, in a local ENU frame (nav) anchored at the first fix (`ecef_T_nav`):
+the body pose p_k (Pose3), the motion state s_k (Vector6: nav position and velocity, m and
+m/s) tied to p_k's translation, the ECEF velocity v_k (Vector3) of the Doppler factors tied
+to s_k, one receiver clock per system a_k, b_k, ... (s) and a shared clock drift d_k (s/s).
+Factors: GTSAM PseudorangeFactorArms (the numpy model's weights, mask and delays, the
+antenna lever arm, robust kernels per config), DopplerFactors, constant velocity with
+white-noise acceleration, zero velocity at stationary epochs, the INS attitude as a prior on
+the pose and a non-holonomic constraint, clock random walk driven by the drift, drift random
+walk, and priors at the first epoch. Epochs without enough satellites are
 bridged by the motion model (status `bridged`); receiver clock jumps seen in the WLS clocks
 cut the clock link (status `clock_jump`).
 """
@@ -25,21 +29,21 @@ from fgnss.gnss.constants import CLIGHT_MPS
 from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, evaluate, finalize
 from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation
 from fgnss.gnss.observables import EpochBatch
+from fgnss.gnss.velocity import DopplerVelocity, doppler_velocity
 from fgnss.graph.factors import (
     EpochMeasurements,
+    attitude_prior,
     clock_factor,
     cv_factor,
     doppler_factors,
-    heading_factor,
-    jacobian_factor,
     key_clk,
-    key_dim,
     key_drift,
-    key_pos,
+    key_pose,
     key_state,
     key_vel,
+    nonholonomic_factor,
+    pose_tie_factor,
     pseudorange_factors,
-    tie_factor,
     velocity_tie_factor,
     zero_velocity_factor,
 )
@@ -66,7 +70,39 @@ class EpochInput:
     x0_ecef_m: FloatArray | None  # (3,) WLS position or None
     clock0_m: FloatArray | None  # (K,) WLS clocks or None
     stationary: bool = False  # add a zero-velocity factor
-    left_ecef: FloatArray | None = None  # INS yaw: the vehicle's left axis (unit, ECEF)
+    yaw_rad: float | None = None  # INS yaw (ENU, counter-clockwise from East)
+    v0_ecef_mps: FloatArray | None = None  # Doppler velocity: the batch modes' first guess
+
+
+@dataclass(frozen=True)
+class NavFrame:
+    """The drive graph's local ENU frame, anchored at `anchor_ecef_m` (the first fix)."""
+
+    anchor_ecef_m: FloatArray
+    ecef_r_nav: FloatArray  # (3, 3): nav (ENU) vectors to ECEF
+
+    @classmethod
+    def at(cls, x_ecef_m: FloatArray) -> NavFrame:
+        llh = ecef_to_geodetic(x_ecef_m[None])[0]
+        rot = np.asarray(enu_rotation(np.array([llh[0]]), np.array([llh[1]]))[0])
+        return cls(x_ecef_m.copy(), rot.T)
+
+    def to_nav(self, x_ecef_m: FloatArray) -> FloatArray:
+        return np.asarray(self.ecef_r_nav.T @ (x_ecef_m - self.anchor_ecef_m))
+
+    def to_ecef(self, x_nav_m: FloatArray) -> FloatArray:
+        return np.asarray(self.anchor_ecef_m + self.ecef_r_nav @ x_nav_m)
+
+    def ecef_t_nav(self) -> gtsam.Pose3:
+        return gtsam.Pose3(gtsam.Rot3(self.ecef_r_nav), gtsam.Point3(*self.anchor_ecef_m))
+
+
+def nav_r_body(yaw_rad: float | None) -> FloatArray:
+    """Body (x forward, y left, z up) to nav rotation of a level vehicle with this ENU yaw."""
+    if yaw_rad is None:
+        return np.eye(3)
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 @dataclass
@@ -91,6 +127,17 @@ class Fix:
     latency_s: float = 0.0
 
 
+@dataclass
+class State:
+    """One epoch's estimate in the builder's terms: nav position and velocity, clocks (s),
+    drift (s/s)."""
+
+    x_nav_m: FloatArray
+    v_nav_mps: FloatArray
+    clk_s: FloatArray
+    drift: float
+
+
 class DriveGraphBuilder:
     """Turns epochs, one at a time, into new factors and initial values (no optimisation)."""
 
@@ -108,10 +155,14 @@ class DriveGraphBuilder:
         self.n_clk = n_clk
         self.k = -1
         self.t_prev = 0.0
-        self.x = np.zeros(3)
+        self.frame: NavFrame | None = None
+        self.x = np.zeros(3)  # nav frame
         self.v = np.zeros(3)
         self.clk_s = np.zeros(n_clk)
         self.drift = 0.0
+        self.prev_stationary = False
+        self.lever_m = np.asarray(cfg.graph.lever_arm_m, dtype=float)
+        self.att_sigma_rad = np.radians(np.asarray(cfg.graph.attitude_sigma_deg, dtype=float))
         self.wls_clk: tuple[float, float] | None = None  # (t_s, WLS clock of system 0, m)
         self.wls_rate_mps = 0.0
         self.wls_rate_known = False
@@ -120,9 +171,43 @@ class DriveGraphBuilder:
     def started(self) -> bool:
         return self.k >= 0
 
-    def set_state(self, x: FloatArray, v: FloatArray, clk_s: FloatArray, drift: float) -> None:
+    def _arm_nav(self, yaw_rad: float | None) -> FloatArray:
+        """The antenna's offset from the body origin in the nav frame (zero without a yaw)."""
+        if yaw_rad is None:
+            return np.zeros(3)
+        return np.asarray(nav_r_body(yaw_rad) @ self.lever_m)
+
+    def set_state(self, st: State) -> None:
         """Replace the propagation state with the latest estimate (online modes)."""
-        self.x, self.v, self.clk_s, self.drift = x.copy(), v.copy(), clk_s.copy(), drift
+        self.x, self.v = st.x_nav_m.copy(), st.v_nav_mps.copy()
+        self.clk_s, self.drift = st.clk_s.copy(), st.drift
+
+    def read(self, values: gtsam.Values | gtsam.ISAM2, k: int) -> State:
+        """Epoch k's estimate from Values or (only its own keys) from an ISAM2."""
+        if isinstance(values, gtsam.ISAM2):
+            pose = values.calculateEstimatePose3(key_pose(k))
+            s = np.asarray(values.calculateEstimateVector(key_state(k)))
+            clk = [values.calculateEstimateDouble(key_clk(c, k)) for c in range(self.n_clk)]
+            drift = values.calculateEstimateDouble(key_drift(k))
+        else:
+            pose = values.atPose3(key_pose(k))
+            s = np.asarray(values.atVector(key_state(k)))
+            clk = [values.atDouble(key_clk(c, k)) for c in range(self.n_clk)]
+            drift = values.atDouble(key_drift(k))
+        return State(np.asarray(pose.translation()), s[3:], np.array(clk), float(drift))
+
+    def fix(self, st: State, k: int, t_s: float, status: str, latency_s: float = 0.0) -> Fix:
+        """The ECEF fix of a state."""
+        assert self.frame is not None
+        return Fix(
+            k,
+            t_s,
+            self.frame.to_ecef(st.x_nav_m),
+            self.frame.ecef_r_nav @ st.v_nav_mps,
+            st.clk_s * CLIGHT_MPS,
+            status,
+            latency_s,
+        )
 
     def _clock_jump(self, t_s: float, clock0_m: FloatArray | None) -> bool:
         """Whether the WLS clock stepped by more than `graph.clock_jump_m` from its last value
@@ -157,9 +242,11 @@ class DriveGraphBuilder:
         values = gtsam.Values()
         k = self.k + 1
         status = "ok"
+        dt = 0.0
         if k == 0:
             assert inp.x0_ecef_m is not None
-            self.x = inp.x0_ecef_m.copy()
+            self.frame = NavFrame.at(inp.x0_ecef_m)
+            self.x = -self._arm_nav(inp.yaw_rad)
             if inp.clock0_m is not None:
                 self.clk_s = np.nan_to_num(inp.clock0_m) / CLIGHT_MPS
             sig = np.r_[np.full(3, self.g.prior_pos_m), np.full(3, self.g.prior_vel_mps)]
@@ -183,17 +270,21 @@ class DriveGraphBuilder:
             )
             self._clock_jump(inp.t_s, inp.clock0_m)
         else:
+            assert self.frame is not None
             dt = max(inp.t_s - self.t_prev, 1e-3)
             # prediction, replaced by the WLS fix when there is one
             self.x = self.x + self.v * dt
             self.clk_s = self.clk_s + self.drift * dt
             jump = self._clock_jump(inp.t_s, inp.clock0_m)
             if inp.x0_ecef_m is not None and not self.predict_init:
-                self.x = inp.x0_ecef_m.copy()
+                self.x = self.frame.to_nav(inp.x0_ecef_m) - self._arm_nav(inp.yaw_rad)
+            if inp.v0_ecef_mps is not None and not self.predict_init:
+                self.v = self.frame.ecef_r_nav.T @ inp.v0_ecef_mps
             if jump and inp.clock0_m is not None:
                 self.clk_s = np.nan_to_num(inp.clock0_m) / CLIGHT_MPS
                 status = "clock_jump"
-            q = STATIC_ACCEL_PSD if inp.stationary else self.g.accel_psd_m2ps3
+            still = inp.stationary and self.prev_stationary
+            q = STATIC_ACCEL_PSD if still else self.g.accel_psd_m2ps3
             graph.add(cv_factor(k, dt, q))
             clk_sigma = JUMP_CLOCK_SIGMA_S / np.sqrt(dt) if jump else self.g.clock_rw_m / CLIGHT_MPS
             for c in range(self.n_clk):
@@ -208,44 +299,45 @@ class DriveGraphBuilder:
                     ),
                 )
             )
-        graph.add(tie_factor(k))
-        graph.add(velocity_tie_factor(k))
+        frame = self.frame
+        assert frame is not None
+        # the body pose: attitude from the INS yaw (level vehicle), the lever arm rotated by it
+        rot = nav_r_body(inp.yaw_rad)
+        lever = self.lever_m if inp.yaw_rad is not None else np.zeros(3)
+        # the tie's linearisation point: the model's evaluation point when there is one (the
+        # same in batch and online), else the prediction
+        t_lin = self.x
+        if inp.meas is not None and inp.meas.x_eval_ecef_m is not None:
+            t_lin = frame.to_nav(inp.meas.x_eval_ecef_m) - rot @ lever
+        graph.add(attitude_prior(k, rot, self.att_sigma_rad))
+        graph.add(pose_tie_factor(k, rot, t_lin))
+        graph.add(velocity_tie_factor(k, frame.ecef_r_nav))
         if k > 0 and status != "clock_jump" and inp.meas is not None and self.g.doppler:
             doppler_factors(graph, inp.meas, k, dt, self.g.doppler_sigma_mps, self.kernel)
         if inp.stationary:
             graph.add(zero_velocity_factor(k, self.g.zero_velocity_mps))
-        elif inp.left_ecef is not None:
-            graph.add(heading_factor(k, inp.left_ecef, self.g.heading_lateral_mps))
+        elif inp.yaw_rad is not None and self.g.nonholonomic:
+            graph.add(nonholonomic_factor(k, inp.yaw_rad, self.g.heading_lateral_mps))
         n_meas = 0
         if inp.meas is not None:
-            pseudorange_factors(graph, inp.meas, k, self.kernel, robust_mask)
+            arm = (lever, frame.ecef_t_nav())
+            pseudorange_factors(graph, inp.meas, k, self.kernel, robust_mask, arm)
             n_meas = len(inp.meas.pr_m)
         n_sys = 0 if inp.meas is None else len(np.unique(inp.meas.sys_index))
         if n_meas < 3 + max(n_sys, 1):
             status = "bridged"
-        values.insert(key_pos(k), gtsam.Point3(*self.x))
+        values.insert(key_pose(k), gtsam.Pose3(gtsam.Rot3(rot), gtsam.Point3(*self.x)))
         values.insert(key_state(k), np.r_[self.x, self.v])
-        values.insert(key_vel(k), self.v.copy())
+        values.insert(key_vel(k), frame.ecef_r_nav @ self.v)
         for c in range(self.n_clk):
             values.insert(key_clk(c, k), float(self.clk_s[c]))
         values.insert(key_drift(k), float(self.drift))
-        keys = [key_pos(k), key_state(k), key_vel(k), key_drift(k)] + [
+        keys = [key_pose(k), key_state(k), key_vel(k), key_drift(k)] + [
             key_clk(c, k) for c in range(self.n_clk)
         ]
         self.k, self.t_prev = k, inp.t_s
+        self.prev_stationary = inp.stationary
         return EpochUpdate(graph, values, keys, status, n_meas)
-
-
-def read_state(
-    values: gtsam.Values, k: int, n_clk: int
-) -> tuple[FloatArray, FloatArray, FloatArray, float]:
-    """(x_ecef_m, v_ecef_mps, clocks_s, drift) of epoch k."""
-    return (
-        np.asarray(values.atPoint3(key_pos(k))),
-        np.asarray(values.atVector(key_state(k)))[3:],
-        np.array([values.atDouble(key_clk(c, k)) for c in range(n_clk)]),
-        float(values.atDouble(key_drift(k))),
-    )
 
 
 @dataclass
@@ -266,19 +358,26 @@ def drive_inputs(
     var_scale: FloatArray | None = None,
     gated: BoolArray | None = None,
     yaw_rad: FloatArray | None = None,
+    last_fix_m: FloatArray | None = None,
 ) -> DriveInputs:
     """Measurements of every epoch, evaluated at the WLS fix `ref` (or, without one, at the
-    last fix: the elevation mask and delays hardly move over an outage). Under
-    `gating.policy: robust` only the `gated` pseudoranges get the kernel unless
+    last fix: the elevation mask and delays hardly move over an outage; `last_fix_m` =
+    (x, y, z, clocks) in m is the last fix before this batch, for live epoch-by-epoch use).
+    Under `gating.policy: robust` only the `gated` pseudoranges get the kernel unless
     `graph.robust_all`."""
     t0 = int(batch.t_ns[0])
     ok = ref.status == "ok"
     # the model is evaluated at each epoch's WLS fix, or the last one before it
     last = np.where(ok, np.arange(batch.n_epochs), -1)
     last = np.maximum.accumulate(last)
-    have = (last >= 0) & np.array([not s for s in batch.epoch_status])
+    fixes = np.concatenate([ref.x_ecef_m, np.nan_to_num(ref.clock_m)], axis=1)
+    if last_fix_m is not None:  # row -1: the fix before the batch
+        fixes = np.vstack([fixes, last_fix_m[None]])
+    have = (last >= (-1 if last_fix_m is not None else 0)) & np.array(
+        [not s for s in batch.epoch_status]
+    )
     idx = np.flatnonzero(have)
-    x_eval = np.concatenate([ref.x_ecef_m, np.nan_to_num(ref.clock_m)], axis=1)[last[idx]]
+    x_eval = fixes[last[idx]]
     ev = evaluate(
         batch,
         idx,
@@ -304,20 +403,22 @@ def drive_inputs(
                 batch.v_sv_ecef_mps[e, sl],
                 x_eval[j, :3].copy(),
             )
-    static = is_static(ref, cfg)
-    left = None if yaw_rad is None else _left_axes_ecef(ref, yaw_rad)
+    vel = doppler_velocity(batch, ref.x_ecef_m, ok)
+    stationary = stationary_epochs(batch, ref, cfg, vel)
     out: list[EpochInput] = []
     masks: list[BoolArray | None] = []
     for e in range(batch.n_epochs):
         meas = meas_of.get(e)
+        yaw = None if yaw_rad is None or not np.isfinite(yaw_rad[e]) else float(yaw_rad[e])
         out.append(
             EpochInput(
                 (int(batch.t_ns[e]) - t0) * 1e-9,
                 meas,
                 ref.x_ecef_m[e].copy() if ok[e] else None,
                 ref.clock_m[e].copy() if ok[e] else None,
-                static,
-                None if left is None or not np.all(np.isfinite(left[e])) else left[e],
+                bool(stationary[e]),
+                yaw,
+                vel.v_ecef_mps[e].copy() if np.all(np.isfinite(vel.v_ecef_mps[e])) else None,
             )
         )
         mask = None  # None: the kernel on all
@@ -331,16 +432,6 @@ def _enu_rotation_at(x_ecef_m: FloatArray) -> FloatArray:
     """ECEF -> ENU rotation at the median of the fixes `x_ecef_m` (N, 3)."""
     llh = ecef_to_geodetic(np.median(x_ecef_m, axis=0)[None])[0]
     return np.asarray(enu_rotation(np.array([llh[0]]), np.array([llh[1]]))[0])
-
-
-def _left_axes_ecef(ref: EpochSolutions, yaw_rad: FloatArray) -> FloatArray:
-    """(E, 3) the vehicle's left axis in ECEF from the ENU yaw, at the drive's median fix."""
-    x = ref.x_ecef_m[ref.status == "ok"]
-    if len(x) == 0:
-        return np.full((len(yaw_rad), 3), np.nan)
-    rot = _enu_rotation_at(x)
-    left_enu = np.stack([-np.sin(yaw_rad), np.cos(yaw_rad), np.zeros_like(yaw_rad)], axis=1)
-    return np.asarray(left_enu @ rot)
 
 
 YAW_CHECK_MIN_SPEED_MPS = 2.0
@@ -374,6 +465,37 @@ def check_yaw_convention(run: GraphRun, yaw_rad: FloatArray) -> str:
     if alt <= YAW_CHECK_MAX_DEG:
         return f"median {err:.0f} deg off; as a heading from north it fits ({alt:.0f} deg)"
     return f"median {err:.0f} deg off the course"
+
+
+def stationary_epochs(
+    batch: EpochBatch, ref: EpochSolutions, cfg: Config, vel: DopplerVelocity | None = None
+) -> BoolArray:
+    """Per epoch, whether the receiver stands still: every epoch of a static drive
+    (`is_static`), else epochs whose Doppler speed stays below `graph.stationary_speed_mps`
+    for at least `graph.stationary_min_s` (a car at a light or a stop)."""
+    n = batch.n_epochs
+    if is_static(ref, cfg):
+        return np.ones(n, bool)
+    if not cfg.graph.stationary_detection:
+        return np.zeros(n, bool)
+    if vel is None:
+        vel = doppler_velocity(batch, ref.x_ecef_m, ref.status == "ok")
+    slow = np.linalg.norm(vel.v_ecef_mps, axis=1) < cfg.graph.stationary_speed_mps
+    slow &= vel.n_used >= 5
+    t_s = (batch.t_ns - batch.t_ns[0]) * 1e-9
+    out = np.zeros(n, bool)
+    e = 0
+    while e < n:  # runs of slow epochs long enough
+        if not slow[e]:
+            e += 1
+            continue
+        f = e
+        while f + 1 < n and slow[f + 1]:
+            f += 1
+        if t_s[f] - t_s[e] >= cfg.graph.stationary_min_s:
+            out[e : f + 1] = True
+        e = f + 1
+    return out
 
 
 def is_static(ref: EpochSolutions, cfg: Config) -> bool:
@@ -410,36 +532,32 @@ def _empty(n_ep: int, n_clk: int) -> GraphRun:
     )
 
 
-def _store(run: GraphRun, e: int, values: gtsam.Values, k: int, n_clk: int) -> None:
-    x, v, c, _ = read_state(values, k, n_clk)
-    run.x_m[e] = np.concatenate([x, c * CLIGHT_MPS])
-    run.v_ecef_mps[e] = v
+def _store(run: GraphRun, e: int, fix: Fix) -> None:
+    run.x_m[e] = np.concatenate([fix.x_ecef_m, fix.clock_m])
+    run.v_ecef_mps[e] = fix.v_ecef_mps
 
 
-def metric_clocks(lin: gtsam.GaussianFactorGraph) -> gtsam.GaussianFactorGraph:
-    """The linearised graph with clock and drift columns in m (and m/s) instead of s, so
-    that Cholesky (which GTSAM's Marginals uses) sees O(1) entries; positions unchanged."""
-    out = gtsam.GaussianFactorGraph()
-    for i in range(lin.size()):
-        jf = gtsam.JacobianFactor(lin.at(i))
-        a, b = jf.jacobian()
-        terms: list[tuple[int, FloatArray]] = []
-        col = 0
-        for key in jf.keys():  # noqa: SIM118 (a gtsam KeyVector)
-            dim = key_dim(key)
-            blk = a[:, col : col + dim]
-            terms.append((key, blk / CLIGHT_MPS if dim == 1 else blk))
-            col += dim
-        out.add(jacobian_factor(terms, b))
-    return out
+def chrono_ordering(keys: list[int]) -> gtsam.Ordering:
+    """Eliminate epoch by epoch (`keys` in time order): a drive graph is a chain, and this
+    keeps the fill-in to one epoch's states (LM on tst2019: 3.8 s vs 8.3 s with COLAMD)."""
+    order = gtsam.Ordering()
+    for key in keys:
+        order.push_back(key)
+    return order
 
 
 def optimize(
-    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, rel_tol: float
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    rel_tol: float,
+    ordering: gtsam.Ordering | None = None,
 ) -> gtsam.Values:
     """Levenberg-Marquardt with QR (see LINEAR_SOLVER) until the cost falls by less than
     the fraction `rel_tol` (robust kernels make the tail slow: 1e-5 gets cm, 1e-10 um)."""
     params = gtsam.LevenbergMarquardtParams()
+    params.setlambdaInitial(1e-9)  # the WLS start is close: begin as Gauss-Newton (-20 %)
+    if ordering is not None:
+        params.setOrdering(ordering)
     params.setMaxIterations(1000)  # the tolerance decides; robust tails are slow
     params.setRelativeErrorTol(rel_tol)
     params.setLinearSolverType(LINEAR_SOLVER)
@@ -449,6 +567,8 @@ def optimize(
         gn.setLinearSolverType(LINEAR_SOLVER)
         gn.setRelativeErrorTol(rel_tol)
         gn.setMaxIterations(50)
+        if ordering is not None:
+            gn.setOrdering(ordering)
         result = gtsam.GaussNewtonOptimizer(graph, result, gn).optimize()
     return result
 
@@ -464,10 +584,12 @@ def solve_batch_graph(inputs: DriveInputs, cfg: Config, n_clk: int, gnc: bool = 
     values = gtsam.Values()
     rows: dict[int, int] = {}
     inliers: list[int] = []
+    keys: list[int] = []
     for e, (inp, mask) in enumerate(zip(inputs.epochs, inputs.robust_masks, strict=True)):
         up = builder.add(inp, mask)
         if up is None:
             continue
+        keys += up.keys
         n0 = graph.size()
         inliers += range(n0, n0 + up.graph.size() - up.n_pr)
         graph.push_back(up.graph)
@@ -479,6 +601,7 @@ def solve_batch_graph(inputs: DriveInputs, cfg: Config, n_clk: int, gnc: bool = 
     if gnc:
         lm = gtsam.LevenbergMarquardtParams()
         lm.setLinearSolverType(LINEAR_SOLVER)
+        lm.setOrdering(chrono_ordering(keys))
         params = gtsam.GncLMParams(lm)
         params.setLossType(gtsam.GncLossType.TLS)
         params.setAllowNonNoiseModelFactors(True)
@@ -487,19 +610,23 @@ def solve_batch_graph(inputs: DriveInputs, cfg: Config, n_clk: int, gnc: bool = 
         opt.setInlierCostThresholdsAtProbability(0.99)
         result = opt.optimize()
     else:
-        result = optimize(graph, values, cfg.graph.batch_rel_tol)
+        result = optimize(graph, values, cfg.graph.batch_rel_tol, chrono_ordering(keys))
     for k, e in rows.items():
-        _store(run, e, result, k, n_clk)
+        _store(run, e, builder.fix(builder.read(result, k), k, 0.0, ""))
     if cfg.graph.covariance:
         failed = 0
-        try:
-            marg = gtsam.Marginals(metric_clocks(graph.linearize(result)), result)
+        try:  # QR elimination in time order (Cholesky loses the positions next to clocks in s)
+            tree = graph.linearize(result).eliminateMultifrontal(
+                chrono_ordering(keys), gtsam.EliminateQR
+            )
         except RuntimeError:
             failed = len(rows)
         else:
             for k, e in rows.items():
                 try:
-                    run.cov_ecef_m2[e] = marg.marginalCovariance(key_pos(k))
+                    c_nav = tree.marginalCovariance(key_state(k))[:3, :3]
+                    r = builder.frame.ecef_r_nav if builder.frame is not None else np.eye(3)
+                    run.cov_ecef_m2[e] = r @ c_nav @ r.T
                 except RuntimeError:
                     failed += 1
         if failed:
@@ -517,6 +644,7 @@ class OnlineEngine:
     def __init__(self, cfg: Config, n_clk: int, mode: str = "isam2") -> None:
         self.cfg, self.n_clk, self.mode = cfg, n_clk, mode
         self.builder = DriveGraphBuilder(cfg, n_clk, predict_init=True)
+        self.keys: list[int] = []  # iSAM2: every state key in time order (smoothed())
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(cfg.graph.relinearize_threshold)
         params.relinearizeSkip = cfg.graph.relinearize_skip
@@ -537,15 +665,12 @@ class OnlineEngine:
             return None
         k = self.builder.k
         if self.isam is not None:
+            self.keys += up.keys
             self.isam.update(up.graph, up.values)
             for _ in range(self.cfg.graph.online_extra_updates):
                 self.isam.update()
             # only this epoch's states: the full estimate grows with the drive
-            isam = self.isam
-            x = np.asarray(isam.calculateEstimatePoint3(key_pos(k)))
-            v = np.asarray(isam.calculateEstimateVector(key_state(k)))[3:]
-            c = np.array([isam.calculateEstimateDouble(key_clk(i, k)) for i in range(self.n_clk)])
-            d = float(isam.calculateEstimateDouble(key_drift(k)))
+            st = self.builder.read(self.isam, k)
         else:
             assert self.lag is not None
             stamps = gtsam.FixedLagSmootherKeyTimestampMap()
@@ -554,9 +679,9 @@ class OnlineEngine:
             self.lag.update(up.graph, up.values, stamps)
             for _ in range(self.cfg.graph.online_extra_updates):
                 self.lag.update()
-            x, v, c, d = read_state(self.lag.calculateEstimate(), k, self.n_clk)
-        self.builder.set_state(x, v, c, d)
-        return Fix(k, inp.t_s, x, v, c * CLIGHT_MPS, up.status, time.perf_counter() - t0)
+            st = self.builder.read(self.lag.calculateEstimate(), k)
+        self.builder.set_state(st)
+        return self.builder.fix(st, k, inp.t_s, up.status, time.perf_counter() - t0)
 
     def smoothed(self) -> gtsam.Values:
         """The smoothed estimate of all states kept. iSAM2 relinearises only variables that
@@ -568,6 +693,7 @@ class OnlineEngine:
                 self.isam.getFactorsUnsafe(),
                 self.isam.calculateEstimate(),
                 self.cfg.graph.batch_rel_tol,
+                chrono_ordering(self.keys),
             )
         assert self.lag is not None
         return self.lag.calculateEstimate()
@@ -593,8 +719,8 @@ def solve_online(inputs: DriveInputs, cfg: Config, n_clk: int, mode: str) -> Gra
         est = eng.smoothed()
         run.smoothed_x_m = np.full_like(run.x_m, np.nan)
         for k, e in rows.items():
-            x, _, c, _ = read_state(est, k, n_clk)
-            run.smoothed_x_m[e] = np.concatenate([x, c * CLIGHT_MPS])
+            fix = eng.builder.fix(eng.builder.read(est, k), k, 0.0, "")
+            run.smoothed_x_m[e] = np.concatenate([fix.x_ecef_m, fix.clock_m])
     return run
 
 

@@ -17,7 +17,14 @@ FloatArray = npt.NDArray[np.float64]
 
 
 def key_pos(k: int) -> int:
+    """Point3 antenna position (ECEF m): the single-epoch graphs' PseudorangeFactor key."""
     return int(gtsam.symbol("x", k))
+
+
+def key_pose(k: int) -> int:
+    """Pose3 of the body in the drive's local ENU frame (nav, anchored at the first fix):
+    the drive graphs' PseudorangeFactorArm key."""
+    return int(gtsam.symbol("p", k))
 
 
 def key_drift(k: int) -> int:
@@ -106,18 +113,28 @@ def pseudorange_factors(
     k: int,
     kernel: str | None,
     robust_mask: npt.NDArray[np.bool_] | None = None,
+    arm: tuple[FloatArray, gtsam.Pose3] | None = None,
 ) -> None:
-    """Add one PseudorangeFactor per measurement (clock keys in s); `kernel` (an M-estimator
-    name) wraps the noise of the measurements where `robust_mask` is true (all if None)."""
+    """Add one pseudorange factor per measurement (clock keys in s); `kernel` (an M-estimator
+    name) wraps the noise of the measurements where `robust_mask` is true (all if None).
+    Without `arm`: PseudorangeFactor on the ECEF antenna position x_k. With `arm` = (lever
+    arm in the body frame (m), ecef_T_nav): PseudorangeFactorArm on the body pose p_k."""
     for j, (pr, sv, si, sg) in enumerate(
         zip(m.pr_m, m.sat_ecef_m, m.sys_index, m.sigma_m, strict=True)
     ):
         noise: gtsam.noiseModel.Base = gtsam.noiseModel.Isotropic.Sigma(1, float(sg))
         if kernel is not None and (robust_mask is None or robust_mask[j]):
             noise = robust(kernel, noise)
-        graph.add(
-            gtsam.PseudorangeFactor(key_pos(k), key_clk(int(si), k), float(pr), sv, 0.0, noise)
-        )
+        ck = key_clk(int(si), k)
+        if arm is None:
+            graph.add(gtsam.PseudorangeFactor(key_pos(k), ck, float(pr), sv, 0.0, noise))
+        else:
+            lever, ecef_t_nav = arm
+            graph.add(
+                gtsam.PseudorangeFactorArm(
+                    key_pose(k), ck, float(pr), sv, lever, ecef_t_nav, 0.0, noise
+                )
+            )
 
 
 def key_vel(k: int) -> int:
@@ -126,13 +143,13 @@ def key_vel(k: int) -> int:
 
 
 def key_state(k: int) -> int:
-    """Vector6 (position ECEF m, velocity ECEF m/s) carrying the motion model."""
+    """Vector6 (position ENU m, velocity ENU m/s, nav frame) carrying the motion model."""
     return int(gtsam.symbol("s", k))
 
 
 def key_dim(key: int) -> int:
-    """Tangent dimension of one of our keys: x -> 3, s -> 6, clocks and drift -> 1."""
-    return {"x": 3, "v": 3, "s": 6}.get(chr(gtsam.Symbol(key).chr()), 1)
+    """Tangent dimension of one of our keys: x, v -> 3; s, p -> 6; clocks and drift -> 1."""
+    return {"x": 3, "v": 3, "s": 6, "p": 6}.get(chr(gtsam.Symbol(key).chr()), 1)
 
 
 def jacobian_factor(terms: list[tuple[int, FloatArray]], b: FloatArray) -> gtsam.JacobianFactor:
@@ -150,16 +167,12 @@ def linear_factor(
     """The linear residual sqrt_info @ sum(A_i x_i) (zero mean) as a C++ nonlinear factor, so
     that no Python callback runs inside GTSAM's (multi-threaded) linearisation."""
     lp = gtsam.Values()
-    for key, _ in terms:
+    for key, _ in terms:  # vector and scalar keys only (their linearisation is exact)
         dim = key_dim(key)
-        if dim == 3 and chr(gtsam.Symbol(key).chr()) == "x":
-            lp.insert(key, gtsam.Point3(0.0, 0.0, 0.0))
-        elif dim == 3:
-            lp.insert(key, np.zeros(3))
-        elif dim == 6:
-            lp.insert(key, np.zeros(6))
-        else:
+        if dim == 1:
             lp.insert(key, 0.0)
+        else:
+            lp.insert(key, np.zeros(dim))
     jf = jacobian_factor([(k, sqrt_info @ a) for k, a in terms], np.zeros(sqrt_info.shape[0]))
     return gtsam.LinearContainerFactor(jf, lp)
 
@@ -183,15 +196,38 @@ def cv_factor(k: int, dt: float, q_acc: float) -> gtsam.LinearContainerFactor:
     return linear_factor([(key_state(k - 1), -f), (key_state(k), np.eye(6))], _sqrt_info(q))
 
 
-def tie_factor(k: int, sigma_m: float = 1e-3) -> gtsam.LinearContainerFactor:
-    """x_k (the pseudorange factors' Point3) equals the position part of s_k."""
-    a = np.hstack([np.eye(3), np.zeros((3, 3))])
-    return linear_factor([(key_pos(k), np.eye(3)), (key_state(k), -a)], np.eye(3) / sigma_m)
+def pose_tie_factor(
+    k: int, nav_r_body: FloatArray, t_nav_m: FloatArray, sigma_m: float = 1e-3
+) -> gtsam.LinearContainerFactor:
+    """The translation of p_k (Pose3, nav frame) equals the position part of s_k.
+
+    GTSAM moves a pose's translation along its body axes (t + R dv), so the factor is
+    linearised at the pose (nav_r_body, t_nav_m): exact while the rotation stays at
+    nav_r_body, which the attitude prior holds it to (the error is the rotation change times
+    the distance from t_nav_m; both are small: sub-mrad times metres)."""
+    lp = gtsam.Values()
+    lp.insert(key_pose(k), gtsam.Pose3(gtsam.Rot3(nav_r_body), gtsam.Point3(*t_nav_m)))
+    lp.insert(key_state(k), np.r_[t_nav_m, np.zeros(3)])
+    a_pose = np.hstack([np.zeros((3, 3)), nav_r_body])  # Pose3 tangent: (rotation, translation)
+    a_state = -np.hstack([np.eye(3), np.zeros((3, 3))])
+    w = np.eye(3) / sigma_m
+    jf = jacobian_factor([(key_pose(k), w @ a_pose), (key_state(k), w @ a_state)], np.zeros(3))
+    return gtsam.LinearContainerFactor(jf, lp)
 
 
-def velocity_tie_factor(k: int, sigma_mps: float = 1e-3) -> gtsam.LinearContainerFactor:
-    """v_k (the Doppler factors' Vector3) equals the velocity part of s_k."""
-    a = np.hstack([np.zeros((3, 3)), np.eye(3)])
+def attitude_prior(k: int, nav_r_body: FloatArray, sigma_rad: FloatArray) -> gtsam.NonlinearFactor:
+    """The INS attitude (roll, pitch, yaw sigmas in rad) as a prior on p_k's rotation."""
+    return gtsam.PoseRotationPrior3D(
+        key_pose(k), gtsam.Rot3(nav_r_body), gtsam.noiseModel.Diagonal.Sigmas(sigma_rad)
+    )
+
+
+def velocity_tie_factor(
+    k: int, ecef_r_nav: FloatArray, sigma_mps: float = 1e-3
+) -> gtsam.LinearContainerFactor:
+    """v_k (the Doppler factors' ECEF Vector3) equals the nav-frame velocity part of s_k
+    rotated to ECEF."""
+    a = np.hstack([np.zeros((3, 3)), ecef_r_nav])
     return linear_factor([(key_vel(k), np.eye(3)), (key_state(k), -a)], np.eye(3) / sigma_mps)
 
 
@@ -248,11 +284,11 @@ def zero_velocity_factor(k: int, sigma_mps: float) -> gtsam.LinearContainerFacto
     return linear_factor([(key_state(k), a)], np.eye(3) / sigma_mps)
 
 
-def heading_factor(k: int, left_ecef: FloatArray, sigma_mps: float) -> gtsam.LinearContainerFactor:
-    """The INS yaw as a linear constraint: the velocity along the vehicle's left axis
-    (`left_ecef`, unit, ECEF) is ~0 (a car does not slide sideways)."""
-    a = np.hstack([np.zeros((1, 3)), left_ecef.reshape(1, 3)])
-    return linear_factor([(key_state(k), a)], np.eye(1) / sigma_mps)
+def nonholonomic_factor(k: int, yaw_rad: float, sigma_mps: float) -> gtsam.LinearContainerFactor:
+    """The non-holonomic constraint with the INS yaw (ENU, counter-clockwise from East): the
+    nav-frame velocity along the vehicle's left axis is ~0 (a car does not slide sideways)."""
+    left = np.array([[0.0, 0.0, 0.0, -np.sin(yaw_rad), np.cos(yaw_rad), 0.0]])
+    return linear_factor([(key_state(k), left)], np.eye(1) / sigma_mps)
 
 
 def clock_factor(sys_index: int, k: int, dt: float, sigma_s: float) -> gtsam.LinearContainerFactor:

@@ -221,23 +221,12 @@ def read_ubx(path: str | Path) -> UbxLog:
     t_last = 0
     for cls, mid, pl, off in iter_frames(data, stats):
         if cls == 0x02 and mid == 0x15 and len(pl) >= 16:  # RXM-RAWX
-            stats.by_type["RXM-RAWX"] += 1
-            tow = float(np.frombuffer(pl[:8], "<f8")[0])
-            week = pl[8] | (pl[9] << 8)
-            n_meas = pl[11]
-            if len(pl) < 16 + 32 * n_meas:
-                stats.bad_length += 1
-                continue
-            meas = np.frombuffer(pl[16 : 16 + 32 * n_meas], dtype=RAWX_MEAS)
-            t_ns = (week * SECONDS_PER_WEEK) * NS_PER_S + round(tow * NS_PER_S)
-            epochs.append((t_ns, meas, pl[12]))
-            week_hint, t_last = week, t_ns
+            ep = _rawx_epoch(pl, stats)
+            if ep is not None:
+                epochs.append(ep)
+                week_hint, t_last = ep[0] // (SECONDS_PER_WEEK * NS_PER_S), ep[0]
         elif cls == 0x02 and mid == 0x13 and len(pl) >= 8:  # RXM-SFRBX
-            stats.by_type["RXM-SFRBX"] += 1
-            nw = pl[4]
-            words = np.frombuffer(pl[8 : 8 + 4 * nw], "<u4").tolist()
-            if week_hint:
-                dec.add(pl[0], pl[1], pl[2], pl[3], words, week_hint, t_last)
+            _sfrbx(pl, stats, dec, week_hint, t_last)
         elif cls == 0x01 and mid == 0x35:  # NAV-SAT
             stats.by_type["NAV-SAT"] += 1
             itow = int.from_bytes(pl[0:4], "little")
@@ -312,6 +301,77 @@ def read_ubx(path: str | Path) -> UbxLog:
     if dec.rejected:
         nav.warnings.append(f"{p}: SFRBX words rejected: {dict(dec.rejected)}")
     return UbxLog(p, obs, nav, stats, nav_sat, pvt, receiver, resets)
+
+
+def _rawx_epoch(pl: bytes, stats: UbxStats) -> tuple[int, npt.NDArray[Any], int] | None:
+    """(t_ns GPST, measurements, recStat) of an RXM-RAWX payload; None when its length is
+    short of its own measurement count."""
+    stats.by_type["RXM-RAWX"] += 1
+    tow = float(np.frombuffer(pl[:8], "<f8")[0])
+    week = pl[8] | (pl[9] << 8)
+    n_meas = pl[11]
+    if len(pl) < 16 + 32 * n_meas:
+        stats.bad_length += 1
+        return None
+    meas = np.frombuffer(pl[16 : 16 + 32 * n_meas], dtype=RAWX_MEAS)
+    return (week * SECONDS_PER_WEEK) * NS_PER_S + round(tow * NS_PER_S), meas, pl[12]
+
+
+def _sfrbx(pl: bytes, stats: UbxStats, dec: NavDecoder, week_hint: int, t_last_ns: int) -> None:
+    """Hand an RXM-SFRBX payload to the navigation-message decoder (once a RAWX gave the
+    week)."""
+    stats.by_type["RXM-SFRBX"] += 1
+    nw = pl[4]
+    words = np.frombuffer(pl[8 : 8 + 4 * nw], "<u4").tolist()
+    if week_hint:
+        dec.add(pl[0], pl[1], pl[2], pl[3], words, week_hint, t_last_ns)
+
+
+class UbxStream:
+    """Incremental UBX decoding for live sources (a TCP socket, a serial port): `feed()`
+    bytes as they arrive and get each RXM-RAWX epoch as a one-epoch ObsData; `nav()` holds
+    the ephemerides decoded from RXM-SFRBX so far."""
+
+    def __init__(self, name: str = "stream") -> None:
+        self.path = Path(name)
+        self.stats = UbxStats()
+        self.dec = NavDecoder()
+        self.buf = b""
+        self.week = 0
+        self.t_last_ns = 0
+        self._nav: tuple[int, NavData] | None = None
+
+    def feed(self, chunk: bytes) -> list[ObsData]:
+        data = self.buf + chunk
+        scratch = UbxStats()  # a frame cut by the chunk's end is not an error here
+        out: list[ObsData] = []
+        end = 0
+        for cls, mid, pl, off in iter_frames(data, scratch):
+            end = off + 8 + len(pl)
+            self.stats.frames += 1
+            if cls == 0x02 and mid == 0x15 and len(pl) >= 16:
+                ep = _rawx_epoch(pl, self.stats)
+                if ep is not None:
+                    self.week, self.t_last_ns = ep[0] // (SECONDS_PER_WEEK * NS_PER_S), ep[0]
+                    obs, _ = _obs_from_rawx(self.path, [ep])
+                    if obs is not None:
+                        out.append(obs)
+            elif cls == 0x02 and mid == 0x13 and len(pl) >= 8:
+                _sfrbx(pl, self.stats, self.dec, self.week, self.t_last_ns)
+        tail = data[end:]
+        k = tail.find(SYNC)  # keep a frame still arriving, drop bytes before it
+        if k < 0:  # a sync pair may be cut by the chunk's end
+            k = len(tail) - 1 if tail.endswith(SYNC[:1]) else len(tail)
+        self.buf = tail[k:] if len(tail) - k < MAX_PAYLOAD + 8 else b""
+        self.stats.other_bytes += scratch.other_bytes
+        return out
+
+    def nav(self) -> NavData:
+        """Ephemerides decoded so far (rebuilt only when new ones arrived)."""
+        n = len(self.dec.kepler) + len(self.dec.glonass)
+        if self._nav is None or self._nav[0] != n:
+            self._nav = (n, _nav_from_decoder(self.dec, self.path))
+        return self._nav[1]
 
 
 def _text(v: Any) -> str:

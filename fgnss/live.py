@@ -1,0 +1,182 @@
+"""Online positioning one epoch at a time (no file I/O): the Python API a ROS node or any
+live source drives, and what `fgnss live` runs on a replayed file or a TCP UBX stream.
+
+Each `step()` takes one epoch of observations (and, for the gated methods, that epoch's
+LiDAR obstacles and INS yaw) and returns its causal fix from the same stages the batch
+pipeline uses: signal selection and satellite states, the WLS fix that linearises the
+graph, the NLOS gate, and the online engine (iSAM2 or fixed-lag)."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from fgnss.config import Config
+from fgnss.errors import ConfigError, FgnssError
+from fgnss.gating.gate import EpochObstacles, apply_policy, label_epochs
+from fgnss.gnss.ephemeris_types import NavData
+from fgnss.gnss.epoch_solvers import solve_epochs
+from fgnss.gnss.frames import ecef_to_geodetic
+from fgnss.gnss.observables import prepare_epochs
+from fgnss.gnss.rinex import ObsData
+from fgnss.gnss.time import week_tow
+from fgnss.gnss.velocity import doppler_velocity
+from fgnss.graph.engine import OnlineEngine, drive_inputs
+
+FloatArray = npt.NDArray[np.float64]
+
+ONLINE_MODES = {"isam2": "isam2", "fixed-lag": "fixed-lag"}
+
+
+@dataclass
+class LiveFix:
+    """One epoch's causal fix (NaN position when there is none yet)."""
+
+    t_ns: int
+    x_ecef_m: FloatArray
+    llh: FloatArray  # lat_deg, lon_deg, h_m
+    status: str
+    n_sat: int
+    latency_s: float
+
+
+class LivePositioner:
+    """Online positioning, one epoch per `step()`; `mode` is `isam2` or `fixed-lag`."""
+
+    def __init__(self, cfg: Config, mode: str = "isam2") -> None:
+        from fgnss.pipeline import GRAPH_REF, epoch_methods
+
+        if mode not in ONLINE_MODES:
+            raise ConfigError(f"unknown online mode {mode!r}: {' | '.join(ONLINE_MODES)}")
+        self.cfg, self.mode = cfg, ONLINE_MODES[mode]
+        self.opts = epoch_methods(cfg)[GRAPH_REF]
+        self.engine: OnlineEngine | None = None
+        self.t0_ns: int | None = None
+        self.slow_since_ns: int | None = None
+        self.last_fix_m: FloatArray | None = None  # the last WLS fix: x, y, z, clocks (m)
+
+    def _stationary(self, t_ns: int, speed_mps: float) -> bool:
+        """Causal stop detection: Doppler speed below `graph.stationary_speed_mps` for at
+        least `graph.stationary_min_s` (the batch modes also mark a stop's first seconds)."""
+        g = self.cfg.graph
+        if g.motion == "static":
+            return True
+        if g.motion == "dynamic" and not g.stationary_detection:
+            return False
+        if not (g.stationary_detection and speed_mps < g.stationary_speed_mps):
+            self.slow_since_ns = None
+            return False
+        if self.slow_since_ns is None:
+            self.slow_since_ns = t_ns
+        return (t_ns - self.slow_since_ns) * 1e-9 >= g.stationary_min_s
+
+    def step(self, obs: ObsData, nav: NavData, obstacles: EpochObstacles | None = None) -> LiveFix:
+        """The causal fix of the one epoch in `obs` (an epoch that cannot be used becomes a
+        status, never an exception). With `obstacles`, its pseudoranges are gated per
+        `gating.policy` and its yaw enters the heading factors."""
+        t_start = time.perf_counter()
+        t_ns = int(obs.epoch_time_ns[0])
+        nan3 = np.full(3, np.nan)
+        try:
+            batch = prepare_epochs(obs, nav, self.cfg.gnss)
+        except FgnssError:  # e.g. no ephemeris decoded yet on a fresh stream
+            return LiveFix(t_ns, nan3, nan3, "no_ephemeris", 0, 0.0)
+        ref = solve_epochs(batch, self.cfg.gnss, self.cfg.solver, self.opts)
+        exclude = var_scale = gated = yaw = None
+        if obstacles is not None:
+            label, reason = label_epochs(batch, ref, [obstacles], self.cfg)
+            gate = apply_policy(batch, label, reason, ref, self.cfg)
+            exclude, var_scale = gate.exclude, gate.var_scale
+            gated = gate.gated if self.cfg.gating.policy == "robust" else None
+            if self.cfg.graph.heading_factor:
+                yaw = np.array([obstacles.yaw_rad])
+        inputs = drive_inputs(
+            batch, self.cfg, self.opts, ref, exclude, var_scale, gated, yaw, self.last_fix_m
+        )
+        if ref.status[0] == "ok":
+            self.last_fix_m = np.concatenate([ref.x_ecef_m[0], np.nan_to_num(ref.clock_m[0])])
+        inp, mask = inputs.epochs[0], inputs.robust_masks[0]
+        if self.t0_ns is None:
+            self.t0_ns = t_ns
+        inp.t_s = (t_ns - self.t0_ns) * 1e-9
+        v = doppler_velocity(batch, ref.x_ecef_m, ref.status == "ok").v_ecef_mps[0]
+        inp.stationary = self._stationary(t_ns, float(np.linalg.norm(v)))
+        if self.engine is None:
+            self.engine = OnlineEngine(self.cfg, len(batch.clock_systems), self.mode)
+        fix = self.engine.step(inp, mask)
+        n_sat = 0 if inp.meas is None else len(inp.meas.pr_m)
+        if fix is None:
+            return LiveFix(t_ns, nan3, nan3, str(ref.status[0]), n_sat, 0.0)
+        llh = ecef_to_geodetic(fix.x_ecef_m[None])[0]
+        return LiveFix(t_ns, fix.x_ecef_m, llh, fix.status, n_sat, time.perf_counter() - t_start)
+
+
+LIVE_HEADER = "week,tow_s,lat_deg,lon_deg,h_m,x_ecef_m,y_ecef_m,z_ecef_m,status,n_sat,latency_ms\n"
+
+
+def run_live(
+    pos: LivePositioner,
+    epochs: Iterable[tuple[ObsData, NavData]],
+    out: Path | None = None,
+    max_epochs: int = 0,
+    echo: Callable[[str], Any] | None = None,
+) -> dict[str, Any]:
+    """Drive `pos` with epochs as they come; each fix is written (and flushed) to
+    `out/live-<mode>.csv` at once, so an interrupted run keeps every fix so far; the
+    latency summary goes to `out/live-<mode>.json` at the end (also on Ctrl-C)."""
+    lat: list[float] = []
+    n_ep = n_fix = 0
+    f = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        f = (out / f"live-{pos.mode}.csv").open("w")
+        f.write(LIVE_HEADER)
+    try:
+        for obs, nav in epochs:
+            fix = pos.step(obs, nav)
+            n_ep += 1
+            wk, tw = week_tow(np.array([fix.t_ns]))
+            week, tow = int(wk[0]), float(tw[0])
+            have = bool(np.all(np.isfinite(fix.x_ecef_m)))
+            if have:
+                n_fix += 1
+                lat.append(fix.latency_s)
+            row = (
+                f"{week},{tow:.3f},{fix.llh[0]:.9f},{fix.llh[1]:.9f},{fix.llh[2]:.4f},"
+                f"{fix.x_ecef_m[0]:.4f},{fix.x_ecef_m[1]:.4f},{fix.x_ecef_m[2]:.4f},"
+                f"{fix.status},{fix.n_sat},{fix.latency_s * 1e3:.3f}"
+            )
+            if f is not None:
+                f.write(row.replace("nan", "") + "\n")
+                f.flush()
+            if echo is not None:
+                echo(
+                    f"{week} {tow:10.3f}  {fix.llh[0]:12.8f} {fix.llh[1]:13.8f} {fix.llh[2]:8.2f}"
+                    f"  {fix.status:<10} n={fix.n_sat:<3} {fix.latency_s * 1e3:6.1f} ms"
+                )
+            if max_epochs and n_ep >= max_epochs:
+                break
+    finally:
+        a = np.array(lat) * 1e3 if lat else np.array([np.nan])
+        summary = {
+            "mode": pos.mode,
+            "n_epochs": n_ep,
+            "n_fixes": n_fix,
+            "latency_ms": {
+                "median": float(np.median(a)),
+                "p99": float(np.percentile(a, 99)),
+                "max": float(np.max(a)),
+            },
+        }
+        if f is not None:
+            f.close()
+            assert out is not None
+            (out / f"live-{pos.mode}.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary

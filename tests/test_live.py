@@ -1,0 +1,180 @@
+"""Online positioning one epoch at a time: the Python API, the TCP and file sources, the
+incremental UBX decoder, stop detection and the lever arm."""
+
+from __future__ import annotations
+
+import socket
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fgnss.config import load_config
+from fgnss.gnss.epoch_solvers import solve_epochs
+from fgnss.gnss.observables import prepare_epochs
+from fgnss.gnss.rinex import read_navs, read_obs
+from fgnss.graph.engine import drive_inputs, solve_online
+from fgnss.io.live import iter_epochs
+from fgnss.io.ubx import UbxStream, read_ubx
+from fgnss.live import LivePositioner, run_live
+from fgnss.pipeline import GRAPH_REF, epoch_methods
+
+
+def test_live_positioner_equals_the_online_replay_tst2019(dataset) -> None:  # type: ignore[no-untyped-def]
+    """Epoch by epoch through the live API (each epoch prepared alone) = the drive replayed
+    through the online engine, including the outage at epochs 386-400 (bridged)."""
+    d = dataset("tst2019")
+    cfg = load_config(None, ["graph.stationary_detection=false"])
+    obs = read_obs(d / "COM3_190428_124409.obs")
+    nav = read_navs([d / "hksc1180.19n", d / "hksc1180.19b"])
+    n = 420
+    pos = LivePositioner(cfg, "isam2")
+    fixes = [pos.step(obs.epoch(e), nav) for e in range(n)]
+    b = prepare_epochs(obs, nav, cfg.gnss).take(np.arange(n))
+    opts = epoch_methods(cfg)[GRAPH_REF]
+    ref = solve_epochs(b, cfg.gnss, cfg.solver, opts)
+    run = solve_online(drive_inputs(b, cfg, opts, ref), cfg, len(b.clock_systems), "isam2")
+    x = np.array([f.x_ecef_m for f in fixes])
+    assert np.sum([f.status == "bridged" for f in fixes]) >= 10
+    assert np.nanmax(np.linalg.norm(x - run.x_m[:, :3], axis=1)) < 1e-6
+    assert [f.status for f in fixes] == list(run.status)
+    assert all(f.latency_s > 0 for f in fixes)
+
+
+def _by_sat(obs, obs_type: str) -> dict[tuple[str, int], float]:  # type: ignore[no-untyped-def]
+    col = obs.column(obs_type)
+    return {(s, int(n)): v for s, n, v in zip(obs.sat_sys, obs.sat_prn, col, strict=True)}
+
+
+def test_ubx_stream_in_small_chunks_equals_the_file_reader(data_dir: Path) -> None:
+    p = data_dir / "ubx" / "f9p_rawx_sfrbx.ubx"
+    if not p.exists():
+        pytest.skip(f"{p} not found")
+    log = read_ubx(p)
+    assert log.obs is not None
+    data = p.read_bytes()
+    st = UbxStream()
+    got = []
+    for i in range(0, len(data), 97):  # frames cut anywhere
+        got += st.feed(data[i : i + 97])
+    assert len(got) == log.obs.n_epochs == 75
+    for e in (0, 40, 74):
+        one = log.obs.epoch(e)
+        g = got[e]
+        assert g.epoch_time_ns[0] == one.epoch_time_ns[0]
+        for t in ("C1C", "D1C", "S1C"):
+            a = _by_sat(g, t)
+            b = _by_sat(one, t)
+            assert a.keys() == b.keys()
+            assert all(a[k] == b[k] or (np.isnan(a[k]) and np.isnan(b[k])) for k in a)
+    assert len(st.nav().kepler) == len(log.nav.kepler) > 0
+
+
+def _serve(data: bytes, chunk: int) -> tuple[int, threading.Thread]:
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+
+    def run() -> None:
+        conn, _ = srv.accept()
+        with conn:
+            for i in range(0, len(data), chunk):
+                conn.sendall(data[i : i + chunk])
+        srv.close()
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return srv.getsockname()[1], th
+
+
+def test_live_tcp_stream_gives_the_file_replay_fixes(data_dir: Path, tmp_path: Path) -> None:
+    """A u-blox log sent over TCP in odd-sized pieces: the same fixes as replaying the file,
+    written line by line; no fix before the SFRBX ephemerides are decoded."""
+    p = data_dir / "ubx" / "f9p_rawx_sfrbx.ubx"
+    if not p.exists():
+        pytest.skip(f"{p} not found")
+    cfg = load_config(None, [])
+    port, th = _serve(p.read_bytes(), 1500)
+    s_tcp = run_live(
+        LivePositioner(cfg), iter_epochs(f"tcp://127.0.0.1:{port}", []), tmp_path / "tcp"
+    )
+    th.join(5)
+    s_file = run_live(LivePositioner(cfg), iter_epochs(str(p), [], pace=0), tmp_path / "file")
+    assert s_tcp["n_epochs"] == s_file["n_epochs"] == 75
+    assert s_tcp["n_fixes"] == s_file["n_fixes"] > 30
+    a = np.genfromtxt(tmp_path / "tcp" / "live-isam2.csv", delimiter=",", names=True, dtype=None)
+    b = np.genfromtxt(tmp_path / "file" / "live-isam2.csv", delimiter=",", names=True, dtype=None)
+    ok = np.isfinite(b["x_ecef_m"])
+    assert np.array_equal(np.isfinite(a["x_ecef_m"]), ok)
+    assert np.max(np.abs(a["x_ecef_m"][ok] - b["x_ecef_m"][ok])) < 1e-6
+    # the first epochs wait for ephemerides, then for enough of them
+    assert str(b["status"][0]) == "no_ephemeris"
+    assert set(b["status"][~ok].astype(str)) <= {"no_ephemeris", "too_few_sats"}
+
+
+def test_live_cli_errors(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from fgnss.cli import app
+
+    with socket.socket() as s:  # a free port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    r = CliRunner().invoke(app, ["live", "--obs", f"tcp://127.0.0.1:{port}"])
+    assert r.exit_code == 2 and "cannot connect" in r.output
+    r = CliRunner().invoke(app, ["live", "--obs", "tcp://nohost"])
+    assert r.exit_code == 2 and "tcp://HOST:PORT" in r.output
+    r = CliRunner().invoke(app, ["live", "--obs", str(tmp_path / "none.obs")])
+    assert r.exit_code == 2 and "not found" in r.output
+    r = CliRunner().invoke(app, ["live", "--obs", str(tmp_path / "x"), "--mode", "kalman"])
+    assert r.exit_code == 2 and "kalman" in r.output
+
+
+def test_lever_arm_moves_the_estimate_by_the_rotated_arm(dataset) -> None:  # type: ignore[no-untyped-def]
+    """geonet0759 (static) with an INS yaw of 30 deg: a lever arm l in the body frame puts the
+    estimated body origin at the antenna minus R(yaw) l, to the mm, in every epoch."""
+    from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation
+    from fgnss.pipeline import solve_graph
+
+    d = dataset("geonet0759")
+    lever = (1.2, -0.4, 1.9)
+    base = ["graph.covariance=false", "graph.batch_rel_tol=1e-10"]
+    b = prepare_epochs(
+        read_obs(d / "07590920.05o"), read_navs([d / "07590920.05n"]), load_config(None, []).gnss
+    )
+    yaw = np.full(b.n_epochs, np.radians(30.0))
+    sols = []
+    for sets in (base, [*base, f"graph.lever_arm_m=[{lever[0]},{lever[1]},{lever[2]}]"]):
+        cfg = load_config(None, sets)
+        opts = epoch_methods(cfg)[GRAPH_REF]
+        ref = solve_epochs(b, cfg.gnss, cfg.solver, opts)
+        sols.append(solve_graph(b, cfg, opts, ref, "batch", None, yaw)[0])
+    ok = sols[0].status == "ok"
+    c, s = np.cos(np.radians(30.0)), np.sin(np.radians(30.0))
+    arm_enu = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.array(lever)
+    llh = ecef_to_geodetic(sols[0].x_ecef_m[ok][0])
+    rot = enu_rotation(np.array([llh[0]]), np.array([llh[1]]))[0]
+    d_enu = (sols[0].x_ecef_m[ok] - sols[1].x_ecef_m[ok]) @ rot.T
+    assert np.max(np.linalg.norm(d_enu - arm_enu, axis=1)) < 5e-3
+
+
+@pytest.mark.slow
+def test_stop_detection_on_the_simulated_drive() -> None:
+    """Doppler stop detection against the simulator's truth speed on hk_drive_dynamic."""
+    from fgnss.datasets import ensure_dataset
+    from fgnss.gnss.frames import geodetic_to_ecef
+    from fgnss.graph.engine import stationary_epochs
+    from fgnss.io.truth import read_truth
+
+    d = ensure_dataset("hk_drive_dynamic")
+    cfg = load_config(None, [])
+    b = prepare_epochs(read_obs(d / "rover.obs"), read_navs([d / "rover.nav"]), cfg.gnss)
+    ref = solve_epochs(b, cfg.gnss, cfg.solver, epoch_methods(cfg)[GRAPH_REF])
+    st = stationary_epochs(b, ref, cfg)
+    xt = geodetic_to_ecef(read_truth(d / "truth.csv").at(b.t_ns))
+    speed = np.linalg.norm(np.gradient(xt, b.t_ns * 1e-9, axis=0), axis=1)
+    still = speed < 0.05
+    assert still.sum() >= 20  # the drive has stops
+    assert (st & still).sum() >= 0.9 * still.sum()
+    assert not np.any(st & (speed > 0.3))
