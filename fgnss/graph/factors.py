@@ -38,10 +38,13 @@ def key_clk(sys_index: int, k: int) -> int:
 ROBUST_KERNELS = ("huber", "cauchy", "dcs", "gm", "tukey")
 
 
+_ESTIMATORS: dict[str, gtsam.noiseModel.mEstimator.Base] = {}
+
+
 def robust(kernel: str, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
     """Wrap a noise model in an M-estimator (tuning constants in sigma units: Huber 1.345,
     Cauchy 0.1 as in GTSAM's examples is too tight for pseudoranges, so 2.385; DCS 1,
-    Geman-McClure 1, Tukey 4.685)."""
+    Geman-McClure 1, Tukey 4.685). One estimator object per kernel is shared."""
     m = gtsam.noiseModel.mEstimator
     make = {
         "huber": lambda: m.Huber.Create(1.345),
@@ -52,7 +55,9 @@ def robust(kernel: str, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
     }
     if kernel not in make:
         raise ValueError(f"unknown robust kernel {kernel!r}; known: {', '.join(make)}")
-    return gtsam.noiseModel.Robust.Create(make[kernel](), base)
+    if kernel not in _ESTIMATORS:
+        _ESTIMATORS[kernel] = make[kernel]()
+    return gtsam.noiseModel.Robust.Create(_ESTIMATORS[kernel], base)
 
 
 @dataclass
@@ -251,13 +256,13 @@ def doppler_factors(
         or m.x_eval_ecef_m is None
     ):
         return 0
+    noise: gtsam.noiseModel.Base = gtsam.noiseModel.Isotropic.Sigma(1, sigma_mps)
+    if kernel is not None:
+        noise = robust(kernel, noise)
     for j in range(len(m.pr_m)):
         d, lam = m.doppler_hz[j], m.wavelength_m[j]
         if not (np.isfinite(d) and np.isfinite(lam)):
             continue
-        noise: gtsam.noiseModel.Base = gtsam.noiseModel.Isotropic.Sigma(1, sigma_mps)
-        if kernel is not None:
-            noise = robust(kernel, noise)
         si = int(m.sys_index[j])
         graph.add(
             gtsam.DopplerFactor(
