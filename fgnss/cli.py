@@ -135,6 +135,9 @@ def solve(
         Path | None,
         typer.Option("--obstacles", help="Static boxes (ENU at the antenna) to gate with."),
     ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Write into an --out folder holding other files.")
+    ] = False,
 ) -> None:
     """Position every epoch of a drive with the chosen methods and write the results."""
     from fgnss.config import load_config
@@ -159,7 +162,16 @@ def solve(
 
             drive = FilesDrive(obs, list(nav or []), pcd_dir, yaw_csv)
         res = run_solve(
-            obs, list(nav or []), cfg, meths, out, tr, rtklib_pos, drive, obstacles_path=obstacles
+            obs,
+            list(nav or []),
+            cfg,
+            meths,
+            out,
+            tr,
+            rtklib_pos,
+            drive,
+            obstacles_path=obstacles,
+            force=force,
         )
     except FgnssError as err:
         _fail(err)
@@ -174,19 +186,29 @@ def solve(
     out_console.print(f"results in {out}")
 
 
+DEMO_METHODS = ["ls", "ls-ef", "wls-ef", "wls-ef-ne", "fgo", "fgo-ne", "isam2-ne"]
+
+
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("out/demo"),
+    force: Annotated[
+        bool, typer.Option("--force", help="Write into an --out folder holding other files.")
+    ] = False,
 ) -> None:
     """The paper's comparison on the embedded simulated drives (generated on first use):
-    LS, LS-EF, WLS-EF and WLS-EF-NE with the LiDAR bus gate."""
+    every method, the paper's table, and a report folder per drive (report.md/.html)."""
     from fgnss.config import load_config
     from fgnss.datasets import DATASETS, ensure_dataset
     from fgnss.drive import sim_drive
+    from fgnss.eval.report import PAPER_MAE_M
+    from fgnss.io.results import prepare_out_dir, write_text
     from fgnss.io.truth import read_truth
     from fgnss.pipeline import run_solve
 
+    index = ["# fgnss demo", ""]
     try:
+        prepare_out_dir(out, force)
         for name, spec in DATASETS.items():
             cfg = load_config(None, ["gating.detector=bus-ray", *spec.solve_sets])
             d = ensure_dataset(name, progress=sys.stderr.isatty())
@@ -194,15 +216,20 @@ def demo(
                 d / "rover.obs",
                 [d / "rover.nav"],
                 cfg,
-                ["ls", "ls-ef", "wls-ef", "wls-ef-ne", "fgo-ne", "isam2-ne"],
+                DEMO_METHODS,
                 out / name,
                 read_truth(d / "truth.csv"),
                 drive=sim_drive(d),
+                report_title=f"{name}: {spec.description}",
+                paper_mae_m=PAPER_MAE_M.get(name),
+                progress=sys.stderr.isatty(),
             )
             out_console.print(metrics_table(f"{name}: {spec.description}", res.metrics))
+            index += [f"- [{name}]({name}/report.html): {spec.description}", ""]
+        write_text(out / "report.md", "\n".join(index))
     except FgnssError as err:
         _fail(err)
-    out_console.print(f"results in {out}")
+    out_console.print(f"results and reports in {out}")
 
 
 @app.command()

@@ -188,9 +188,16 @@ class ExtrinsicsConfig(_Model):
     antenna_xyz_m: tuple[float, float, float] = (0.0, 0.0, 1.9)
 
 
+EXPORTS: tuple[Literal["kml", "geojson", "tum"], ...] = ("kml", "geojson", "tum")
+
+
 class OutputConfig(_Model):
+    """What `fgnss solve` writes besides <method>.csv / .pos, satellites.csv, metrics.json."""
+
     methods: list[str] = Field(default_factory=lambda: ["ls", "ls-ef", "wls-ef"])
     truth_max_gap_s: float = 1.5
+    report: bool = True  # report.md, report.html and plots/
+    exports: list[Literal["kml", "geojson", "tum"]] = Field(default_factory=lambda: list(EXPORTS))
 
 
 class Config(_Model):

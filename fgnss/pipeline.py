@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +26,7 @@ from fgnss.eval.metrics import compute_metrics, enu_errors
 from fgnss.gating.gate import EpochObstacles, GateResult, apply_policy, label_epochs
 from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, solve_epochs
+from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.observables import EpochBatch, prepare_epochs
 from fgnss.gnss.rinex import ObsData, read_nav, read_navs, read_obs
 from fgnss.graph.engine import (
@@ -37,7 +39,14 @@ from fgnss.graph.engine import (
     to_solutions,
 )
 from fgnss.graph.epoch import solve_epoch_graphs
-from fgnss.io.results import atomic_write, write_json, write_pos, write_solution_csv, write_text
+from fgnss.io.results import (
+    atomic_write,
+    prepare_out_dir,
+    write_json,
+    write_pos,
+    write_solution_csv,
+    write_text,
+)
 from fgnss.io.truth import Truth
 from fgnss.io.ubx import UbxLog, is_ubx, read_ubx
 
@@ -72,7 +81,11 @@ def check_methods(methods: list[str], cfg: Config) -> None:
     known = list(epoch_methods(cfg)) + list(GRAPH_METHODS)
     for m in methods:
         if m not in known:
-            raise ConfigError(f"unknown method '{m}'; available: {', '.join(known)}")
+            import difflib
+
+            close = difflib.get_close_matches(m, known, n=1)
+            hint = f"did you mean '{close[0]}'? " if close else ""
+            raise ConfigError(f"unknown method '{m}'; {hint}available: {', '.join(known)}")
 
 
 @dataclass
@@ -311,10 +324,22 @@ def _fmt(v: float, spec: str) -> str:
     return "nan" if not np.isfinite(v) else format(float(v), spec)
 
 
-def write_method(out_dir: Path, batch: EpochBatch, r: MethodResult, inputs: list[str]) -> None:
+def write_method(
+    out_dir: Path,
+    batch: EpochBatch,
+    r: MethodResult,
+    inputs: list[str],
+    exports: list[str] | None = None,
+    origin_llh: npt.NDArray[np.float64] | None = None,
+) -> None:
+    """<method>.csv and .pos, and the configured exports (KML, GeoJSON, TUM about
+    `origin_llh`)."""
+    from fgnss.io.exports import KML_COLOURS, write_geojson, write_kml, write_tum
+
     s = r.sol
+    name = r.name
     write_solution_csv(
-        out_dir / f"{r.name}.csv",
+        out_dir / f"{name}.csv",
         batch.week,
         batch.tow_s,
         s.x_ecef_m,
@@ -324,15 +349,31 @@ def write_method(out_dir: Path, batch: EpochBatch, r: MethodResult, inputs: list
         s.status,
     )
     write_pos(
-        out_dir / f"{r.name}.pos",
+        out_dir / f"{name}.pos",
         batch.week,
         batch.tow_s,
         s.x_ecef_m,
         s.cov_ecef_m2,
         s.n_sats,
-        r.name,
+        name,
         inputs,
     )
+    exports = exports or []
+    if "kml" in exports:
+        colour = KML_COLOURS[zlib.crc32(name.encode()) % len(KML_COLOURS)]
+        write_kml(out_dir / f"{name}.kml", name, batch.week, batch.tow_s, s.x_ecef_m, colour)
+    if "geojson" in exports:
+        write_geojson(
+            out_dir / f"{name}.geojson",
+            name,
+            batch.week,
+            batch.tow_s,
+            s.x_ecef_m,
+            s.status,
+            s.n_sats,
+        )
+    if "tum" in exports and origin_llh is not None:
+        write_tum(out_dir / f"{name}.tum", batch.week, batch.tow_s, s.x_ecef_m, origin_llh)
 
 
 def run_solve(
@@ -346,13 +387,16 @@ def run_solve(
     drive: DriveSource | None = None,
     pairing_tolerance_s: float = 0.05,
     obstacles_path: str | Path | None = None,
+    report_title: str | None = None,
+    paper_mae_m: dict[str, float] | None = None,
+    force: bool = False,
+    progress: bool = False,
 ) -> SolveResult:
     """Read the inputs, solve every method, write all outputs to `out_dir`."""
     check_methods(methods, cfg)
     if drive is not None:
         drive.validate()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     obs, nav, ubx = read_inputs(Path(obs_path), [Path(p) for p in nav_paths])
@@ -360,24 +404,49 @@ def run_solve(
     t0 = time.perf_counter()
     batch = prepare_epochs(obs, nav, cfg.gnss)
     timings["model_s"] = time.perf_counter() - t0
+    obstacles: list[EpochObstacles | None] | None = None
+    if obstacles_path is not None:
+        obstacles = read_obstacles_file(Path(obstacles_path), batch.n_epochs)
+    prepare_out_dir(out, force)  # only once every input has been read
     for w in batch.warnings:
         log.warning(w)
     write_text(out / "config.yaml", dump_config(cfg))
     if ubx is not None:
         write_receiver_outputs(out, ubx)
     inputs = [str(obs_path)] + [str(p) for p in nav_paths]
+    truth_llh = None
+    if truth is not None:
+        truth_llh = truth.resolve_week(batch.t_ns).at(batch.t_ns, cfg.output.truth_max_gap_s)
+    origin = _export_origin(batch, truth_llh)
+    if truth_llh is not None and origin is not None and "tum" in cfg.output.exports:
+        from fgnss.gnss.frames import geodetic_to_ecef
+        from fgnss.io.exports import write_tum
+
+        t = truth_llh.copy()
+        t[~np.isfinite(t[:, 2]), 2] = origin[2]
+        t[~np.isfinite(t[:, 0])] = np.nan
+        write_tum(out / "truth.tum", batch.week, batch.tow_s, geodetic_to_ecef(t), origin)
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(methods), desc="methods", unit="method", disable=not progress)
 
     def on_method(r: MethodResult) -> None:
-        write_method(out, batch, r, inputs)
+        nonlocal origin
+        bar.set_postfix_str(r.name)
+        bar.update()
+        if origin is None and np.any(is_fix(r.sol.status)):
+            origin = ecef_to_geodetic(r.sol.x_ecef_m[is_fix(r.sol.status)][0])
+        write_method(out, batch, r, inputs, list(cfg.output.exports), origin)
 
-    obstacles: list[EpochObstacles | None] | None = None
-    if obstacles_path is not None:
-        obstacles = read_obstacles_file(Path(obstacles_path), batch.n_epochs)
     if drive is not None:
         timings["frames_with_scan"], obstacles = write_frames_and_detections(
-            out, batch, drive, cfg, pairing_tolerance_s
+            out, batch, drive, cfg, pairing_tolerance_s, progress
         )
-    results = solve_batch(batch, cfg, methods, on_method, obstacles)
+    try:
+        results = solve_batch(batch, cfg, methods, on_method, obstacles)
+    finally:
+        bar.close()
     if obstacles is not None:
         plot_gated_skyplots(out, batch, results, obstacles)
     for m, r in results.items():
@@ -401,7 +470,71 @@ def run_solve(
             )
             doc["methods_on_rtklib_epochs"] = res.metrics_rtklib_subset
         write_json(out / "metrics.json", doc)
+    if cfg.output.report:
+        try:
+            write_run_report(
+                out, res, truth_llh, obstacles, inputs, consistency, report_title, paper_mae_m
+            )
+        except Exception as err:  # the results are written; a figure must not lose them
+            log.warning("report not written: %s: %s", type(err).__name__, err)
     return res
+
+
+def _export_origin(
+    batch: EpochBatch, truth_llh: npt.NDArray[np.float64] | None
+) -> npt.NDArray[np.float64] | None:
+    """The ENU origin of the TUM exports: the first truth point, else the header's
+    approximate position (None: the first fix, decided when it comes)."""
+    if truth_llh is not None:
+        have = np.flatnonzero(np.isfinite(truth_llh[:, 0]))
+        if have.size:
+            o = truth_llh[have[0]].copy()
+            o[2] = 0.0 if not np.isfinite(o[2]) else o[2]
+            return o
+    a = batch.approx_xyz_m
+    if a is not None and np.all(np.isfinite(a)) and np.linalg.norm(a) > 6e6:
+        return ecef_to_geodetic(np.asarray(a, dtype=float))
+    return None
+
+
+def write_run_report(
+    out: Path,
+    res: SolveResult,
+    truth_llh: npt.NDArray[np.float64] | None,
+    obstacles: list[EpochObstacles | None] | None,
+    inputs: list[str],
+    online: dict[str, Any],
+    title: str | None = None,
+    paper_mae_m: dict[str, float] | None = None,
+) -> list[Path]:
+    """report.md, report.html and plots/ for a solved drive."""
+    from fgnss.eval.report import ReportInputs, write_report
+
+    b = res.batch
+    n_veh = None
+    if obstacles is not None:
+        n_veh = np.array([0 if o is None else len(o.boxes) for o in obstacles], dtype=np.int64)
+    ms = res.methods
+    r = ReportInputs(
+        title=title or Path(inputs[0]).name,
+        t_s=(b.t_ns - b.t_ns[0]) * 1e-9,
+        x_ecef_m={
+            m: np.where(is_fix(v.sol.status)[:, None], v.sol.x_ecef_m, np.nan)
+            for m, v in ms.items()
+        },
+        status={m: v.sol.status for m, v in ms.items()},
+        n_sats={m: v.sol.n_sats for m, v in ms.items()},
+        n_excluded={m: v.n_excluded for m, v in ms.items()},
+        dop={m: v.sol.dop for m, v in ms.items()},
+        seconds={m: v.seconds for m, v in ms.items()},
+        metrics=res.metrics,
+        truth_llh=truth_llh,
+        n_vehicles=n_veh,
+        inputs=inputs,
+        online=online,
+        paper_mae_m=paper_mae_m or {},
+    )
+    return write_report(out, r)
 
 
 def _dist_stats(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> dict[str, float]:
@@ -499,7 +632,12 @@ DETECTION_COLUMNS = (
 
 
 def write_frames_and_detections(
-    out: Path, batch: EpochBatch, drive: DriveSource, cfg: Config, tolerance_s: float
+    out: Path,
+    batch: EpochBatch,
+    drive: DriveSource,
+    cfg: Config,
+    tolerance_s: float,
+    progress: bool = False,
 ) -> tuple[float, list[EpochObstacles | None]]:
     """One pass over the drive: frames.csv (pairing) and detections.csv (tall vehicles per
     paired scan, tracked); a top-down plot of the scan with the most vehicles. Written as it
@@ -521,7 +659,12 @@ def write_frames_and_detections(
     with atomic_write(out / "frames.csv") as ff, atomic_write(out / "detections.csv") as fd:
         ff.write("gps_week,tow_s,scan_dt_ms,roll_deg,pitch_deg,yaw_deg,n_vehicles,status\n")
         fd.write(",".join(DETECTION_COLUMNS) + "\n")
-        for fr in iter_frames(batch.t_ns, drive.scans(), drive.attitude(), tolerance_s, stats):
+        from tqdm import tqdm
+
+        frames = iter_frames(batch.t_ns, drive.scans(), drive.attitude(), tolerance_s, stats)
+        for fr in tqdm(
+            frames, total=batch.n_epochs, desc="LiDAR scans", unit="epoch", disable=not progress
+        ):
             week, tow = int(batch.week[fr.epoch]), float(batch.tow_s[fr.epoch])
             n_veh = 0
             status = fr.status or "ok"

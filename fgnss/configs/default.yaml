@@ -64,3 +64,6 @@ graph:
 output:
   methods: [ls, ls-ef, wls-ef]
   truth_max_gap_s: 1.5       # truth is interpolated across gaps no longer than this (s)
+  report: true               # report.md + report.html (figures embedded) + plots/
+  exports: [kml, geojson, tum]  # per method, besides .csv and RTKLIB .pos: Google Earth,
+                             # GeoJSON, TUM trajectory for evo (ENU about the first truth point)

@@ -116,6 +116,25 @@ def write_pos(
             )
 
 
+RUN_MARKER = ".fgnss-run"
+
+
+def prepare_out_dir(out: Path, force: bool = False) -> None:
+    """Create the output folder, refusing one that holds files fgnss did not write there
+    (an earlier fgnss run in it is overwritten; `force` allows any folder)."""
+    from fgnss.errors import FgnssError
+
+    if out.exists() and not out.is_dir():
+        raise FgnssError(f"{out}: output path exists and is not a folder")
+    if out.is_dir() and not force and not (out / RUN_MARKER).exists() and any(out.iterdir()):
+        raise FgnssError(
+            f"{out}: output folder already exists and holds files fgnss did not write; "
+            "choose a new --out or pass --force to write into it"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    (out / RUN_MARKER).write_text(f"fgnss {__version__}\n")
+
+
 def write_json(path: Path, data: dict[str, Any]) -> None:
     with atomic_write(path) as f:
         json.dump(data, f, indent=2, allow_nan=False, default=_json_default)

@@ -1,0 +1,204 @@
+"""The product surface: report folder and figures, exports (KML, GeoJSON, TUM), and the
+user-mistake tour (one-line errors, non-zero exit, nothing half-written)."""
+
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from fgnss.cli import app
+from fgnss.gnss.frames import enu_to_ecef
+
+
+def _solve(args: list[str]) -> tuple[int, str]:
+    r = CliRunner().invoke(app, ["solve", *args])
+    return r.exit_code, r.output
+
+
+def _figure_ok(path: Path) -> None:
+    """A figure exists and is not blank: > 10 kB, many colours, ink on the page."""
+    import matplotlib.image as mpimg
+
+    assert path.exists(), path
+    assert path.stat().st_size > 10_000, path
+    img = mpimg.imread(path)[..., :3]
+    colours = np.unique((img.reshape(-1, 3) * 255).astype(np.uint8), axis=0)
+    assert len(colours) > 50, path
+    assert (img.mean(axis=2) < 0.9).mean() > 0.01, path  # > 1 % non-white pixels
+
+
+@pytest.fixture(scope="module")
+def geonet_run(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    g = data_dir / "geonet0759"
+    if not g.exists():
+        pytest.skip(f"{g} not found")
+    out = tmp_path_factory.mktemp("geonet") / "out"
+    code, text = _solve(
+        [
+            "--obs",
+            str(g / "07590920.05o"),
+            "--nav",
+            str(g / "07590920.05n"),
+            "--truth-ecef",
+            "-3976219.5082,3382372.5671,3652512.9849",
+            "--methods",
+            "ls,wls-ef,fgo",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0, text
+    return out
+
+
+def test_report_folder_with_figures(geonet_run: Path) -> None:
+    out = geonet_run
+    md = (out / "report.md").read_text()
+    html = (out / "report.html").read_text()
+    figs = [line.split("](")[1].rstrip(")") for line in md.splitlines() if line.startswith("![")]
+    assert {Path(f).name for f in figs} >= {
+        "error_time.png",
+        "error_cdf.png",
+        "trajectory.png",
+        "dop.png",
+    }
+    for f in figs:
+        _figure_ok(out / f)
+    assert html.count("data:image/png;base64,") == len(figs)  # self-contained
+    m = json.loads((out / "metrics.json").read_text())["methods"]
+    assert f"| fgo | {m['fgo']['mae_3d_m']:.2f} |" in md  # the table is the metrics
+
+
+def test_exports_round_trip(geonet_run: Path) -> None:
+    out = geonet_run
+    csv = np.genfromtxt(out / "fgo.csv", delimiter=",", names=True, dtype=None, encoding=None)
+    ok = csv["status"] == "ok"
+    assert ok.sum() > 100
+    # KML: the track's coordinates are the solutions
+    ns = {"k": "http://www.opengis.net/kml/2.2"}
+    root = ET.parse(out / "fgo.kml").getroot()
+    line = root.find(".//k:LineString/k:coordinates", ns)
+    assert line is not None and line.text is not None
+    pts = np.array([[float(v) for v in c.split(",")] for c in line.text.split()])
+    assert len(pts) == ok.sum()
+    assert np.allclose(pts[:, 0], csv["lon_deg"][ok], atol=1e-9)
+    assert np.allclose(pts[:, 1], csv["lat_deg"][ok], atol=1e-9)
+    assert len(root.findall(".//k:TimeStamp", ns)) == ok.sum()
+    # GeoJSON: one point per solved epoch with its time and status
+    gj = json.loads((out / "fgo.geojson").read_text())
+    points = [f for f in gj["features"] if f["geometry"]["type"] == "Point"]
+    assert len(points) == ok.sum()
+    assert points[0]["properties"]["tow_s"] == pytest.approx(float(csv["tow_s"][ok][0]))
+    assert np.allclose([p["geometry"]["coordinates"][1] for p in points], csv["lat_deg"][ok])
+    # TUM: ENU about the truth point; back to ECEF it is the solution, truth.tum is zero
+    tum = np.loadtxt(out / "fgo.tum")
+    assert tum.shape == (ok.sum(), 8)
+    from fgnss.gnss.frames import ecef_to_geodetic
+
+    origin = ecef_to_geodetic(np.array([-3976219.5082, 3382372.5671, 3652512.9849]))
+    x = enu_to_ecef(tum[:, 1:4], origin)
+    xyz = np.stack([csv["x_ecef_m"], csv["y_ecef_m"], csv["z_ecef_m"]], axis=1)[ok]
+    assert np.max(np.abs(x - xyz)) < 1e-3
+    assert np.allclose(tum[:, 7], 1.0)
+    truth = np.loadtxt(out / "truth.tum")
+    assert np.max(np.abs(truth[:, 1:4])) < 1e-3
+    assert np.allclose(np.diff(tum[:, 0]).min(), 30.0)  # GPST seconds, 30 s epochs
+
+
+def test_user_mistake_tour(data_dir: Path, tmp_path: Path) -> None:
+    """Each mistake: exit code 2, one line starting 'error:' that names the problem, and
+    no output folder left behind."""
+    g = data_dir / "geonet0759"
+    if not g.exists():
+        pytest.skip(f"{g} not found")
+    obs, nav = str(g / "07590920.05o"), str(g / "07590920.05n")
+    bad_truth = tmp_path / "truth_other_layout.csv"
+    bad_truth.write_text("1,2\n3,4\n")
+    cases = [
+        (["--obs", str(tmp_path / "nope.obs"), "--nav", nav], "observation file not found"),
+        (["--obs", obs, "--nav", str(tmp_path / "nope.nav")], "nope.nav"),
+        (["--obs", obs, "--nav", nav, "--truth", str(tmp_path / "t.csv")], "t.csv"),
+        (["--obs", obs, "--nav", nav, "--truth", str(bad_truth)], "known truth layout"),
+        (
+            ["--obs", obs, "--nav", nav, "--set", "gnss.elevaton_mask_deg=10"],
+            "did you mean 'gnss.elevation_mask_deg'",
+        ),
+        (["--obs", obs, "--nav", nav, "--methods", "fgo-nee"], "did you mean 'fgo-ne'"),
+    ]
+    for i, (args, needle) in enumerate(cases):
+        out = tmp_path / f"out{i}"
+        code, text = _solve([*args, "--out", str(out)])
+        lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+        assert code == 2, (args, text)
+        assert len(lines) == 1 and lines[0].startswith("error:"), text
+        assert needle in lines[0], (needle, text)
+        assert not out.exists()
+    # an output folder holding someone else's files is refused and left untouched
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / "thesis.tex").write_text("x")
+    code, text = _solve(["--obs", obs, "--nav", nav, "--out", str(other)])
+    assert code == 2 and "--force" in text and text.strip().count("\n") == 0
+    assert [p.name for p in other.iterdir()] == ["thesis.tex"]
+    # an existing empty folder, and a folder of an earlier run, are written into
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for _ in range(2):
+        code, text = _solve(["--obs", obs, "--nav", nav, "--methods", "ls", "--out", str(empty)])
+        assert code == 0, text
+    assert (empty / "ls.csv").exists()
+
+
+@pytest.mark.slow
+def test_bag_without_the_named_topic(tmp_path: Path) -> None:
+    from fgnss.datasets import ensure_dataset
+
+    d = ensure_dataset("busstop_static")
+    out = tmp_path / "o"
+    code, text = _solve(
+        [
+            "--obs",
+            str(d / "rover.obs"),
+            "--nav",
+            str(d / "rover.nav"),
+            "--bag",
+            str(d / "drive.bag"),
+            "--lidar-topic",
+            "/points_raw",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 2 and text.strip().count("\n") == 0
+    assert "/points_raw not in the bag" in text and "/velodyne_points" in text
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_demo_reports_both_drives(tmp_path: Path) -> None:
+    """`fgnss demo`: every method on both embedded drives, a report per drive with the
+    paper's figures (error/buses/satellites panels, CDF, map, skyplots, DOP)."""
+    out = tmp_path / "demo"
+    r = CliRunner().invoke(app, ["demo", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    for name in ("busstop_static", "hk_drive_dynamic"):
+        d = out / name
+        m = json.loads((d / "metrics.json").read_text())["methods"]
+        assert list(m) == ["ls", "ls-ef", "wls-ef", "wls-ef-ne", "fgo", "fgo-ne", "isam2-ne"]
+        assert m["wls-ef-ne"]["mean_excluded"] > 0.5
+        md = (d / "report.md").read_text()
+        figs = [ln.split("](")[1].rstrip(")") for ln in md.splitlines() if ln.startswith("![")]
+        names = {Path(f).name for f in figs}
+        assert {"error_time.png", "error_cdf.png", "trajectory.png", "dop.png"} <= names
+        assert any(n.startswith("skyplot_") for n in names)
+        for f in figs:
+            _figure_ok(d / f)
+        assert "paper (m)" in md
+        for ext in ("kml", "geojson", "tum", "pos", "csv"):
+            assert (d / f"fgo-ne.{ext}").exists()
+    assert "hk_drive_dynamic" in r.output and "isam2-ne" in r.output
