@@ -115,7 +115,8 @@ def plot_trajectory(
         if c is None:
             ax.plot(p[:, 0], p[:, 1], ".", ms=2)
         else:
-            sc = ax.scatter(p[:, 0], p[:, 1], c=np.clip(c, 0.3, 100.0), s=5, cmap="turbo", norm=norm)
+            c = np.clip(c, 0.3, 100.0)
+            sc = ax.scatter(p[:, 0], p[:, 1], c=c, s=5, cmap="turbo", norm=norm)
         ax.set_title(m, fontsize=9)
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
