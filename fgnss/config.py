@@ -40,17 +40,17 @@ class PaperWeightConfig(_Model):
     and the top of a u-blox receiver's C/N0 range, so weights vary over all observed values.
     """
 
-    T_dbhz: float = 50.0
-    a: float = 30.0
-    A: float = 32.0
-    F_dbhz: float = 10.0
+    T_dbhz: float = 50.0  # C/N0 (dB-Hz) from which only the elevation term remains
+    a: float = 30.0  # eq. (8) a
+    A: float = 32.0  # eq. (8) A (Table I)
+    F_dbhz: float = 10.0  # eq. (8) F (dB-Hz)
 
 
 class RtklibWeightConfig(_Model):
     """RTKLIB 2.4.3 SPP error model: err = (factor, base m, elevation m), EFACT per system."""
 
-    err: list[float] = Field(default_factory=lambda: [100.0, 0.003, 0.003])
-    efact_glonass: float = 1.5
+    err: list[float] = Field(default_factory=lambda: [100.0, 0.003, 0.003])  # factor, a, b (m)
+    efact_glonass: float = 1.5  # GLONASS error factor (RTKLIB EFACT_GLO)
 
 
 class GnssConfig(_Model):
@@ -60,13 +60,15 @@ class GnssConfig(_Model):
     iono: Literal["klobuchar", "none"] = "klobuchar"
     tropo: Literal["saastamoinen", "none"] = "saastamoinen"
     snr_threshold_dbhz: float = 45.0
-    codes: dict[str, list[str]] = Field(default_factory=lambda: dict(DEFAULT_CODES))
+    codes: dict[str, list[str]] = Field(
+        default_factory=lambda: dict(DEFAULT_CODES)
+    )  # pseudorange code priority per system
     compat: Literal["icd", "rtklib"] = "icd"
     paper_weight: PaperWeightConfig = Field(default_factory=PaperWeightConfig)
     rtklib_weight: RtklibWeightConfig = Field(default_factory=RtklibWeightConfig)
     sigma0_m: float = 1.0
     humidity: float = 0.7
-    use_unhealthy: bool = False
+    use_unhealthy: bool = False  # also use satellites whose ephemeris says unhealthy
     exclude: list[str] = Field(default_factory=list)
     min_cn0_dbhz: float = 0.0
 
@@ -74,7 +76,7 @@ class GnssConfig(_Model):
 class SolverConfig(_Model):
     max_iter: int = 10
     tol_m: float = 1e-4
-    lm_max_iter: int = 50
+    lm_max_iter: int = 50  # Levenberg-Marquardt fallback iterations
     lm_rel_tol: float = 1e-12
     max_gdop: float = 30.0
 
@@ -108,41 +110,43 @@ def _default_classes() -> dict[str, VehicleClass]:
 class LidarConfig(_Model):
     """Detection of tall vehicles (Wen et al. 2019 Alg. 1-2, with the thresholds configurable)."""
 
-    min_range_m: float = 1.5
+    min_range_m: float = 1.5  # points closer to the LiDAR are dropped (m)
     max_range_m: float = 40.0  # a bus farther away hides less than 4 deg of sky
     ego_box_m: tuple[float, float, float, float] = (
         -3.0,
         3.0,
         -1.2,
         1.2,
-    )  # x0, x1, y0, y1 (LiDAR frame)
-    ground_cell_m: float = 1.0
+    )  # ego-vehicle box x0, x1, y0, y1 (LiDAR frame, m): its points are dropped
+    ground_cell_m: float = 1.0  # grid cell of the ground height estimate (m)
     ground_height_m: float = 0.3  # points below ground + this are ground (kerbs are lower)
     max_height_m: float = 6.0  # above ground: higher points (trees, facades) are dropped
     cluster_cell_m: float = 0.35  # Euclidean clustering tolerance (grid connectivity)
-    min_points: int = 30
+    min_points: int = 30  # smallest cluster considered a vehicle
     min_spread_m: float = 0.8  # point spread along the long axis (eq. 2-3)
     max_observed_height_m: float = 4.8  # taller objects are buildings
-    classes: dict[str, VehicleClass] = Field(default_factory=_default_classes)
+    classes: dict[str, VehicleClass] = Field(
+        default_factory=_default_classes
+    )  # size classes of tall vehicles
     # long vehicles whose top is above the LiDAR's field of view are assumed to be this class
-    default_tall_class: str = "double_decker"
+    default_tall_class: str = "double_decker"  # class of long vehicles topping the field of view
     voxel_m: float = 0.0  # 0 = no downsampling
-    track_gate_m: float = 3.0
-    track_max_missed: int = 2
-    max_points: int = 2_000_000
-    units: Literal["m", "mm", "auto"] = "auto"
+    track_gate_m: float = 3.0  # tracking: association distance between scans (m)
+    track_max_missed: int = 2  # tracking: scans a track survives undetected
+    max_points: int = 2_000_000  # larger scans are thinned to this many points
+    units: Literal["m", "mm", "auto"] = "auto"  # point units (auto: mm when the median range exceeds 500)
 
 
 class GatingConfig(_Model):
     detector: Literal["bus", "bus-ray", "panorama", "none"] = "none"
     policy: Literal["drop", "robust", "inflate"] = "drop"
-    theta_thres_deg: float = 5.0
-    s_threshold: float = 10.0
+    theta_thres_deg: float = 5.0  # paper criterion: elevation margin above the bus edge (deg)
+    s_threshold: float = 10.0  # paper criterion: S threshold (Table I)
     yaw_sigma_deg: float = 0.2  # bus-ray: yaw uncertainty -> `uncertain` margin
     margin_m: float = 0.0  # bus-ray: extra box margin (m) for extrinsic/box uncertainty
-    panorama_window_deg: float = 2.0
-    panorama_threshold: float = 0.3
-    uncertain_as_nlos: bool = True
+    panorama_window_deg: float = 2.0  # panorama detector: window about the satellite (deg)
+    panorama_threshold: float = 0.3  # panorama detector: occupied fraction that means NLOS
+    uncertain_as_nlos: bool = True  # gate satellites at an obstacle edge too
     max_pdop: float = 10.0  # geometry guard: never drop below 4 + (systems - 1) or above this PDOP
 
 
@@ -156,7 +160,7 @@ class GraphConfig(_Model):
     drift_rw_mps: float = 0.1  # clock drift random walk (m/s / sqrt(s))
     clock_jump_m: float = 1000.0  # a clock step larger than this (vs the drift) is a jump
     prior_pos_m: float = 100.0  # first epoch: position prior sigma about the WLS fix
-    prior_vel_mps: float = 30.0
+    prior_vel_mps: float = 30.0  # first-epoch velocity prior sigma (m/s)
     lag_s: float = 10.0  # fixed-lag smoother window
     relinearize_threshold: float = 2.0  # iSAM2 (m, m/s, rad): see docs/graph.md
     relinearize_skip: int = 10  # iSAM2: check for relinearisation every this many updates
@@ -183,9 +187,9 @@ class GraphConfig(_Model):
 class ExtrinsicsConfig(_Model):
     """Sensor mounting in the body frame (REP-103: x forward, y left, z up; m, deg)."""
 
-    lidar_xyz_m: tuple[float, float, float] = (0.0, 0.0, 1.9)
-    lidar_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    antenna_xyz_m: tuple[float, float, float] = (0.0, 0.0, 1.9)
+    lidar_xyz_m: tuple[float, float, float] = (0.0, 0.0, 1.9)  # LiDAR origin in the body frame
+    lidar_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # LiDAR to body roll, pitch, yaw
+    antenna_xyz_m: tuple[float, float, float] = (0.0, 0.0, 1.9)  # GNSS antenna in the body frame
 
 
 EXPORTS: tuple[Literal["kml", "geojson", "tum"], ...] = ("kml", "geojson", "tum")
@@ -194,7 +198,9 @@ EXPORTS: tuple[Literal["kml", "geojson", "tum"], ...] = ("kml", "geojson", "tum"
 class OutputConfig(_Model):
     """What `fgnss solve` writes besides <method>.csv / .pos, satellites.csv, metrics.json."""
 
-    methods: list[str] = Field(default_factory=lambda: ["ls", "ls-ef", "wls-ef"])
+    methods: list[str] = Field(
+        default_factory=lambda: ["ls", "ls-ef", "wls-ef"]
+    )  # when --methods is not given
     truth_max_gap_s: float = 1.5
     report: bool = True  # report.md, report.html and plots/
     exports: list[Literal["kml", "geojson", "tum"]] = Field(default_factory=lambda: list(EXPORTS))
@@ -320,3 +326,89 @@ def load_config(path: str | Path | None = None, sets: list[str] | None = None) -
 def dump_config(cfg: Config) -> str:
     """The resolved configuration as YAML (written beside the results)."""
     return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+
+
+def _yaml_comments(text: str) -> dict[str, str]:
+    """Inline comments of a commented YAML preset per dotted key (a comment-only line
+    indented under a key continues that key's comment)."""
+    out: dict[str, str] = {}
+    stack: list[tuple[int, str]] = []
+    last = ""
+    for line in text.splitlines():
+        body, _, comment = line.partition("#")
+        indent = len(line) - len(line.lstrip())
+        if not body.strip():
+            if comment.strip() and last and indent > 0:
+                out[last] = (out.get(last, "") + " " + comment.strip()).strip()
+            continue
+        key = body.split(":", 1)[0].strip()
+        while stack and stack[-1][0] >= indent:
+            stack.pop()
+        stack.append((indent, key))
+        last = ".".join(k for _, k in stack)
+        if comment.strip():
+            out[last] = comment.strip()
+    return out
+
+
+def config_reference() -> str:
+    """docs/configuration.md: every key of the config models with its type, default and
+    the comment of the packaged default.yaml (regenerate: python tools/gen_config_docs.py)."""
+    comments = _yaml_comments(preset_path("default").read_text())
+    lines = [
+        "# Configuration reference",
+        "",
+        "Generated from the config models (`fgnss/config.py`) and the comments of",
+        "`configs/default.yaml` by `python tools/gen_config_docs.py`; a test keeps it current.",
+        "Override any key with `--set key=value` (YAML value) or a YAML file (`--config`).",
+        "",
+    ]
+
+    def code_comments(model: type[BaseModel]) -> dict[str, str]:
+        import inspect
+        import re
+
+        out: dict[str, str] = {}
+        cur = ""
+        for line in inspect.getsource(model).splitlines():
+            m = re.match(r"    (\w+):", line)  # a field (its comment may end a wrapped line)
+            if m:
+                cur = m.group(1)
+            code_part, hash_, comment = line.partition("#")
+            if hash_ and cur and code_part.strip() and cur not in out:
+                out[cur] = comment.strip()
+        return out
+
+    def walk(model: type[BaseModel], prefix: str) -> None:
+        code = code_comments(model)
+        rows: list[str] = []
+        subs: list[tuple[str, type[BaseModel]]] = []
+        defaults = model().model_dump(mode="json")
+        for name, f in model.model_fields.items():
+            key = f"{prefix}{name}"
+            ann = f.annotation
+            if isinstance(ann, type) and issubclass(ann, BaseModel):
+                subs.append((key, ann))
+                continue
+            default = defaults[name]
+            typ = ann.__name__ if isinstance(ann, type) else str(ann)
+            typ = typ.replace("typing.", "").replace("Literal", "one of ")
+            typ = typ.replace("|", "\\|")
+            dflt = (
+                yaml.safe_dump(default, default_flow_style=True, width=10**6)
+                .strip()
+                .removesuffix("...")
+            )
+            desc = (comments.get(key) or code.get(name, "")).replace("|", "\\|")
+            rows.append(f"| `{key}` | {typ} | `{dflt.strip()}` | {desc} |")
+        if rows:
+            lines.extend([f"## `{prefix.rstrip('.')}`", ""])
+            doc = (model.__doc__ or "").strip().split("\n\n")[0].replace("\n", " ")
+            if doc and not doc.startswith("!!"):
+                lines.extend([doc, ""])
+            lines.extend(["| key | type | default | meaning |", "|---|---|---|---|", *rows, ""])
+        for key, sub in subs:
+            walk(sub, key + ".")
+
+    walk(Config, "")
+    return "\n".join(lines)

@@ -68,8 +68,6 @@ class LivePositioner:
         g = self.cfg.graph
         if g.motion == "static":
             return True
-        if g.motion == "dynamic" and not g.stationary_detection:
-            return False
         if not (g.stationary_detection and speed_mps < g.stationary_speed_mps):
             self.slow_since_ns = None
             return False

@@ -51,3 +51,25 @@ def test_dump_round_trip(tmp_path: Path) -> None:
     p = tmp_path / "resolved.yaml"
     p.write_text(dump_config(cfg))
     assert load_config(p).model_dump() == cfg.model_dump()
+
+
+def test_configuration_reference_is_current() -> None:
+    """docs/configuration.md is what tools/gen_config_docs.py makes of the models, and every
+    key has a meaning."""
+    from fgnss.config import config_reference
+
+    doc = Path(__file__).resolve().parent.parent / "docs" / "configuration.md"
+    text = config_reference()
+    assert doc.read_text() == text + "\n", "run: python tools/gen_config_docs.py"
+    rows = [ln for ln in text.splitlines() if ln.startswith("| `")]
+    assert len(rows) > 80
+    assert not [r for r in rows if r.rstrip().endswith("|  |")]
+
+
+@pytest.mark.parametrize("name", ["default", "paper", "rtklib", "urbannav", "online"])
+def test_every_preset_loads(name: str) -> None:
+    cfg = load_config(name)
+    assert cfg.output.methods
+    if name == "urbannav":  # the UrbanNav-HK extrinsics (docs/urbannav.md)
+        assert cfg.graph.lever_arm_m == (-0.86, 0.0, 0.31)
+        assert cfg.extrinsics.lidar_xyz_m == (0.0, 0.0, 0.28)

@@ -202,3 +202,33 @@ def test_demo_reports_both_drives(tmp_path: Path) -> None:
         for ext in ("kml", "geojson", "tum", "pos", "csv"):
             assert (d / f"fgo-ne.{ext}").exists()
     assert "hk_drive_dynamic" in r.output and "isam2-ne" in r.output
+
+
+@pytest.mark.slow
+def test_urbannav_preset_on_the_2019_tst_drive(dataset, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """`--config urbannav` on UrbanNav-HK-Data20190428 (RINEX + SatRef nav + truth, no bag):
+    the LiDAR-free methods run and the graph beats the epoch WLS."""
+    d = dataset("tst2019")
+    out = tmp_path / "u"
+    code, text = _solve(
+        [
+            "--config",
+            "urbannav",
+            "--obs",
+            str(d / "COM3_190428_124409.obs"),
+            "--nav",
+            str(d / "hksc1180.19n"),
+            "--nav",
+            str(d / "hksc1180.19b"),
+            "--truth",
+            str(d / "groundTruth_TST.csv"),
+            "--methods",
+            "wls-ef,fgo",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0, text
+    m = json.loads((out / "metrics.json").read_text())["methods"]
+    assert m["fgo"]["rmse_h_m"] < 0.7 * m["wls-ef"]["rmse_h_m"]
+    assert (out / "report.html").exists() and (out / "fgo.kml").exists()

@@ -403,6 +403,78 @@ def bench_online_memory(data: Path, repeat: int) -> dict[str, Any]:
     return out
 
 
+def bench_live(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 7: the live API end to end (one epoch's signal selection, satellite states,
+    WLS fix, graph update) on tst2019, vs the numpy WLS of one epoch alone."""
+    del repeat
+    import numpy as np
+
+    from fgnss.config import load_config
+    from fgnss.gnss.epoch_solvers import solve_epochs
+    from fgnss.gnss.observables import prepare_epochs
+    from fgnss.gnss.rinex import read_navs, read_obs
+    from fgnss.live import LivePositioner
+    from fgnss.pipeline import GRAPH_REF, epoch_methods
+
+    d = data / "tst2019"
+    obs_path = d / "COM3_190428_124409.obs"
+    if not obs_path.exists():
+        return {"skipped": f"{obs_path} not found"}
+    cfg = load_config(None)
+    obs = read_obs(obs_path)
+    nav = read_navs([d / "hksc1180.19n", d / "hksc1180.19b"])
+    n = min(obs.n_epochs, 1000)
+    pos = LivePositioner(cfg, "isam2")
+    lat = np.array([pos.step(obs.epoch(e), nav).latency_s for e in range(n)]) * 1e3
+    opts = epoch_methods(cfg)[GRAPH_REF]
+    wls = []
+    for e in range(0, n, 5):
+        t0 = time.perf_counter()
+        solve_epochs(prepare_epochs(obs.epoch(e), nav, cfg.gnss), cfg.gnss, cfg.solver, opts)
+        wls.append((time.perf_counter() - t0) * 1e3)
+    lat = lat[lat > 0]
+    return {
+        "epochs": n,
+        "live_epoch_median_ms": float(np.median(lat)),
+        "live_epoch_p99_ms": float(np.percentile(lat, 99)),
+        "wls_one_epoch_median_ms": float(np.median(wls)),
+        "live_vs_wls_ratio": float(np.median(lat) / np.median(wls)),
+    }
+
+
+def bench_demo(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 8: `fgnss demo` from an empty dataset cache (both drives simulated, every
+    method, reports): wall time, target <= 90 s."""
+    del data, repeat
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, FGNSS_CACHE=str(Path(tmp) / "cache"))
+        t0 = time.perf_counter()
+        r = subprocess.run(
+            [sys.executable, "-m", "fgnss.cli", "demo", "--out", str(Path(tmp) / "demo")],
+            env=env,
+            capture_output=True,
+            text=True,
+        )
+        wall = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        subprocess.run(
+            [sys.executable, "-m", "fgnss.cli", "demo", "--out", str(Path(tmp) / "demo")],
+            env=env,
+            capture_output=True,
+            text=True,
+        )
+        cached = time.perf_counter() - t1
+    return {
+        "exit_code": r.returncode,
+        "demo_fresh_cache_s": wall,
+        "demo_cached_s": cached,
+        "targets": {"demo_fresh_cache_s": "<= 90"},
+    }
+
+
 def _peak_rss_mb() -> float:
     import resource
 
@@ -418,6 +490,8 @@ SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
     "ingest": bench_ingest,
     "graph": bench_graph,
     "online_memory": bench_online_memory,
+    "live": bench_live,
+    "demo": bench_demo,
 }
 
 
