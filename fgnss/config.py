@@ -134,7 +134,7 @@ class LidarConfig(_Model):
     track_gate_m: float = 3.0  # tracking: association distance between scans (m)
     track_max_missed: int = 2  # tracking: scans a track survives undetected
     max_points: int = 2_000_000  # larger scans are thinned to this many points
-    units: Literal["m", "mm", "auto"] = "auto"  # point units (auto: mm when the median range exceeds 500)
+    units: Literal["m", "mm", "auto"] = "auto"  # point units (auto: mm if the median range > 500)
 
 
 class GatingConfig(_Model):
