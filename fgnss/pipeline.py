@@ -152,7 +152,12 @@ def solve_batch(
             yaw = None
             if obstacles is not None and cfg.graph.heading_factor:
                 yaw = np.array([np.nan if o is None else o.yaw_rad for o in obstacles])
-            sol, run = solve_graph(batch, cfg, opts[GRAPH_REF], ref_of(GRAPH_REF), mode, gate, yaw)
+            no_scan = None
+            if gated and obstacles is not None:
+                no_scan = np.array([o is None or not o.available for o in obstacles])
+            sol, run = solve_graph(
+                batch, cfg, opts[GRAPH_REF], ref_of(GRAPH_REF), mode, gate, yaw, no_scan
+            )
             n_ex = n_excl if gate is None else n_excl + gate.exclude.sum(axis=1)
             res = MethodResult(m, sol, n_ex, time.perf_counter() - t0, gate, run)
         elif m in NE_METHODS:
@@ -178,8 +183,11 @@ def solve_graph(
     mode: str,
     gate: GateResult | None = None,
     yaw_rad: npt.NDArray[np.float64] | None = None,
+    no_scan: npt.NDArray[np.bool_] | None = None,
 ) -> tuple[EpochSolutions, GraphRun | None]:
-    """One graph mode (`epoch`, `batch`, `isam2`, `fixed-lag`) on the batch, gated or not."""
+    """One graph mode (`epoch`, `batch`, `isam2`, `fixed-lag`) on the batch, gated or not.
+    Fixes at epochs the gate could not see (`no_scan`) or without a yaw get the statuses
+    `ok_no_scan` / `ok_no_yaw`: their pseudoranges went in ungated / without heading."""
     exclude = None if gate is None else gate.exclude
     var_scale = None if gate is None else gate.var_scale
     if mode == "epoch":
@@ -206,6 +214,13 @@ def solve_graph(
             )
             run = run_mode(drive_inputs(batch, cfg, opts, ref, exclude, var_scale, gated, None))
             run.status = np.where(run.status == "ok", "ok_yaw_rejected", run.status)
+        elif np.any(np.isfinite(yaw_rad)):  # a drive with a yaw: flag its gaps
+            no_yaw = (run.status == "ok") & ~np.isfinite(yaw_rad)
+            run.status = np.where(no_yaw, "ok_no_yaw", run.status)
+    if no_scan is not None:
+        run.status = np.where(
+            np.char.startswith(run.status, "ok") & no_scan, "ok_no_scan", run.status
+        )
     n_jump = int(np.sum(run.status == "clock_jump"))
     if n_jump:
         log.warning("%d receiver clock jump(s) detected; the clock link was cut there", n_jump)
@@ -235,8 +250,8 @@ def solve_gated(
 
 
 def is_fix(status: npt.NDArray[np.str_]) -> npt.NDArray[np.bool_]:
-    """Epochs with a GNSS fix: `ok` and its graph variants (`ok_yaw_rejected`, `clock_jump`);
-    not `bridged` (motion model only) nor failures."""
+    """Epochs with a GNSS fix: `ok` and its graph variants (`ok_yaw_rejected`, `ok_no_scan`,
+    `ok_no_yaw`, `clock_jump`); not `bridged` (motion model only) nor failures."""
     return np.asarray(np.char.startswith(status, "ok") | (status == "clock_jump"))
 
 

@@ -288,3 +288,22 @@ def test_doppler_factor_is_zero_at_the_true_velocity_and_drift() -> None:
     assert g.error(v) < 1e-4  # GTSAM adds the Sagnac rate (~1 mm/s), our model does not
     v.update(key_vel(1), v_rx + np.array([0.5, 0.0, 0.0]))
     assert g.error(v) > 1.0
+
+
+def test_epochs_without_scan_or_yaw_are_flagged(dataset) -> None:  # type: ignore[no-untyped-def]
+    """A gated graph method at epochs the LiDAR missed, and at epochs of a yaw drive without
+    a yaw: still fixed (bridging the gate by the motion model), flagged in the status."""
+    from fgnss.gating.gate import EpochObstacles
+
+    cfg, b = _geonet(dataset, ["gating.detector=bus-ray", "graph.covariance=false"])
+    obstacles: list[EpochObstacles | None] = [
+        EpochObstacles([], yaw_rad=0.3) for _ in range(b.n_epochs)
+    ]
+    obstacles[10] = None  # no scan
+    obstacles[20] = EpochObstacles([], available=False)
+    obstacles[30] = EpochObstacles([])  # a scan, but no yaw
+    sol = solve_batch(b, cfg, ["fgo-ne"], obstacles=obstacles)["fgo-ne"].sol
+    assert sol.status[10] == sol.status[20] == "ok_no_scan"
+    assert sol.status[30] == "ok_no_yaw"
+    assert np.all(np.isfinite(sol.x_ecef_m[[10, 20, 30]]))
+    assert np.sum(sol.status == "ok") >= 100

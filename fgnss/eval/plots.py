@@ -81,7 +81,8 @@ def plot_error_cdf(path: Path, err_3d_m: dict[str, FloatArray], title: str) -> N
     ax.set_ylabel("epochs (%)")
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path)

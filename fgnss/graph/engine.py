@@ -735,7 +735,10 @@ def to_solutions(
     """Residuals, DOPs and per-satellite outputs at the graph's states (no GDOP gate: the
     motion model carries weak geometry)."""
     status = run.status.copy()
-    status[(status == "clock_jump") | (status == "ok_yaw_rejected")] = "ok"
+    flagged = (run.status == "clock_jump") | (
+        np.char.startswith(run.status, "ok_")
+    )  # fixes with a note: ok_yaw_rejected, ok_no_scan, ok_no_yaw
+    status[flagged] = "ok"
     n_iter = np.zeros(batch.n_epochs, dtype=np.int64)
     sol = finalize(
         batch,
@@ -750,6 +753,5 @@ def to_solutions(
         cov_ecef_m2=run.cov_ecef_m2,
         gdop_gate=False,
     )
-    flagged = (run.status == "clock_jump") | (run.status == "ok_yaw_rejected")
     sol.status = np.where(flagged & (sol.status == "ok"), run.status, sol.status)
     return sol
