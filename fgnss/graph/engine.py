@@ -83,9 +83,7 @@ class NavFrame:
 
     @classmethod
     def at(cls, x_ecef_m: FloatArray) -> NavFrame:
-        llh = ecef_to_geodetic(x_ecef_m[None])[0]
-        rot = np.asarray(enu_rotation(np.array([llh[0]]), np.array([llh[1]]))[0])
-        return cls(x_ecef_m.copy(), rot.T)
+        return cls(x_ecef_m.copy(), _enu_rotation_at(x_ecef_m[None]).T)
 
     def to_nav(self, x_ecef_m: FloatArray) -> FloatArray:
         return np.asarray(self.ecef_r_nav.T @ (x_ecef_m - self.anchor_ecef_m))
@@ -308,7 +306,7 @@ class DriveGraphBuilder:
         # same in batch and online), else the prediction
         t_lin = self.x
         if inp.meas is not None and inp.meas.x_eval_ecef_m is not None:
-            t_lin = frame.to_nav(inp.meas.x_eval_ecef_m) - rot @ lever
+            t_lin = frame.to_nav(inp.meas.x_eval_ecef_m) - self._arm_nav(inp.yaw_rad)
         graph.add(attitude_prior(k, rot, self.att_sigma_rad))
         graph.add(pose_tie_factor(k, rot, t_lin))
         graph.add(velocity_tie_factor(k, frame.ecef_r_nav))
