@@ -57,7 +57,7 @@ def test_ubx_stream_in_small_chunks_equals_the_file_reader(data_dir: Path) -> No
     st = UbxStream()
     got = []
     for i in range(0, len(data), 97):  # frames cut anywhere
-        got += st.feed(data[i : i + 97])
+        got += [obs for obs, _ in st.feed(data[i : i + 97])]
     assert len(got) == log.obs.n_epochs == 75
     for e in (0, 40, 74):
         one = log.obs.epoch(e)
@@ -69,6 +69,18 @@ def test_ubx_stream_in_small_chunks_equals_the_file_reader(data_dir: Path) -> No
             assert a.keys() == b.keys()
             assert all(a[k] == b[k] or (np.isnan(a[k]) and np.isnan(b[k])) for k in a)
     assert len(st.nav().kepler) == len(log.nav.kepler) > 0
+    # each epoch comes with the ephemerides decoded before it, whatever the chunking
+    counts = []
+    for size in (97, 1500, len(data)):
+        s2 = UbxStream()
+        n = [
+            len(nav.kepler)
+            for i in range(0, len(data), size)
+            for _, nav in s2.feed(data[i : i + size])
+        ]
+        counts.append(n)
+    assert counts[0] == counts[1] == counts[2]
+    assert counts[0][0] == 0 < counts[0][-1]
 
 
 def _serve(data: bytes, chunk: int) -> tuple[int, threading.Thread]:

@@ -18,15 +18,14 @@ CHUNK = 4096
 
 
 class _NavMerge:
-    """The stream's decoded ephemerides merged with the --nav files (re-merged only when
+    """A stream's decoded ephemerides merged with the --nav files (re-merged only when
     the stream decoded new ones)."""
 
     def __init__(self, files: NavData | None) -> None:
         self.files = files
         self._cache: tuple[int, NavData] | None = None
 
-    def __call__(self, stream: UbxStream) -> NavData:
-        nav = stream.nav()
+    def __call__(self, nav: NavData) -> NavData:
         if self.files is None:
             return nav
         if self._cache is None or self._cache[0] != id(nav):
@@ -78,8 +77,8 @@ def iter_epochs(
                     raise FgnssError(f"{source}: no data for {timeout_s:.0f} s") from err
                 if not chunk:  # the sender closed the stream
                     return
-                for obs in stream.feed(chunk):
-                    yield obs, merge(stream)
+                for obs, nav in stream.feed(chunk):
+                    yield obs, merge(nav)
     path = Path(source)
     if not path.exists():
         raise InputError(path, "observation file not found")
@@ -89,9 +88,9 @@ def iter_epochs(
         merge = _NavMerge(files)
         data = path.read_bytes()
         for i in range(0, len(data), CHUNK):
-            for obs in stream.feed(data[i : i + CHUNK]):
+            for obs, nav in stream.feed(data[i : i + CHUNK]):
                 _pace(int(obs.epoch_time_ns[0]), state, pace)
-                yield obs, merge(stream)
+                yield obs, merge(nav)
         return
     if files is None:
         raise FgnssError(f"{path}: no navigation file given (--nav)")

@@ -329,8 +329,9 @@ def _sfrbx(pl: bytes, stats: UbxStats, dec: NavDecoder, week_hint: int, t_last_n
 
 class UbxStream:
     """Incremental UBX decoding for live sources (a TCP socket, a serial port): `feed()`
-    bytes as they arrive and get each RXM-RAWX epoch as a one-epoch ObsData; `nav()` holds
-    the ephemerides decoded from RXM-SFRBX so far."""
+    bytes as they arrive and get each RXM-RAWX epoch as a one-epoch ObsData, with the
+    ephemerides decoded from RXM-SFRBX before it (so the result does not depend on how the
+    bytes were cut into chunks); `nav()` holds all decoded so far."""
 
     def __init__(self, name: str = "stream") -> None:
         self.path = Path(name)
@@ -341,10 +342,10 @@ class UbxStream:
         self.t_last_ns = 0
         self._nav: tuple[int, NavData] | None = None
 
-    def feed(self, chunk: bytes) -> list[ObsData]:
+    def feed(self, chunk: bytes) -> list[tuple[ObsData, NavData]]:
         data = self.buf + chunk
         scratch = UbxStats()  # a frame cut by the chunk's end is not an error here
-        out: list[ObsData] = []
+        out: list[tuple[ObsData, NavData]] = []
         end = 0
         for cls, mid, pl, off in iter_frames(data, scratch):
             end = off + 8 + len(pl)
@@ -355,7 +356,7 @@ class UbxStream:
                     self.week, self.t_last_ns = ep[0] // (SECONDS_PER_WEEK * NS_PER_S), ep[0]
                     obs, _ = _obs_from_rawx(self.path, [ep])
                     if obs is not None:
-                        out.append(obs)
+                        out.append((obs, self.nav()))
             elif cls == 0x02 and mid == 0x13 and len(pl) >= 8:
                 _sfrbx(pl, self.stats, self.dec, self.week, self.t_last_ns)
         tail = data[end:]
