@@ -281,9 +281,15 @@ def live(
     config: Annotated[str | None, typer.Option("--config", help="YAML file or preset.")] = None,
     sets: Annotated[list[str] | None, typer.Option("--set", help="key=value (YAML value).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No line per fix.")] = False,
+    bag: Annotated[
+        Path | None, typer.Option("--bag", help="Replay a RINEX drive with its ROS bag (gated).")
+    ] = None,
+    lidar_topic: Annotated[str, typer.Option("--lidar-topic")] = "/velodyne_points",
+    imu_topic: Annotated[str, typer.Option("--imu-topic")] = "/imu/data",
 ) -> None:
     """Online positioning as epochs arrive (iSAM2 or fixed-lag): a live u-blox stream over
-    TCP or a file replayed at real-time pace; one line per fix with its latency."""
+    TCP or a file replayed at real-time pace (with --bag: LiDAR detection and the NLOS gate
+    per epoch too, i.e. isam2-ne / fixed-lag-ne); one line per fix with its latency."""
     from fgnss.config import load_config
     from fgnss.io.live import iter_epochs
     from fgnss.live import LivePositioner, run_live
@@ -291,12 +297,21 @@ def live(
     try:
         cfg = load_config(config, list(sets or []))
         pos = LivePositioner(cfg, mode)
+        drive = None
+        if bag is not None:
+            from fgnss.drive import BagDrive
+
+            drive = BagDrive(Path(obs), list(nav or []), bag, lidar_topic, imu_topic)
+            drive.validate()
+            if cfg.gating.detector == "none":
+                raise FgnssError("--bag: set a detector, e.g. --set gating.detector=bus-ray")
         summary = run_live(
             pos,
-            iter_epochs(obs, list(nav or []), pace),
+            iter_epochs(obs, list(nav or []), pace, drive=drive),
             out,
             max_epochs,
             None if quiet else out_console.print,
+            name=mode + ("-ne" if drive is not None else ""),
         )
     except FgnssError as err:
         _fail(err)

@@ -19,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import Config
+from fgnss.drive import Frame
 from fgnss.errors import ConfigError, FgnssError
 from fgnss.gating.gate import EpochObstacles, apply_policy, label_epochs
 from fgnss.gnss.ephemeris_types import NavData
@@ -112,8 +113,11 @@ class LivePositioner:
         n_sat = 0 if inp.meas is None else len(inp.meas.pr_m)
         if fix is None:
             return LiveFix(t_ns, nan3, nan3, str(ref.status[0]), n_sat, 0.0)
+        status = fix.status
+        if obstacles is not None and not obstacles.available and status == "ok":
+            status = "ok_no_scan"  # as the batch pipeline flags it: ungated here
         llh = ecef_to_geodetic(fix.x_ecef_m[None])[0]
-        return LiveFix(t_ns, fix.x_ecef_m, llh, fix.status, n_sat, time.perf_counter() - t_start)
+        return LiveFix(t_ns, fix.x_ecef_m, llh, status, n_sat, time.perf_counter() - t_start)
 
 
 LIVE_HEADER = "week,tow_s,lat_deg,lon_deg,h_m,x_ecef_m,y_ecef_m,z_ecef_m,status,n_sat,latency_ms\n"
@@ -121,24 +125,39 @@ LIVE_HEADER = "week,tow_s,lat_deg,lon_deg,h_m,x_ecef_m,y_ecef_m,z_ecef_m,status,
 
 def run_live(
     pos: LivePositioner,
-    epochs: Iterable[tuple[ObsData, NavData]],
+    epochs: Iterable[tuple[ObsData, NavData, Frame | None]],
     out: Path | None = None,
     max_epochs: int = 0,
     echo: Callable[[str], Any] | None = None,
+    name: str | None = None,
 ) -> dict[str, Any]:
-    """Drive `pos` with epochs as they come; each fix is written (and flushed) to
-    `out/live-<mode>.csv` at once, so an interrupted run keeps every fix so far; the
-    latency summary goes to `out/live-<mode>.json` at the end (also on Ctrl-C)."""
+    """Drive `pos` with epochs as they come (with their LiDAR frame when the source has
+    one: detection, tracking and the gate then run per epoch too). Each fix is written (and
+    flushed) to `out/live-<name>.csv` at once, so an interrupted run keeps every fix so far;
+    the latency summary goes to `out/live-<name>.json` at the end (also on Ctrl-C)."""
+    from fgnss.gating.frames import FrameObstacles
+
+    name = name or pos.mode
     lat: list[float] = []
     n_ep = n_fix = 0
     f = None
+    stage: FrameObstacles | None = None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        f = (out / f"live-{pos.mode}.csv").open("w")
+        f = (out / f"live-{name}.csv").open("w")
         f.write(LIVE_HEADER)
     try:
-        for obs, nav in epochs:
-            fix = pos.step(obs, nav)
+        for obs, nav, frame in epochs:
+            obstacles = None
+            t_frame = time.perf_counter()
+            if frame is not None:
+                stage = stage or FrameObstacles(pos.cfg)
+                obstacles = stage.step(frame).obstacles
+                if obstacles is None:  # no scan or no yaw: the gate sees nothing here
+                    obstacles = EpochObstacles([], available=False)
+            fix = pos.step(obs, nav, obstacles)
+            if frame is not None:  # the latency includes the LiDAR stage
+                fix.latency_s = time.perf_counter() - t_frame
             n_ep += 1
             wk, tw = week_tow(np.array([fix.t_ns]))
             week, tow = int(wk[0]), float(tw[0])
@@ -165,6 +184,7 @@ def run_live(
         a = np.array(lat) * 1e3 if lat else np.array([np.nan])
         summary = {
             "mode": pos.mode,
+            "name": name,
             "n_epochs": n_ep,
             "n_fixes": n_fix,
             "latency_ms": {
@@ -176,5 +196,5 @@ def run_live(
         if f is not None:
             f.close()
             assert out is not None
-            (out / f"live-{pos.mode}.json").write_text(json.dumps(summary, indent=2) + "\n")
+            (out / f"live-{name}.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary

@@ -658,62 +658,38 @@ def write_frames_and_detections(
     paired scan, tracked); a top-down plot of the scan with the most vehicles. Written as it
     goes; returns the fraction of epochs with a scan and the per-epoch obstacles (ENU boxes at
     the antenna, and the panorama image when `gating.detector: panorama`)."""
-    from fgnss.gating.criteria import obstacles_to_enu, panorama_image
-    from fgnss.gating.skyplot import Extrinsics, to_enu
-    from fgnss.lidar.detect import detect
-    from fgnss.lidar.plots import plot_scan
-    from fgnss.lidar.tracking import Tracker
+    from tqdm import tqdm
 
-    ex = cfg.extrinsics
-    extr = Extrinsics(ex.lidar_xyz_m, tuple(np.radians(ex.lidar_rpy_deg)), ex.antenna_xyz_m)
+    from fgnss.gating.frames import FrameObstacles
+    from fgnss.lidar.plots import plot_scan
+
     per_epoch: list[EpochObstacles | None] = [None] * batch.n_epochs
     stats = PairingStats()
-    tracker = Tracker(cfg.lidar.track_gate_m, cfg.lidar.track_max_missed)
+    stage = FrameObstacles(cfg)
     best: tuple[int, Any, Any, str] | None = None
-    prev_yaw = np.nan
     with atomic_write(out / "frames.csv") as ff, atomic_write(out / "detections.csv") as fd:
         ff.write("gps_week,tow_s,scan_dt_ms,roll_deg,pitch_deg,yaw_deg,n_vehicles,status\n")
         fd.write(",".join(DETECTION_COLUMNS) + "\n")
-        from tqdm import tqdm
-
         frames = iter_frames(batch.t_ns, drive.scans(), drive.attitude(), tolerance_s, stats)
         for fr in tqdm(
             frames, total=batch.n_epochs, desc="LiDAR scans", unit="epoch", disable=not progress
         ):
             week, tow = int(batch.week[fr.epoch]), float(batch.tow_s[fr.epoch])
-            n_veh = 0
-            status = fr.status or "ok"
-            if fr.scan is not None:
-                res = detect(fr.scan, cfg.lidar)
-                if res.warnings:
-                    status = (status + ";" + ";".join(res.warnings)).replace(",", " ")
-                d_yaw = 0.0 if np.isnan(prev_yaw) or np.isnan(fr.yaw_rad) else fr.yaw_rad - prev_yaw
-                prev_yaw = fr.yaw_rad
-                obs = tracker.update(fr.t_ns / 1e9, res.obstacles, d_yaw)
-                n_veh = len(obs)
-                if not np.isnan(fr.yaw_rad):
-                    r, t = extr.lidar_to_antenna_enu(fr.roll_rad, fr.pitch_rad, fr.yaw_rad)
-                    pano = None
-                    if cfg.gating.detector == "panorama":
-                        xyz = np.column_stack([fr.scan["x"], fr.scan["y"], fr.scan["z"]]).astype(
-                            np.float64
-                        )
-                        pano = panorama_image(to_enu(xyz[np.all(np.isfinite(xyz), axis=1)], r, t))
-                    per_epoch[fr.epoch] = EpochObstacles(
-                        obstacles_to_enu(obs, r, t), pano, yaw_rad=float(fr.yaw_rad)
-                    )
-                for o in obs:
-                    fd.write(
-                        f"{week},{tow:.3f},{o.center_m[0]:.3f},{o.center_m[1]:.3f},{o.center_m[2]:.3f},"
-                        f"{np.degrees(o.yaw_rad):.2f},{o.length_m:.3f},{o.width_m:.3f},{o.height_m:.3f},"
-                        f"{o.cls}{'*' if o.predicted else ''},{o.score:.3f},{o.track_id}\n"
-                    )
-                if best is None or n_veh > best[0]:
-                    best = (n_veh, fr.scan, res, f"{week} {tow:.1f}")
+            res = stage.step(fr)
+            per_epoch[fr.epoch] = res.obstacles
+            n_veh = len(res.tracked)
+            for o in res.tracked:
+                fd.write(
+                    f"{week},{tow:.3f},{o.center_m[0]:.3f},{o.center_m[1]:.3f},{o.center_m[2]:.3f},"
+                    f"{np.degrees(o.yaw_rad):.2f},{o.length_m:.3f},{o.width_m:.3f},{o.height_m:.3f},"
+                    f"{o.cls}{'*' if o.predicted else ''},{o.score:.3f},{o.track_id}\n"
+                )
+            if fr.scan is not None and (best is None or n_veh > best[0]):
+                best = (n_veh, fr.scan, res.detection, f"{week} {tow:.1f}")
             dt = "nan" if fr.scan_t_ns is None else f"{(fr.scan_t_ns - fr.t_ns) / 1e6:.3f}"
             ff.write(
                 f"{week},{tow:.3f},{dt},{np.degrees(fr.roll_rad):.3f},{np.degrees(fr.pitch_rad):.3f},"
-                f"{np.degrees(fr.yaw_rad):.3f},{n_veh},{status}\n"
+                f"{np.degrees(fr.yaw_rad):.3f},{n_veh},{res.status}\n"
             )
     if best is not None:
         (out / "plots").mkdir(exist_ok=True)

@@ -190,3 +190,29 @@ def test_stop_detection_on_the_simulated_drive() -> None:
     assert still.sum() >= 20  # the drive has stops
     assert (st & still).sum() >= 0.9 * still.sum()
     assert not np.any(st & (speed > 0.3))
+
+
+@pytest.mark.slow
+def test_live_replay_with_the_bag_equals_the_batch_pipeline(tmp_path: Path) -> None:
+    """The simulated drive replayed epoch by epoch with its bag (detection, tracking, gate
+    and iSAM2 per epoch) gives the batch pipeline's isam2-ne fixes: one set of stages."""
+    from fgnss.datasets import ensure_dataset
+    from fgnss.drive import sim_drive
+    from fgnss.pipeline import run_solve
+
+    d = ensure_dataset("hk_drive_dynamic")
+    sets = ["gating.detector=bus-ray", "graph.stationary_detection=false", "output.report=false"]
+    cfg = load_config(None, sets)
+    res = run_solve(
+        d / "rover.obs", [d / "rover.nav"], cfg, ["isam2-ne"], tmp_path / "b", drive=sim_drive(d)
+    )
+    epochs = iter_epochs(str(d / "rover.obs"), [d / "rover.nav"], pace=0, drive=sim_drive(d))
+    s = run_live(LivePositioner(cfg), epochs, tmp_path / "l", name="isam2-ne")
+    assert s["n_fixes"] == res.batch.n_epochs
+    a = np.genfromtxt(
+        tmp_path / "l" / "live-isam2-ne.csv", delimiter=",", names=True, dtype=None, encoding=None
+    )
+    x = np.stack([a["x_ecef_m"], a["y_ecef_m"], a["z_ecef_m"]], axis=1)
+    dd = np.linalg.norm(x - res.methods["isam2-ne"].sol.x_ecef_m, axis=1)
+    assert np.nanmax(dd) < 1e-3
+    assert s["latency_ms"]["median"] > 1.0  # the LiDAR stage is inside the latency

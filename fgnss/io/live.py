@@ -9,6 +9,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+from fgnss.drive import DriveSource, Frame, iter_frames
 from fgnss.errors import FgnssError, InputError
 from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.rinex import ObsData, read_navs, read_obs
@@ -56,12 +57,21 @@ def _pace(t_ns: int, state: dict[str, float], pace: float) -> None:
 
 
 def iter_epochs(
-    source: str, nav_paths: list[Path], pace: float = 1.0, timeout_s: float = 10.0
-) -> Iterator[tuple[ObsData, NavData]]:
+    source: str,
+    nav_paths: list[Path],
+    pace: float = 1.0,
+    timeout_s: float = 10.0,
+    drive: DriveSource | None = None,
+    tolerance_s: float = 0.05,
+) -> Iterator[tuple[ObsData, NavData, Frame | None]]:
     """Epochs of `source` (tcp://host:port, a UBX log or a RINEX observation file) one at
-    a time, with the ephemerides known then (--nav files, plus RXM-SFRBX decoded so far)."""
+    a time, with the ephemerides known then (--nav files, plus RXM-SFRBX decoded so far)
+    and, for a RINEX file replayed with a `drive` (a bag), the epoch's paired frame (scan
+    and attitude, as the batch pipeline pairs them)."""
     files = read_navs(list(nav_paths)) if nav_paths else None
     tcp = parse_tcp(source)
+    if drive is not None and (tcp is not None or is_ubx(Path(source))):
+        raise FgnssError(f"{source}: a bag is replayed with a RINEX observation file only")
     if tcp is not None:
         stream = UbxStream(source)
         merge = _NavMerge(files)
@@ -78,7 +88,7 @@ def iter_epochs(
                 if not chunk:  # the sender closed the stream
                     return
                 for obs, nav in stream.feed(chunk):
-                    yield obs, merge(nav)
+                    yield obs, merge(nav), None
     path = Path(source)
     if not path.exists():
         raise InputError(path, "observation file not found")
@@ -90,13 +100,17 @@ def iter_epochs(
         for i in range(0, len(data), CHUNK):
             for obs, nav in stream.feed(data[i : i + CHUNK]):
                 _pace(int(obs.epoch_time_ns[0]), state, pace)
-                yield obs, merge(nav)
+                yield obs, merge(nav), None
         return
     if files is None:
         raise FgnssError(f"{path}: no navigation file given (--nav)")
     obs_all = read_obs(path)
+    frames = None
+    if drive is not None:
+        frames = iter_frames(obs_all.epoch_time_ns, drive.scans(), drive.attitude(), tolerance_s)
     for e in range(obs_all.n_epochs):
+        fr = None if frames is None else next(frames)
         if obs_all.epoch_status[e]:
             continue  # a damaged record: the reader already warned
         _pace(int(obs_all.epoch_time_ns[e]), state, pace)
-        yield obs_all.epoch(e), files
+        yield obs_all.epoch(e), files, fr
