@@ -300,7 +300,9 @@ def live(
         drive = None
         if bag is not None:
             from fgnss.drive import BagDrive
+            from fgnss.io.live import check_bag_source
 
+            check_bag_source(obs)
             drive = BagDrive(Path(obs), list(nav or []), bag, lidar_topic, imu_topic)
             drive.validate()
             if cfg.gating.detector == "none":

@@ -141,6 +141,8 @@ def test_live_cli_errors(tmp_path: Path) -> None:
     assert r.exit_code == 2 and "not found" in r.output
     r = CliRunner().invoke(app, ["live", "--obs", str(tmp_path / "x"), "--mode", "kalman"])
     assert r.exit_code == 2 and "kalman" in r.output
+    r = CliRunner().invoke(app, ["live", "--obs", f"tcp://127.0.0.1:{port}", "--bag", "d.bag"])
+    assert r.exit_code == 2 and "RINEX observation file only" in r.output
 
 
 def test_lever_arm_moves_the_estimate_by_the_rotated_arm(dataset) -> None:  # type: ignore[no-untyped-def]

@@ -44,6 +44,13 @@ def parse_tcp(source: str) -> tuple[str, int] | None:
     return host, int(port)
 
 
+def check_bag_source(source: str) -> None:
+    """A bag is replayed along a RINEX file (its epoch times pair the scans)."""
+    p = Path(source)
+    if parse_tcp(source) is not None or (p.exists() and is_ubx(p)):
+        raise FgnssError(f"{source}: --bag replays with a RINEX observation file only")
+
+
 def _pace(t_ns: int, state: dict[str, float], pace: float) -> None:
     """Sleep until epoch `t_ns` is due at `pace` x real time (0: no waiting)."""
     if pace <= 0:
@@ -70,8 +77,8 @@ def iter_epochs(
     and attitude, as the batch pipeline pairs them)."""
     files = read_navs(list(nav_paths)) if nav_paths else None
     tcp = parse_tcp(source)
-    if drive is not None and (tcp is not None or is_ubx(Path(source))):
-        raise FgnssError(f"{source}: a bag is replayed with a RINEX observation file only")
+    if drive is not None:
+        check_bag_source(source)
     if tcp is not None:
         stream = UbxStream(source)
         merge = _NavMerge(files)
