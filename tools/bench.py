@@ -40,7 +40,7 @@ def bench_gnss(data: Path, repeat: int) -> dict[str, Any]:
 
     d = data / "tst2019"
     obs_path = d / "COM3_190428_124409.obs"
-    navs = [d / "hksc1180.19n", d / "hksc1180.19b"]
+    navs: list[str | Path] = [d / "hksc1180.19n", d / "hksc1180.19b"]
     if not obs_path.exists():
         return {"skipped": f"{obs_path} not found"}
     out: dict[str, Any] = {"file_mb": obs_path.stat().st_size / 1e6}
@@ -279,9 +279,9 @@ def bench_gating(data: Path, repeat: int) -> dict[str, Any]:
         c = np.array([rng.uniform(-20, 20), rng.uniform(-20, 20), 0.35])
         yaw = rng.uniform(0, np.pi)
         ax = np.array([np.cos(yaw), np.sin(yaw), 0.0]) * 6.0
-        boxes.append(
-            BoxENU(c, yaw, 12.0, 2.55, -1.9, 2.6, [*np.array([c - ax, c + ax]), 0, 0, 2.25])
-        )
+        edge = np.array([c - ax, c + ax])
+        edge[:, 2] = 2.6  # the top edge E-F at the roof
+        boxes.append(BoxENU(c, yaw, 12.0, 2.55, -1.9, 2.6, edge))
     az, el = rng.uniform(0, 360, 20), rng.uniform(5, 85, 20)
     cn0 = rng.uniform(25, 50, 20)
     t_ray, _ = _median_time(lambda: ray_criterion(az, el, boxes), max(repeat, 200))
