@@ -9,6 +9,7 @@ graph, the NLOS gate, and the online engine (iSAM2 or fixed-lag)."""
 from __future__ import annotations
 
 import json
+import logging
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -28,12 +29,12 @@ from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.observables import prepare_epochs
 from fgnss.gnss.rinex import ObsData
 from fgnss.gnss.time import week_tow
-from fgnss.gnss.velocity import doppler_velocity
 from fgnss.graph.engine import OnlineEngine, drive_inputs
 
 FloatArray = npt.NDArray[np.float64]
 
 ONLINE_MODES = {"isam2": "isam2", "fixed-lag": "fixed-lag"}
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -105,12 +106,17 @@ class LivePositioner:
         if self.t0_ns is None:
             self.t0_ns = t_ns
         inp.t_s = (t_ns - self.t0_ns) * 1e-9
-        v = doppler_velocity(batch, ref.x_ecef_m, ref.status == "ok").v_ecef_mps[0]
-        inp.stationary = self._stationary(t_ns, float(np.linalg.norm(v)))
+        speed = np.nan if inp.v0_ecef_mps is None else float(np.linalg.norm(inp.v0_ecef_mps))
+        inp.stationary = self._stationary(t_ns, speed)
         if self.engine is None:
             self.engine = OnlineEngine(self.cfg, len(batch.clock_systems), self.mode)
-        fix = self.engine.step(inp, mask)
         n_sat = 0 if inp.meas is None else len(inp.meas.pr_m)
+        try:
+            fix = self.engine.step(inp, mask)
+        except RuntimeError as err:  # GTSAM gave up on this update: restart the graph
+            log.warning("epoch %d: online graph update failed (%s); graph restarted", t_ns, err)
+            self.engine = None
+            return LiveFix(t_ns, nan3, nan3, "graph_restarted", n_sat, 0.0)
         if fix is None:
             return LiveFix(t_ns, nan3, nan3, str(ref.status[0]), n_sat, 0.0)
         status = fix.status

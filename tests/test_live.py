@@ -218,3 +218,25 @@ def test_live_replay_with_the_bag_equals_the_batch_pipeline(tmp_path: Path) -> N
     dd = np.linalg.norm(x - res.methods["isam2-ne"].sol.x_ecef_m, axis=1)
     assert np.nanmax(dd) < 1e-3
     assert s["latency_ms"]["median"] > 1.0  # the LiDAR stage is inside the latency
+
+
+def test_a_failing_graph_update_restarts_and_the_run_goes_on(dataset, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from fgnss.graph import engine
+
+    d = dataset("tst2019")
+    obs = read_obs(d / "COM3_190428_124409.obs")
+    nav = read_navs([d / "hksc1180.19n", d / "hksc1180.19b"])
+    real = engine.OnlineEngine.step
+    calls = {"n": 0}
+
+    def flaky(self, inp, mask=None):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] == 20:
+            raise RuntimeError("Indeterminant linear system")
+        return real(self, inp, mask)
+
+    monkeypatch.setattr(engine.OnlineEngine, "step", flaky)
+    pos = LivePositioner(load_config(None, []))
+    fixes = [pos.step(obs.epoch(e), nav) for e in range(40)]
+    assert fixes[19].status == "graph_restarted"
+    assert all(np.all(np.isfinite(f.x_ecef_m)) for f in fixes[20:])
