@@ -307,3 +307,42 @@ def test_epochs_without_scan_or_yaw_are_flagged(dataset) -> None:  # type: ignor
     assert sol.status[30] == "ok_no_yaw"
     assert np.all(np.isfinite(sol.x_ecef_m[[10, 20, 30]]))
     assert np.sum(sol.status == "ok") >= 100
+
+
+def test_marginal_covariances_equal_the_dense_inverse(dataset) -> None:  # type: ignore[no-untyped-def]
+    """Every geonet0759 epoch's position covariance from the QR Bayes tree equals the block
+    of the dense inverse of the linearised system (clock columns in metres) to 1e-6."""
+    import gtsam
+
+    from fgnss.gnss.epoch_solvers import solve_epochs
+    from fgnss.graph.engine import DriveGraphBuilder, chrono_ordering, optimize
+    from fgnss.graph.factors import key_dim, key_state
+
+    cfg, b = _geonet(dataset)
+    opts = epoch_methods(cfg)[GRAPH_REF]
+    ref = solve_epochs(b, cfg.gnss, cfg.solver, opts)
+    sol = solve_batch(b, cfg, ["fgo"])["fgo"].sol
+    # the same graph, by hand, and its dense information matrix
+    inputs = drive_inputs(b, cfg, opts, ref)
+    builder = DriveGraphBuilder(cfg, len(b.clock_systems))
+    g, v, keys = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
+    for inp, mask in zip(inputs.epochs, inputs.robust_masks, strict=True):
+        up = builder.add(inp, mask)
+        if up is not None:
+            keys += up.keys
+            g.push_back(up.graph)
+            v.insert(up.values)
+    order = chrono_ordering(keys)
+    a, _ = g.linearize(optimize(g, v, cfg.graph.batch_rel_tol, order)).jacobian(order)
+    dims = [key_dim(k) for k in keys]
+    offs = np.cumsum([0, *dims])
+    scale = np.where(np.repeat(np.array(dims), dims) == 1, 1.0 / CLIGHT_MPS, 1.0)
+    cov = np.linalg.inv((a * scale).T @ (a * scale))
+    assert builder.frame is not None
+    r = builder.frame.ecef_r_nav
+    ok = np.isfinite(sol.cov_ecef_m2[:, 0, 0])
+    assert ok.sum() == b.n_epochs  # every epoch has one
+    for k in range(builder.k + 1):
+        o = offs[keys.index(key_state(k))]
+        dense = r @ cov[o : o + 3, o : o + 3] @ r.T
+        assert np.max(np.abs(dense - sol.cov_ecef_m2[k])) <= 1e-6 * np.max(np.abs(dense))

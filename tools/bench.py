@@ -507,7 +507,20 @@ def main() -> int:
     ap.add_argument("--only", default=None, help="comma-separated sections")
     args = ap.parse_args()
     only = set(args.only.split(",")) if args.only else set(SECTIONS)
-    results = {name: fn(args.data, args.repeat) for name, fn in SECTIONS.items() if name in only}
+    names = [n for n in SECTIONS if n in only]
+    if len(names) == 1:
+        results = {names[0]: SECTIONS[names[0]](args.data, args.repeat)}
+    else:  # each section in a fresh process: RSS and timings of one do not leak into another
+        import subprocess
+        import tempfile
+
+        results = {}
+        for name in names:
+            with tempfile.NamedTemporaryFile(suffix=".json") as tmp:
+                cmd = [sys.executable, __file__, "--only", name, "--json", tmp.name]
+                cmd += ["--data", str(args.data), "--repeat", str(args.repeat)]
+                subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+                results[name] = json.loads(Path(tmp.name).read_text())[name]
     for name, res in results.items():
         print(f"[{name}]")
         for k, v in res.items():

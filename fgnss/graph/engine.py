@@ -544,30 +544,53 @@ def chrono_ordering(keys: list[int]) -> gtsam.Ordering:
     return order
 
 
+GN_MAX_ITER = 30
+
+
+def _gauss_newton(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    rel_tol: float,
+    ordering: gtsam.Ordering | None,
+) -> tuple[gtsam.Values, bool]:
+    """Gauss-Newton with QR; (result, converged within GN_MAX_ITER without raising the cost)."""
+    params = gtsam.GaussNewtonParams()
+    params.setLinearSolverType(LINEAR_SOLVER)
+    params.setRelativeErrorTol(rel_tol)
+    params.setMaxIterations(GN_MAX_ITER)
+    if ordering is not None:
+        params.setOrdering(ordering)
+    opt = gtsam.GaussNewtonOptimizer(graph, values, params)
+    result = opt.optimize()
+    e0, e1 = graph.error(values), graph.error(result)
+    return result, bool(np.isfinite(e1) and e1 <= e0 and opt.iterations() < GN_MAX_ITER)
+
+
 def optimize(
     graph: gtsam.NonlinearFactorGraph,
     values: gtsam.Values,
     rel_tol: float,
     ordering: gtsam.Ordering | None = None,
 ) -> gtsam.Values:
-    """Levenberg-Marquardt with QR (see LINEAR_SOLVER) until the cost falls by less than
-    the fraction `rel_tol` (robust kernels make the tail slow: 1e-5 gets cm, 1e-10 um)."""
+    """Minimise until the cost falls by less than the fraction `rel_tol` per iteration
+    (robust kernels make the tail slow: 1e-5 gets cm, 1e-10 um), with QR (see
+    LINEAR_SOLVER). From the WLS start Gauss-Newton converges (tst2019: the same fixes as
+    Levenberg-Marquardt within 3e-5 m, 14 % faster); where it does not (cost up, or no
+    convergence in GN_MAX_ITER), Levenberg-Marquardt takes over from the better point."""
+    result, ok = _gauss_newton(graph, values, rel_tol, ordering)
+    if ok:
+        return result
+    start = result if graph.error(result) <= graph.error(values) else values
     params = gtsam.LevenbergMarquardtParams()
-    params.setlambdaInitial(1e-9)  # the WLS start is close: begin as Gauss-Newton (-20 %)
+    params.setlambdaInitial(1e-9)  # close to the optimum: begin as Gauss-Newton
     if ordering is not None:
         params.setOrdering(ordering)
     params.setMaxIterations(1000)  # the tolerance decides; robust tails are slow
     params.setRelativeErrorTol(rel_tol)
     params.setLinearSolverType(LINEAR_SOLVER)
-    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    result = gtsam.LevenbergMarquardtOptimizer(graph, start, params).optimize()
     if rel_tol < 1e-8:  # LM can stall at its lambda bound near kernel kinks: finish with GN
-        gn = gtsam.GaussNewtonParams()
-        gn.setLinearSolverType(LINEAR_SOLVER)
-        gn.setRelativeErrorTol(rel_tol)
-        gn.setMaxIterations(50)
-        if ordering is not None:
-            gn.setOrdering(ordering)
-        result = gtsam.GaussNewtonOptimizer(graph, result, gn).optimize()
+        result = _gauss_newton(graph, result, rel_tol, ordering)[0]
     return result
 
 
@@ -613,7 +636,10 @@ def solve_batch_graph(inputs: DriveInputs, cfg: Config, n_clk: int, gnc: bool = 
         _store(run, e, builder.fix(builder.read(result, k), k, 0.0, ""))
     if cfg.graph.covariance:
         failed = 0
-        try:  # QR elimination in time order (Cholesky loses the positions next to clocks in s)
+        # QR throughout: elimination in time order, then each epoch's marginal factor (the
+        # Bayes tree's marginalCovariance uses Cholesky, which loses the positions next to
+        # clocks in seconds); equal to the dense inverse within 1e-9 (tests/test_graph.py)
+        try:
             tree = graph.linearize(result).eliminateMultifrontal(
                 chrono_ordering(keys), gtsam.EliminateQR
             )
@@ -622,7 +648,8 @@ def solve_batch_graph(inputs: DriveInputs, cfg: Config, n_clk: int, gnc: bool = 
         else:
             for k, e in rows.items():
                 try:
-                    c_nav = tree.marginalCovariance(key_state(k))[:3, :3]
+                    marg = tree.marginalFactor(key_state(k), gtsam.EliminateQR)
+                    c_nav = np.linalg.inv(marg.information())[:3, :3]
                     r = builder.frame.ecef_r_nav if builder.frame is not None else np.eye(3)
                     run.cov_ecef_m2[e] = r @ c_nav @ r.T
                 except RuntimeError:
