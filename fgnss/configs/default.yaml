@@ -41,8 +41,8 @@ graph:
   prior_pos_m: 100.0         # first-epoch priors about the WLS fix
   prior_vel_mps: 30.0
   lag_s: 10.0                # fixed-lag-ne window (s)
-  relinearize_threshold: 2.0 # iSAM2: relinearise a state that moved more (m, m/s, rad); pseudoranges
-                             # are linear to 1e-7 m over metres, 0.1 put tst2019's p99 update at 190 ms
+  relinearize_threshold: 5.0 # iSAM2: relinearise a state that moved more (m, m/s, rad); pseudoranges
+                             # are linear to 1e-7 m over metres; 0.1 put tst2019's p99 update at 190 ms
   relinearize_skip: 10       # iSAM2: relinearisation check every N updates
   online_extra_updates: 0    # online: extra relinearisation passes per epoch
   covariance: true           # batch: per-epoch marginal covariances
