@@ -159,6 +159,9 @@ class DriveGraphBuilder:
         self.clk_s = np.zeros(n_clk)
         self.drift = 0.0
         self.prev_stationary = False
+        self.prev_values = gtsam.Values()  # the last epoch's first guesses (clock factors)
+        self.prev_clk_s = np.zeros(n_clk)
+        self.prev_drift = 0.0
         self.lever_m = np.asarray(cfg.graph.lever_arm_m, dtype=float)
         self.att_sigma_rad = np.radians(np.asarray(cfg.graph.attitude_sigma_deg, dtype=float))
         self.wls_clk: tuple[float, float] | None = None  # (t_s, WLS clock of system 0, m)
@@ -241,6 +244,7 @@ class DriveGraphBuilder:
         k = self.k + 1
         status = "ok"
         dt = 0.0
+        clk_sigma = 0.0
         if k == 0:
             assert inp.x0_ecef_m is not None
             self.frame = NavFrame.at(inp.x0_ecef_m)
@@ -285,8 +289,6 @@ class DriveGraphBuilder:
             q = STATIC_ACCEL_PSD if still else self.g.accel_psd_m2ps3
             graph.add(cv_factor(k, dt, q))
             clk_sigma = JUMP_CLOCK_SIGMA_S / np.sqrt(dt) if jump else self.g.clock_rw_m / CLIGHT_MPS
-            for c in range(self.n_clk):
-                graph.add(clock_factor(c, k, dt, clk_sigma))
             graph.add(
                 gtsam.BetweenFactorDouble(
                     key_drift(k - 1),
@@ -316,6 +318,31 @@ class DriveGraphBuilder:
             graph.add(zero_velocity_factor(k, self.g.zero_velocity_mps))
         elif inp.yaw_rad is not None and self.g.nonholonomic:
             graph.add(nonholonomic_factor(k, inp.yaw_rad, self.g.heading_lateral_mps))
+        values.insert(key_pose(k), gtsam.Pose3(gtsam.Rot3(rot), gtsam.Point3(*self.x)))
+        values.insert(key_state(k), np.r_[self.x, self.v])
+        values.insert(key_vel(k), frame.ecef_r_nav @ self.v)
+        for c in range(self.n_clk):
+            values.insert(key_clk(c, k), float(self.clk_s[c]))
+        values.insert(key_drift(k), float(self.drift))
+        if k > 0:  # linearised at this and the last epoch's first guesses (no scalar inserts)
+            lp = gtsam.Values()
+            lp.insert(self.prev_values)
+            lp.insert(values)
+            for c in range(self.n_clk):
+                graph.add(
+                    clock_factor(
+                        c,
+                        k,
+                        dt,
+                        clk_sigma,
+                        lp,
+                        float(self.prev_clk_s[c]),
+                        self.prev_drift,
+                        float(self.clk_s[c]),
+                    )
+                )
+        self.prev_values = values
+        self.prev_clk_s, self.prev_drift = self.clk_s.copy(), float(self.drift)
         n_meas = 0
         if inp.meas is not None:
             arm = (lever, frame.ecef_t_nav())
@@ -324,12 +351,6 @@ class DriveGraphBuilder:
         n_sys = 0 if inp.meas is None else len(np.unique(inp.meas.sys_index))
         if n_meas < 3 + max(n_sys, 1):
             status = "bridged"
-        values.insert(key_pose(k), gtsam.Pose3(gtsam.Rot3(rot), gtsam.Point3(*self.x)))
-        values.insert(key_state(k), np.r_[self.x, self.v])
-        values.insert(key_vel(k), frame.ecef_r_nav @ self.v)
-        for c in range(self.n_clk):
-            values.insert(key_clk(c, k), float(self.clk_s[c]))
-        values.insert(key_drift(k), float(self.drift))
         keys = [key_pose(k), key_state(k), key_vel(k), key_drift(k)] + [
             key_clk(c, k) for c in range(self.n_clk)
         ]

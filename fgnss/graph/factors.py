@@ -167,18 +167,25 @@ def jacobian_factor(terms: list[tuple[int, FloatArray]], b: FloatArray) -> gtsam
 
 
 def linear_factor(
-    terms: list[tuple[int, FloatArray]], sqrt_info: FloatArray
+    terms: list[tuple[int, FloatArray]],
+    sqrt_info: FloatArray,
+    lp: gtsam.Values | None = None,
+    r0: FloatArray | None = None,
 ) -> gtsam.LinearContainerFactor:
     """The linear residual sqrt_info @ sum(A_i x_i) (zero mean) as a C++ nonlinear factor, so
-    that no Python callback runs inside GTSAM's (multi-threaded) linearisation."""
-    lp = gtsam.Values()
-    for key, _ in terms:  # vector and scalar keys only (their linearisation is exact)
-        dim = key_dim(key)
-        if dim == 1:
-            lp.insert(key, 0.0)
-        else:
-            lp.insert(key, np.zeros(dim))
-    jf = jacobian_factor([(k, sqrt_info @ a) for k, a in terms], np.zeros(sqrt_info.shape[0]))
+    that no Python callback runs inside GTSAM's (multi-threaded) linearisation. Linearised
+    at zero, or at `lp` where the residual sum(A_i x_i) is `r0` (a point that already holds
+    the keys: inserting a scalar into a Values costs ~26 us through pybind11's overloads)."""
+    if lp is None:
+        lp = gtsam.Values()
+        for key, _ in terms:  # vector and scalar keys only (their linearisation is exact)
+            dim = key_dim(key)
+            if dim == 1:
+                lp.insert(key, 0.0)
+            else:
+                lp.insert(key, np.zeros(dim))
+    b = np.zeros(sqrt_info.shape[0]) if r0 is None else -(sqrt_info @ r0)
+    jf = jacobian_factor([(k, sqrt_info @ a) for k, a in terms], b)
     return gtsam.LinearContainerFactor(jf, lp)
 
 
@@ -296,12 +303,23 @@ def nonholonomic_factor(k: int, yaw_rad: float, sigma_mps: float) -> gtsam.Linea
     return linear_factor([(key_state(k), left)], np.eye(1) / sigma_mps)
 
 
-def clock_factor(sys_index: int, k: int, dt: float, sigma_s: float) -> gtsam.LinearContainerFactor:
-    """Clock random walk driven by the drift: c_k - c_{k-1} - d_{k-1} dt (s)."""
+def clock_factor(
+    sys_index: int,
+    k: int,
+    dt: float,
+    sigma_s: float,
+    lp: gtsam.Values | None = None,
+    clk_prev_s: float = 0.0,
+    drift_prev: float = 0.0,
+    clk_s: float = 0.0,
+) -> gtsam.LinearContainerFactor:
+    """Clock random walk driven by the drift: c_k - c_{k-1} - d_{k-1} dt (s); linearised at
+    `lp` (holding c_{k-1} = clk_prev_s, d_{k-1} = drift_prev, c_k = clk_s) when given."""
     w = np.array([[1.0 / (sigma_s * np.sqrt(dt))]])
     terms = [
         (key_clk(sys_index, k - 1), np.array([[-1.0]])),
         (key_drift(k - 1), np.array([[-dt]])),
         (key_clk(sys_index, k), np.array([[1.0]])),
     ]
-    return linear_factor(terms, w)
+    r0 = None if lp is None else np.array([clk_s - clk_prev_s - drift_prev * dt])
+    return linear_factor(terms, w, lp, r0)
