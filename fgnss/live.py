@@ -1,5 +1,6 @@
-"""Online positioning one epoch at a time (no file I/O): the Python API a ROS node or any
-live source drives, and what `fgnss live` runs on a replayed file or a TCP UBX stream.
+"""Online positioning one epoch at a time: `LivePositioner` (no I/O) is the Python API a ROS
+node or any live source drives; `run_live` feeds it from a source and writes each fix as it
+comes (what `fgnss live` runs on a replayed file or a TCP UBX stream).
 
 Each `step()` takes one epoch of observations (and, for the gated methods, that epoch's
 LiDAR obstacles and INS yaw) and returns its causal fix from the same stages the batch
@@ -149,11 +150,16 @@ def run_live(
     f = None
     stage: FrameObstacles | None = None
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        f = (out / f"live-{name}.csv").open("w")
-        f.write(LIVE_HEADER)
+        from fgnss.io.results import prepare_out_dir
+
+        if out.is_dir() and any(out.iterdir()):
+            prepare_out_dir(out)  # refuse a folder of someone else's files before any input
     try:
         for obs, nav, frame in epochs:
+            if out is not None and f is None:  # the first epoch read: the inputs are good
+                prepare_out_dir(out)
+                f = (out / f"live-{name}.csv").open("w")
+                f.write(LIVE_HEADER)
             obstacles = None
             t_frame = time.perf_counter()
             if frame is not None:

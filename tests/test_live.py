@@ -137,8 +137,10 @@ def test_live_cli_errors(tmp_path: Path) -> None:
     assert r.exit_code == 2 and "cannot connect" in r.output
     r = CliRunner().invoke(app, ["live", "--obs", "tcp://nohost"])
     assert r.exit_code == 2 and "tcp://HOST:PORT" in r.output
-    r = CliRunner().invoke(app, ["live", "--obs", str(tmp_path / "none.obs")])
+    out = tmp_path / "o"
+    r = CliRunner().invoke(app, ["live", "--obs", str(tmp_path / "none.obs"), "--out", str(out)])
     assert r.exit_code == 2 and "not found" in r.output
+    assert not out.exists()  # nothing written for a run that never started
     r = CliRunner().invoke(app, ["live", "--obs", str(tmp_path / "x"), "--mode", "kalman"])
     assert r.exit_code == 2 and "kalman" in r.output
     r = CliRunner().invoke(app, ["live", "--obs", f"tcp://127.0.0.1:{port}", "--bag", "d.bag"])
