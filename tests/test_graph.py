@@ -316,7 +316,7 @@ def test_marginal_covariances_equal_the_dense_inverse(dataset) -> None:  # type:
 
     from fgnss.gnss.epoch_solvers import solve_epochs
     from fgnss.graph.engine import DriveGraphBuilder, chrono_ordering, optimize
-    from fgnss.graph.factors import key_dim, key_state
+    from fgnss.graph.factors import key_dim, key_pose
 
     cfg, b = _geonet(dataset)
     opts = epoch_methods(cfg)[GRAPH_REF]
@@ -343,6 +343,6 @@ def test_marginal_covariances_equal_the_dense_inverse(dataset) -> None:  # type:
     ok = np.isfinite(sol.cov_ecef_m2[:, 0, 0])
     assert ok.sum() == b.n_epochs  # every epoch has one
     for k in range(builder.k + 1):
-        o = offs[keys.index(key_state(k))]
+        o = offs[keys.index(key_pose(k))] + 3  # the pose tangent's translation (no yaw: R = I)
         dense = r @ cov[o : o + 3, o : o + 3] @ r.T
         assert np.max(np.abs(dense - sol.cov_ecef_m2[k])) <= 1e-6 * np.max(np.abs(dense))

@@ -39,12 +39,9 @@ from fgnss.graph.factors import (
     key_clk,
     key_drift,
     key_pose,
-    key_state,
     key_vel,
     nonholonomic_factor,
-    pose_tie_factor,
     pseudorange_factors,
-    velocity_tie_factor,
     zero_velocity_factor,
 )
 
@@ -162,6 +159,8 @@ class DriveGraphBuilder:
         self.prev_values = gtsam.Values()  # the last epoch's first guesses (clock factors)
         self.prev_clk_s = np.zeros(n_clk)
         self.prev_drift = 0.0
+        self.prev_pose_lin = gtsam.Pose3()  # the last epoch's linearisation point (motion)
+        self.prev_v_lin = np.zeros(3)
         self.lever_m = np.asarray(cfg.graph.lever_arm_m, dtype=float)
         self.att_sigma_rad = np.radians(np.asarray(cfg.graph.attitude_sigma_deg, dtype=float))
         self.wls_clk: tuple[float, float] | None = None  # (t_s, WLS clock of system 0, m)
@@ -187,15 +186,17 @@ class DriveGraphBuilder:
         """Epoch k's estimate from Values or (only its own keys) from an ISAM2."""
         if isinstance(values, gtsam.ISAM2):
             pose = values.calculateEstimatePose3(key_pose(k))
-            s = np.asarray(values.calculateEstimateVector(key_state(k)))
+            v = np.asarray(values.calculateEstimateVector(key_vel(k)))
             clk = [values.calculateEstimateDouble(key_clk(c, k)) for c in range(self.n_clk)]
             drift = values.calculateEstimateDouble(key_drift(k))
         else:
             pose = values.atPose3(key_pose(k))
-            s = np.asarray(values.atVector(key_state(k)))
+            v = np.asarray(values.atVector(key_vel(k)))
             clk = [values.atDouble(key_clk(c, k)) for c in range(self.n_clk)]
             drift = values.atDouble(key_drift(k))
-        return State(np.asarray(pose.translation()), s[3:], np.array(clk), float(drift))
+        assert self.frame is not None
+        v_nav = self.frame.ecef_r_nav.T @ v
+        return State(np.asarray(pose.translation()), v_nav, np.array(clk), float(drift))
 
     def fix(self, st: State, k: int, t_s: float, status: str, latency_s: float = 0.0) -> Fix:
         """The ECEF fix of a state."""
@@ -245,16 +246,25 @@ class DriveGraphBuilder:
         status = "ok"
         dt = 0.0
         clk_sigma = 0.0
+        cv_q = 0.0
         if k == 0:
             assert inp.x0_ecef_m is not None
             self.frame = NavFrame.at(inp.x0_ecef_m)
             self.x = -self._arm_nav(inp.yaw_rad)
             if inp.clock0_m is not None:
                 self.clk_s = np.nan_to_num(inp.clock0_m) / CLIGHT_MPS
-            sig = np.r_[np.full(3, self.g.prior_pos_m), np.full(3, self.g.prior_vel_mps)]
+            graph.add(
+                gtsam.PoseTranslationPrior3D(
+                    key_pose(0),
+                    gtsam.Pose3(gtsam.Rot3(), gtsam.Point3(*self.x)),
+                    gtsam.noiseModel.Isotropic.Sigma(3, self.g.prior_pos_m),
+                )
+            )
             graph.add(
                 gtsam.PriorFactorVector(
-                    key_state(0), np.r_[self.x, np.zeros(3)], gtsam.noiseModel.Diagonal.Sigmas(sig)
+                    key_vel(0),
+                    np.zeros(3),
+                    gtsam.noiseModel.Isotropic.Sigma(3, self.g.prior_vel_mps),
                 )
             )
             for c in range(self.n_clk):
@@ -287,7 +297,7 @@ class DriveGraphBuilder:
                 status = "clock_jump"
             still = inp.stationary and self.prev_stationary
             q = STATIC_ACCEL_PSD if still else self.g.accel_psd_m2ps3
-            graph.add(cv_factor(k, dt, q))
+            cv_q = q
             clk_sigma = JUMP_CLOCK_SIGMA_S / np.sqrt(dt) if jump else self.g.clock_rw_m / CLIGHT_MPS
             graph.add(
                 gtsam.BetweenFactorDouble(
@@ -310,17 +320,30 @@ class DriveGraphBuilder:
         if inp.meas is not None and inp.meas.x_eval_ecef_m is not None:
             t_lin = frame.to_nav(inp.meas.x_eval_ecef_m) - self._arm_nav(inp.yaw_rad)
         graph.add(attitude_prior(k, rot, self.att_sigma_rad))
-        graph.add(pose_tie_factor(k, rot, t_lin))
-        graph.add(velocity_tie_factor(k, frame.ecef_r_nav))
+        pose_lin = gtsam.Pose3(gtsam.Rot3(rot), gtsam.Point3(*t_lin))
+        v_lin = frame.ecef_r_nav @ self.v
+        if k > 0:
+            graph.add(
+                cv_factor(
+                    k,
+                    dt,
+                    cv_q,
+                    frame.ecef_r_nav,
+                    (self.prev_pose_lin, pose_lin),
+                    (self.prev_v_lin, v_lin),
+                )
+            )
+        self.prev_pose_lin, self.prev_v_lin = pose_lin, v_lin
         if k > 0 and status != "clock_jump" and inp.meas is not None and self.g.doppler:
             doppler_factors(graph, inp.meas, k, dt, self.g.doppler_sigma_mps, self.kernel)
         if inp.stationary:
             graph.add(zero_velocity_factor(k, self.g.zero_velocity_mps))
         elif inp.yaw_rad is not None and self.g.nonholonomic:
-            graph.add(nonholonomic_factor(k, inp.yaw_rad, self.g.heading_lateral_mps))
+            graph.add(
+                nonholonomic_factor(k, inp.yaw_rad, self.g.heading_lateral_mps, frame.ecef_r_nav)
+            )
         values.insert(key_pose(k), gtsam.Pose3(gtsam.Rot3(rot), gtsam.Point3(*self.x)))
-        values.insert(key_state(k), np.r_[self.x, self.v])
-        values.insert(key_vel(k), frame.ecef_r_nav @ self.v)
+        values.insert(key_vel(k), v_lin)
         for c in range(self.n_clk):
             values.insert(key_clk(c, k), float(self.clk_s[c]))
         values.insert(key_drift(k), float(self.drift))
@@ -351,9 +374,7 @@ class DriveGraphBuilder:
         n_sys = 0 if inp.meas is None else len(np.unique(inp.meas.sys_index))
         if n_meas < 3 + max(n_sys, 1):
             status = "bridged"
-        keys = [key_pose(k), key_state(k), key_vel(k), key_drift(k)] + [
-            key_clk(c, k) for c in range(self.n_clk)
-        ]
+        keys = [key_pose(k), key_vel(k), key_drift(k)] + [key_clk(c, k) for c in range(self.n_clk)]
         self.k, self.t_prev = k, inp.t_s
         self.prev_stationary = inp.stationary
         return EpochUpdate(graph, values, keys, status, n_meas)
@@ -669,8 +690,10 @@ def solve_batch_graph(inputs: DriveInputs, cfg: Config, n_clk: int, gnc: bool = 
         else:
             for k, e in rows.items():
                 try:
-                    marg = tree.marginalFactor(key_state(k), gtsam.EliminateQR)
-                    c_nav = np.linalg.inv(marg.information())[:3, :3]
+                    marg = tree.marginalFactor(key_pose(k), gtsam.EliminateQR)
+                    c_body = np.linalg.inv(marg.information())[3:, 3:]  # tangent translation
+                    rot = np.asarray(result.atPose3(key_pose(k)).rotation().matrix())
+                    c_nav = rot @ c_body @ rot.T
                     r = builder.frame.ecef_r_nav if builder.frame is not None else np.eye(3)
                     run.cov_ecef_m2[e] = r @ c_nav @ r.T
                 except RuntimeError:

@@ -143,18 +143,13 @@ def pseudorange_factors(
 
 
 def key_vel(k: int) -> int:
-    """Vector3 velocity (ECEF m/s) for GTSAM's DopplerFactor, tied to s_k[3:]."""
+    """Vector3 velocity (ECEF m/s): the motion model's and GTSAM's DopplerFactor's key."""
     return int(gtsam.symbol("v", k))
 
 
-def key_state(k: int) -> int:
-    """Vector6 (position ENU m, velocity ENU m/s, nav frame) carrying the motion model."""
-    return int(gtsam.symbol("s", k))
-
-
 def key_dim(key: int) -> int:
-    """Tangent dimension of one of our keys: x, v -> 3; s, p -> 6; clocks and drift -> 1."""
-    return {"x": 3, "v": 3, "s": 6, "p": 6}.get(chr(gtsam.Symbol(key).chr()), 1)
+    """Tangent dimension of one of our keys: x, v -> 3; p -> 6; clocks and drift -> 1."""
+    return {"x": 3, "v": 3, "p": 6}.get(chr(gtsam.Symbol(key).chr()), 1)
 
 
 def jacobian_factor(terms: list[tuple[int, FloatArray]], b: FloatArray) -> gtsam.JacobianFactor:
@@ -194,37 +189,73 @@ def _sqrt_info(cov: FloatArray) -> FloatArray:
     return np.asarray(np.linalg.cholesky(np.linalg.inv(cov)).T)
 
 
-def cv_factor(k: int, dt: float, q_acc: float) -> gtsam.LinearContainerFactor:
-    """Constant velocity with white-noise acceleration of PSD q_acc (m^2/s^3) between the
-    states s_{k-1} and s_k: s_k - F s_{k-1}."""
-    eye = np.eye(3)
-    f = np.block([[eye, dt * eye], [0 * eye, eye]])
+def multi_key_factor(
+    terms: list[tuple[int, FloatArray]], r0: FloatArray, lp: gtsam.Values
+) -> gtsam.LinearContainerFactor:
+    """The whitened linear residual r0 + sum(A_i dx_i) on any number of keys, linearised at
+    `lp` (its own values of those keys), as one C++ factor. GTSAM's Python JacobianFactor
+    takes at most three keys, so the factor is assembled in information form (a sum of
+    two-key HessianFactors: the diagonal blocks in the first pair touching a key, the cross
+    blocks in their pair) and converted back to a JacobianFactor."""
+    n = len(terms)
+    gram = [[terms[i][1].T @ terms[j][1] for j in range(n)] for i in range(n)]
+    lin = [-(terms[i][1].T @ r0) for i in range(n)]
+    gfg = gtsam.GaussianFactorGraph()
+    done: set[int] = set()
+    for i in range(n):
+        for j in range(i + 1, n):
+            ki, kj = terms[i][0], terms[j][0]
+            di, dj = terms[i][1].shape[1], terms[j][1].shape[1]
+            gii = gram[i][i] if i not in done else np.zeros((di, di))
+            gjj = gram[j][j] if j not in done else np.zeros((dj, dj))
+            gi = lin[i] if i not in done else np.zeros(di)
+            gj = lin[j] if j not in done else np.zeros(dj)
+            f = float(r0 @ r0) if not done else 0.0
+            done |= {i, j}
+            gfg.add(gtsam.HessianFactor(ki, kj, gii, gram[i][j], gi, gjj, gj, f))
+    jf = gtsam.JacobianFactor(gtsam.HessianFactor(gfg))
+    return gtsam.LinearContainerFactor(jf, lp)
+
+
+def cv_factor(
+    k: int,
+    dt: float,
+    q_acc: float,
+    ecef_r_nav: FloatArray,
+    poses: tuple[gtsam.Pose3, gtsam.Pose3],
+    v0_ecef_mps: tuple[FloatArray, FloatArray],
+) -> gtsam.LinearContainerFactor:
+    """Constant velocity with white-noise acceleration of PSD q_acc (m^2/s^3) from epoch k-1
+    to k, on the poses' nav translations and the ECEF velocities v_{k-1}, v_k:
+    (t_k - t_{k-1} - dt v_{k-1}, v_k - v_{k-1}) in nav ~ N(0, Q). Linearised at `poses`
+    (GTSAM moves a translation along the body axes: t + R dv, exact while the rotation stays
+    at its attitude prior) and at the velocities `v0_ecef_mps`."""
+    eye, zero = np.eye(3), np.zeros((3, 3))
     q = np.block(
         [
             [q_acc * dt**3 / 3 * eye, q_acc * dt**2 / 2 * eye],
             [q_acc * dt**2 / 2 * eye, q_acc * dt * eye],
         ]
     )
-    return linear_factor([(key_state(k - 1), -f), (key_state(k), np.eye(6))], _sqrt_info(q))
-
-
-def pose_tie_factor(
-    k: int, nav_r_body: FloatArray, t_nav_m: FloatArray, sigma_m: float = 1e-3
-) -> gtsam.LinearContainerFactor:
-    """The translation of p_k (Pose3, nav frame) equals the position part of s_k.
-
-    GTSAM moves a pose's translation along its body axes (t + R dv), so the factor is
-    linearised at the pose (nav_r_body, t_nav_m): exact while the rotation stays at
-    nav_r_body, which the attitude prior holds it to (the error is the rotation change times
-    the distance from t_nav_m; both are small: sub-mrad times metres)."""
+    w = _sqrt_info(q)
+    nav_r_ecef = ecef_r_nav.T
+    (p0, p1), (u0, u1) = poses, v0_ecef_mps
+    r_prev = np.asarray(p0.rotation().matrix())
+    r_cur = np.asarray(p1.rotation().matrix())
+    t0, t1 = np.asarray(p0.translation()), np.asarray(p1.translation())
+    r0 = np.r_[t1 - t0 - dt * nav_r_ecef @ u0, nav_r_ecef @ (u1 - u0)]
+    terms = [
+        (key_pose(k - 1), w @ np.block([[zero, -r_prev], [zero, zero]])),
+        (key_vel(k - 1), w @ np.vstack([-dt * nav_r_ecef, -nav_r_ecef])),
+        (key_pose(k), w @ np.block([[zero, r_cur], [zero, zero]])),
+        (key_vel(k), w @ np.vstack([zero, nav_r_ecef])),
+    ]
     lp = gtsam.Values()
-    lp.insert(key_pose(k), gtsam.Pose3(gtsam.Rot3(nav_r_body), gtsam.Point3(*t_nav_m)))
-    lp.insert(key_state(k), np.r_[t_nav_m, np.zeros(3)])
-    a_pose = np.hstack([np.zeros((3, 3)), nav_r_body])  # Pose3 tangent: (rotation, translation)
-    a_state = -np.hstack([np.eye(3), np.zeros((3, 3))])
-    w = np.eye(3) / sigma_m
-    jf = jacobian_factor([(key_pose(k), w @ a_pose), (key_state(k), w @ a_state)], np.zeros(3))
-    return gtsam.LinearContainerFactor(jf, lp)
+    lp.insert(key_pose(k - 1), p0)
+    lp.insert(key_vel(k - 1), u0)
+    lp.insert(key_pose(k), p1)
+    lp.insert(key_vel(k), u1)
+    return multi_key_factor(terms, w @ r0, lp)
 
 
 def attitude_prior(k: int, nav_r_body: FloatArray, sigma_rad: FloatArray) -> gtsam.NonlinearFactor:
@@ -232,15 +263,6 @@ def attitude_prior(k: int, nav_r_body: FloatArray, sigma_rad: FloatArray) -> gts
     return gtsam.PoseRotationPrior3D(
         key_pose(k), gtsam.Rot3(nav_r_body), gtsam.noiseModel.Diagonal.Sigmas(sigma_rad)
     )
-
-
-def velocity_tie_factor(
-    k: int, ecef_r_nav: FloatArray, sigma_mps: float = 1e-3
-) -> gtsam.LinearContainerFactor:
-    """v_k (the Doppler factors' ECEF Vector3) equals the nav-frame velocity part of s_k
-    rotated to ECEF."""
-    a = np.hstack([np.zeros((3, 3)), ecef_r_nav])
-    return linear_factor([(key_vel(k), np.eye(3)), (key_state(k), -a)], np.eye(3) / sigma_mps)
 
 
 def doppler_factors(
@@ -291,16 +313,17 @@ def doppler_factors(
 
 
 def zero_velocity_factor(k: int, sigma_mps: float) -> gtsam.LinearContainerFactor:
-    """The velocity part of s_k is zero (stationary receiver)."""
-    a = np.hstack([np.zeros((3, 3)), np.eye(3)])
-    return linear_factor([(key_state(k), a)], np.eye(3) / sigma_mps)
+    """The velocity v_k is zero (a stationary receiver)."""
+    return linear_factor([(key_vel(k), np.eye(3))], np.eye(3) / sigma_mps)
 
 
-def nonholonomic_factor(k: int, yaw_rad: float, sigma_mps: float) -> gtsam.LinearContainerFactor:
+def nonholonomic_factor(
+    k: int, yaw_rad: float, sigma_mps: float, ecef_r_nav: FloatArray
+) -> gtsam.LinearContainerFactor:
     """The non-holonomic constraint with the INS yaw (ENU, counter-clockwise from East): the
-    nav-frame velocity along the vehicle's left axis is ~0 (a car does not slide sideways)."""
-    left = np.array([[0.0, 0.0, 0.0, -np.sin(yaw_rad), np.cos(yaw_rad), 0.0]])
-    return linear_factor([(key_state(k), left)], np.eye(1) / sigma_mps)
+    velocity along the vehicle's left axis is ~0 (a car does not slide sideways)."""
+    left_ecef = ecef_r_nav @ np.array([-np.sin(yaw_rad), np.cos(yaw_rad), 0.0])
+    return linear_factor([(key_vel(k), left_ecef.reshape(1, 3))], np.eye(1) / sigma_mps)
 
 
 def clock_factor(
