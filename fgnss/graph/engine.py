@@ -2,9 +2,9 @@
 online iSAM2 engine (`isam2`) and the fixed-lag smoother (`fixed-lag-ne`).
 
 States per epoch k, in a local ENU frame (nav) anchored at the first fix (`ecef_T_nav`):
-the body pose p_k (Pose3), the motion state s_k (Vector6: nav position and velocity, m and
-m/s) tied to p_k's translation, the ECEF velocity v_k (Vector3) of the Doppler factors tied
-to s_k, one receiver clock per system a_k, b_k, ... (s) and a shared clock drift d_k (s/s).
+the body pose p_k (Pose3), the ECEF velocity v_k (Vector3: the Doppler factors' and the
+motion model's key), one receiver clock per system a_k, b_k, ... (s) and a shared clock
+drift d_k (s/s).
 Factors: GTSAM PseudorangeFactorArms (the numpy model's weights, mask and delays, the
 antenna lever arm, robust kernels per config), DopplerFactors, constant velocity with
 white-noise acceleration, zero velocity at stationary epochs, the INS attitude as a prior on
@@ -314,8 +314,8 @@ class DriveGraphBuilder:
         # the body pose: attitude from the INS yaw (level vehicle), the lever arm rotated by it
         rot = nav_r_body(inp.yaw_rad)
         lever = self.lever_m if inp.yaw_rad is not None else np.zeros(3)
-        # the tie's linearisation point: the model's evaluation point when there is one (the
-        # same in batch and online), else the prediction
+        # the motion factor's linearisation point: the model's evaluation point when there is
+        # one (the same in batch and online), else the prediction
         t_lin = self.x
         if inp.meas is not None and inp.meas.x_eval_ecef_m is not None:
             t_lin = frame.to_nav(inp.meas.x_eval_ecef_m) - self._arm_nav(inp.yaw_rad)
