@@ -75,3 +75,22 @@ def azel(rx_ecef_m: npt.ArrayLike, sv_ecef_m: npt.ArrayLike) -> tuple[FloatArray
     rot = enu_rotation(llh[..., 0], llh[..., 1])
     los = np.asarray(sv_ecef_m, dtype=np.float64) - rx
     return enu_to_azel(np.einsum("...ij,...j->...i", rot, los))
+
+
+def rot_rpy(roll: float, pitch: float, yaw: float) -> FloatArray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll) (radians)."""
+    cr, sr, cp, sp, cy, sy = (
+        np.cos(roll),
+        np.sin(roll),
+        np.cos(pitch),
+        np.sin(pitch),
+        np.cos(yaw),
+        np.sin(yaw),
+    )
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )

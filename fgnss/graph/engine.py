@@ -27,7 +27,7 @@ import numpy.typing as npt
 from fgnss.config import Config
 from fgnss.gnss.constants import CLIGHT_MPS
 from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, evaluate, finalize
-from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation
+from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation, rot_rpy
 from fgnss.gnss.observables import EpochBatch
 from fgnss.gnss.velocity import DopplerVelocity, doppler_velocity
 from fgnss.graph.factors import (
@@ -94,10 +94,7 @@ class NavFrame:
 
 def nav_r_body(yaw_rad: float | None) -> FloatArray:
     """Body (x forward, y left, z up) to nav rotation of a level vehicle with this ENU yaw."""
-    if yaw_rad is None:
-        return np.eye(3)
-    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return np.eye(3) if yaw_rad is None else rot_rpy(0.0, 0.0, yaw_rad)
 
 
 @dataclass

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from fgnss.gnss.frames import rot_rpy
 from fgnss.sim.raycast import BoxScene
 from fgnss.sim.scene import Box, Scene
 
@@ -28,25 +29,6 @@ _INTENSITY = {
     "bus": 90.0,
     "phantom": 90.0,
 }
-
-
-def rot_rpy(roll: float, pitch: float, yaw: float) -> FloatArray:
-    """R = Rz(yaw) Ry(pitch) Rx(roll) (radians)."""
-    cr, sr, cp, sp, cy, sy = (
-        np.cos(roll),
-        np.sin(roll),
-        np.cos(pitch),
-        np.sin(pitch),
-        np.cos(yaw),
-        np.sin(yaw),
-    )
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
 
 
 def beam_directions(azimuth_step_deg: float) -> tuple[FloatArray, npt.NDArray[np.uint16]]:
