@@ -40,6 +40,7 @@ from fgnss.graph.factors import (
     key_drift,
     key_pose,
     key_vel,
+    measurements_from,
     nonholonomic_factor,
     pseudorange_factors,
     zero_velocity_factor,
@@ -426,20 +427,9 @@ def drive_inputs(
     )
     meas_of: dict[int, EpochMeasurements] = {}
     for j, e in enumerate(idx.tolist()):
-        sl = np.flatnonzero(ev.used[j])
-        if sl.size:
-            pr = batch.pr_corr_m[e, sl] - ev.iono_m[j, sl] - ev.tropo_m[j, sl]
-            meas_of[e] = EpochMeasurements(
-                pr,
-                batch.x_sv_ecef_m[e, sl],
-                batch.clock_col[e, sl],
-                np.sqrt(ev.var_m2[j, sl]),
-                sl,
-                batch.doppler_hz[e, sl],
-                CLIGHT_MPS / batch.freq_hz[e, sl],
-                batch.v_sv_ecef_mps[e, sl],
-                x_eval[j, :3].copy(),
-            )
+        m = measurements_from(batch, ev, j, e, x_eval[j])
+        if m is not None:
+            meas_of[e] = m
     vel = doppler_velocity(batch, ref.x_ecef_m, ok)
     stationary = stationary_epochs(batch, ref, cfg, vel)
     out: list[EpochInput] = []

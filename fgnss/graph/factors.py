@@ -10,7 +10,8 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import Config
-from fgnss.gnss.epoch_solvers import EpochSolverOptions, evaluate
+from fgnss.gnss.constants import CLIGHT_MPS
+from fgnss.gnss.epoch_solvers import EpochSolverOptions, Evaluation, evaluate
 from fgnss.gnss.observables import EpochBatch
 
 FloatArray = npt.NDArray[np.float64]
@@ -101,14 +102,28 @@ def epoch_measurements(
         None if exclude is None else exclude[idx],
         None if var_scale is None else var_scale[idx],
     )
-    used = ev.used[0]
-    if not np.any(used):
+    return measurements_from(batch, ev, 0, e, x[0])
+
+
+def measurements_from(
+    batch: EpochBatch, ev: Evaluation, j: int, e: int, x_eval_m: FloatArray
+) -> EpochMeasurements | None:
+    """Row j of an evaluation (batch epoch e, evaluated at `x_eval_m`) as factor inputs:
+    the used pseudoranges, their Doppler, and where the model was evaluated."""
+    s = np.flatnonzero(ev.used[j])
+    if not s.size:
         return None
-    s = np.flatnonzero(used)
     # residual v = pr_corr - (rho + clk + I + T) -> pr_corr - I - T = v + rho + clk
-    meas = batch.pr_corr_m[e, s] - ev.iono_m[0, s] - ev.tropo_m[0, s]
     return EpochMeasurements(
-        meas, batch.x_sv_ecef_m[e, s], batch.clock_col[e, s], np.sqrt(ev.var_m2[0, s]), s
+        batch.pr_corr_m[e, s] - ev.iono_m[j, s] - ev.tropo_m[j, s],
+        batch.x_sv_ecef_m[e, s],
+        batch.clock_col[e, s],
+        np.sqrt(ev.var_m2[j, s]),
+        s,
+        batch.doppler_hz[e, s],
+        CLIGHT_MPS / batch.freq_hz[e, s],
+        batch.v_sv_ecef_mps[e, s],
+        np.asarray(x_eval_m[:3], dtype=float).copy(),
     )
 
 
