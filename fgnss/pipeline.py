@@ -488,7 +488,15 @@ def run_solve(
     if cfg.output.report:
         try:
             write_run_report(
-                out, res, truth_llh, obstacles, inputs, consistency, report_title, paper_mae_m
+                out,
+                res,
+                truth_llh,
+                obstacles,
+                inputs,
+                consistency,
+                report_title,
+                paper_mae_m,
+                origin,
             )
         except Exception as err:  # the results are written; a figure must not lose them
             log.warning("report not written: %s: %s", type(err).__name__, err)
@@ -521,8 +529,9 @@ def write_run_report(
     online: dict[str, Any],
     title: str | None = None,
     paper_mae_m: dict[str, float] | None = None,
+    origin_llh: npt.NDArray[np.float64] | None = None,
 ) -> list[Path]:
-    """report.md, report.html and plots/ for a solved drive."""
+    """report.md, report.html and plots/ for a solved drive (maps about `origin_llh`)."""
     from fgnss.eval.report import ReportInputs, write_report
 
     b = res.batch
@@ -548,6 +557,7 @@ def write_run_report(
         inputs=inputs,
         online=online,
         paper_mae_m=paper_mae_m or {},
+        origin_llh=origin_llh,
     )
     return write_report(out, r)
 

@@ -59,6 +59,7 @@ class ReportInputs:
     inputs: list[str] = field(default_factory=list)
     online: dict[str, Any] = field(default_factory=dict)
     paper_mae_m: dict[str, float] = field(default_factory=dict)
+    origin_llh: FloatArray | None = None  # ENU origin of the maps (the exports' origin)
 
 
 Block = tuple[str, Any]  # ("h1" | "h2" | "p" | "table" | "img", content)
@@ -106,12 +107,8 @@ def make_figures(r: ReportInputs, plot_dir: Path) -> list[tuple[str, Path]]:
         p = plot_dir / "error_cdf.png"
         plots.plot_error_cdf(p, err, r.title)
         figs.append(("Cumulative distribution of the 3D error", p))
-    # trajectories in ENU about the first truth point (or the first fix)
-    origin = None
-    if r.truth_llh is not None and np.any(np.isfinite(r.truth_llh[:, 0])):
-        origin = r.truth_llh[np.flatnonzero(np.isfinite(r.truth_llh[:, 0]))[0]].copy()
-        if not np.isfinite(origin[2]):
-            origin[2] = 0.0
+    # trajectories in ENU about the run's origin (that of the TUM exports), else the first fix
+    origin = r.origin_llh
     enu: dict[str, FloatArray] = {}
     for m, x in r.x_ecef_m.items():
         ok = np.all(np.isfinite(x), axis=1)
