@@ -791,9 +791,8 @@ def to_solutions(
     """Residuals, DOPs and per-satellite outputs at the graph's states (no GDOP gate: the
     motion model carries weak geometry)."""
     status = run.status.copy()
-    flagged = (run.status == "clock_jump") | (
-        np.char.startswith(run.status, "ok_")
-    )  # fixes with a note: ok_yaw_rejected, ok_no_scan, ok_no_yaw
+    # fixes with a note (clock_jump, ok_yaw_rejected, ok_no_scan, ok_no_yaw) are fixes
+    flagged = (run.status == "clock_jump") | np.char.startswith(run.status, "ok_")
     status[flagged] = "ok"
     n_iter = np.zeros(batch.n_epochs, dtype=np.int64)
     sol = finalize(

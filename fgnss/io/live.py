@@ -24,13 +24,13 @@ class _NavMerge:
 
     def __init__(self, files: NavData | None) -> None:
         self.files = files
-        self._cache: tuple[int, NavData] | None = None
+        self._cache: tuple[NavData, NavData] | None = None  # (stream's, merged)
 
     def __call__(self, nav: NavData) -> NavData:
         if self.files is None:
             return nav
-        if self._cache is None or self._cache[0] != id(nav):
-            self._cache = (id(nav), NavData.merge([nav, self.files]))
+        if self._cache is None or self._cache[0] is not nav:
+            self._cache = (nav, NavData.merge([nav, self.files]))
         return self._cache[1]
 
 
