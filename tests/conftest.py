@@ -37,3 +37,19 @@ def dataset(data_dir: Path):  # type: ignore[no-untyped-def]
         return p
 
     return get
+
+
+def sim_solve_args(d: Path, out: Path, *extra: str) -> list[str]:
+    """`fgnss solve` arguments for a simulated drive folder (RINEX, nav, bag), then `extra`."""
+    return [
+        "solve",
+        "--obs",
+        str(d / "rover.obs"),
+        "--nav",
+        str(d / "rover.nav"),
+        "--bag",
+        str(d / "drive.bag"),
+        *extra,
+        "--out",
+        str(out),
+    ]

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import sim_solve_args
 
 from fgnss.gating.criteria import (
     BoxENU,
@@ -124,23 +125,16 @@ def test_gate_on_simulated_drives(tmp_path: Path, name: str, sets: list[str]) ->
 
     d = ensure_dataset(name)
     out = tmp_path / "o"
-    args = [
-        "solve",
-        "--obs",
-        str(d / "rover.obs"),
-        "--nav",
-        str(d / "rover.nav"),
-        "--bag",
-        str(d / "drive.bag"),
+    args = sim_solve_args(
+        d,
+        out,
         "--truth",
         str(d / "truth.csv"),
         "--methods",
         "wls-ef,wls-ef-ne",
         "--set",
         "gating.detector=bus-ray",
-        "--out",
-        str(out),
-    ]
+    )
     for s in sets:
         args += ["--set", s]
     res = CliRunner().invoke(app, args)

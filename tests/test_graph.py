@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import sim_solve_args
 
 from fgnss.config import Config, load_config
 from fgnss.gnss.constants import CLIGHT_MPS
@@ -175,23 +176,16 @@ def test_graph_on_simulated_drives(
 
     d = ensure_dataset(name)
     out = tmp_path / "o"
-    args = [
-        "solve",
-        "--obs",
-        str(d / "rover.obs"),
-        "--nav",
-        str(d / "rover.nav"),
-        "--bag",
-        str(d / "drive.bag"),
+    args = sim_solve_args(
+        d,
+        out,
         "--truth",
         str(d / "truth.csv"),
         "--methods",
         "wls-ef-ne,fgo-ne,isam2-ne",
         "--set",
         "gating.detector=bus-ray",
-        "--out",
-        str(out),
-    ]
+    )
     for s in sets:
         args += ["--set", s]
     res = CliRunner().invoke(app, args)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import sim_solve_args
 from typer.testing import CliRunner
 
 from fgnss.cli import app
@@ -160,20 +161,7 @@ def test_bag_without_the_named_topic(tmp_path: Path) -> None:
 
     d = ensure_dataset("busstop_static")
     out = tmp_path / "o"
-    code, text = _solve(
-        [
-            "--obs",
-            str(d / "rover.obs"),
-            "--nav",
-            str(d / "rover.nav"),
-            "--bag",
-            str(d / "drive.bag"),
-            "--lidar-topic",
-            "/points_raw",
-            "--out",
-            str(out),
-        ]
-    )
+    code, text = _solve(sim_solve_args(d, out, "--lidar-topic", "/points_raw")[1:])
     assert code == 2 and text.strip().count("\n") == 0
     assert "/points_raw not in the bag" in text and "/velodyne_points" in text
     assert not out.exists()
