@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -13,6 +13,9 @@ from rich.table import Table
 
 from fgnss import __version__
 from fgnss.errors import FgnssError
+
+if TYPE_CHECKING:
+    from fgnss.pipeline import SolveResult
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
 console = Console(stderr=True)
@@ -176,14 +179,42 @@ def solve(
     except FgnssError as err:
         _fail(err)
     n = res.batch.n_epochs
-    for m, r in res.methods.items():
-        ok = int((r.sol.status == "ok").sum())
-        out_console.print(f"{m}: {ok}/{n} epochs solved ({r.seconds:.2f} s)")
+    solved_any = _print_solved(res)
+    if not solved_any:
+        _fail(FgnssError(f"no epoch could be solved ({_status_summary(res)}); results in {out}"))
     if res.metrics:
         out_console.print(metrics_table(f"{obs.name} vs truth ({n} epochs)", res.metrics))
     if res.metrics_rtklib_subset:
         out_console.print(metrics_table("on the epochs RTKLIB solves", res.metrics_rtklib_subset))
     out_console.print(f"results in {out}")
+
+
+def _status_summary(res: SolveResult) -> str:
+    from collections import Counter
+
+    c: Counter[str] = Counter()
+    for r in res.methods.values():
+        c.update(str(s) for s in r.sol.status if s != "ok")
+    return ", ".join(f"{k}: {v}" for k, v in c.most_common(4)) or "no epochs"
+
+
+def _print_solved(res: SolveResult) -> bool:
+    """One line per method: fixes (and flagged fixes by status); whether any was solved."""
+    from collections import Counter
+
+    import numpy as np
+
+    from fgnss.pipeline import is_fix
+
+    n = res.batch.n_epochs
+    any_fix = False
+    for m, r in res.methods.items():
+        fixed = is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0])
+        any_fix |= bool(fixed.any())
+        flagged = Counter(str(s) for s in r.sol.status[fixed] if s != "ok")
+        note = "".join(f", {v} {k}" for k, v in flagged.most_common())
+        out_console.print(f"{m}: {int(fixed.sum())}/{n} epochs solved{note} ({r.seconds:.2f} s)")
+    return any_fix
 
 
 DEMO_METHODS = ["ls", "ls-ef", "wls-ef", "wls-ef-ne", "fgo", "fgo-ne", "isam2-ne"]

@@ -71,6 +71,9 @@ class GnssConfig(_Model):
     use_unhealthy: bool = False  # also use satellites whose ephemeris says unhealthy
     exclude: list[str] = Field(default_factory=list)
     min_cn0_dbhz: float = 0.0
+    fde: Literal["none", "raim"] = "none"  # fault detection and exclusion in the epoch solvers
+    chi2_alpha: float = 0.001  # false-alarm rate of the chi-square test of each fix
+    fde_max_exclusions: int = 5  # satellites FDE may exclude from one epoch
 
 
 class SolverConfig(_Model):

@@ -25,7 +25,7 @@ from fgnss.drive import Frame
 from fgnss.errors import ConfigError, FgnssError
 from fgnss.gating.gate import EpochObstacles, apply_policy, label_epochs
 from fgnss.gnss.ephemeris_types import NavData
-from fgnss.gnss.epoch_solvers import solve_epochs
+from fgnss.gnss.epoch_solvers import ref_fixes, solve_epochs
 from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.observables import prepare_epochs
 from fgnss.gnss.rinex import ObsData
@@ -101,7 +101,7 @@ class LivePositioner:
         inputs = drive_inputs(
             batch, self.cfg, self.opts, ref, exclude, var_scale, gated, yaw, self.last_fix_m
         )
-        if ref.status[0] == "ok":
+        if ref_fixes(ref)[0]:
             self.last_fix_m = np.concatenate([ref.x_ecef_m[0], np.nan_to_num(ref.clock_m[0])])
         inp, mask = inputs.epochs[0], inputs.robust_masks[0]
         if self.t0_ns is None:

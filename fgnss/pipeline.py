@@ -169,6 +169,8 @@ def solve_batch(
         else:
             sol = solve_epochs(batch, cfg.gnss, cfg.solver, opts[m])
             res = MethodResult(m, sol, n_excl, time.perf_counter() - t0)
+        if res.sol.fde_excluded is not None:
+            res.n_excluded = res.n_excluded + res.sol.fde_excluded.sum(axis=1)
         out[m] = res
         if on_method is not None:
             on_method(res)
@@ -251,8 +253,11 @@ def solve_gated(
 
 def is_fix(status: npt.NDArray[np.str_]) -> npt.NDArray[np.bool_]:
     """Epochs with a GNSS fix: `ok` and its graph variants (`ok_yaw_rejected`, `ok_no_scan`,
-    `ok_no_yaw`, `clock_jump`); not `bridged` (motion model only) nor failures."""
-    return np.asarray(np.char.startswith(status, "ok") | (status == "clock_jump"))
+    `ok_no_yaw`, `clock_jump`) and `chi2_fail` fixes kept outside compat (their coordinates
+    are NaN under `gnss.compat: rtklib`); not `bridged` (motion model only) nor failures."""
+    return np.asarray(
+        np.char.startswith(status, "ok") | (status == "clock_jump") | (status == "chi2_fail")
+    )
 
 
 def evaluate_methods(
@@ -270,7 +275,7 @@ def evaluate_methods(
         has_truth &= subset
     out = {}
     for m, r in results.items():
-        solved = is_fix(r.sol.status)
+        solved = is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0])
         err = np.full((batch.n_epochs, 3), np.nan)
         rows = has_truth & solved
         if np.any(rows):
@@ -305,8 +310,12 @@ def write_satellites_csv(path: Path, batch: EpochBatch, results: dict[str, Metho
         f.write(",".join(head) + "\n")
         az, el = ref.sol.az_deg, ref.sol.el_deg
         gate = next((r.gate for r in results.values() if r.gate is not None), None)
+        fde_any = np.zeros(batch.valid.shape, dtype=bool)
+        for r in results.values():
+            if r.sol.fde_excluded is not None:
+                fde_any |= r.sol.fde_excluded
         for e, s in zip(e_idx.tolist(), s_idx.tolist(), strict=True):
-            reason = batch.reason[e, s] or "ok"
+            reason = batch.reason[e, s] or ("fde" if fde_any[e, s] else "ok")
             label = "unknown"
             if gate is not None and gate.label[e, s] != "unknown":
                 label = str(gate.label[e, s])
@@ -450,8 +459,9 @@ def run_solve(
         nonlocal origin
         bar.set_postfix_str(r.name)
         bar.update()
-        if origin is None and np.any(is_fix(r.sol.status)):
-            origin = ecef_to_geodetic(r.sol.x_ecef_m[is_fix(r.sol.status)][0])
+        fixed = is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0])
+        if origin is None and np.any(fixed):
+            origin = ecef_to_geodetic(r.sol.x_ecef_m[fixed][0])
         write_method(out, batch, r, inputs, list(cfg.output.exports), origin)
 
     if drive is not None:

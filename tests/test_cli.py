@@ -15,7 +15,7 @@ G = REPO / "datasets" / "geonet0759"
 runner = CliRunner()
 
 
-def _solve(out: Path, *extra: str) -> None:
+def _solve(out: Path, *extra: str, exit_code: int = 0) -> str:
     res = runner.invoke(
         app,
         [
@@ -32,7 +32,8 @@ def _solve(out: Path, *extra: str) -> None:
             *extra,
         ],
     )
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == exit_code, res.output
+    return str(res.output)
 
 
 def test_solve_writes_the_output_contract(tmp_path: Path) -> None:
@@ -83,11 +84,13 @@ def test_exclude_counts_and_removes_satellites(tmp_path: Path) -> None:
 
 def test_failed_epochs_are_rows_with_status(tmp_path: Path) -> None:
     out = tmp_path / "o"
-    _solve(out, "--methods", "wls-ef", "--exclude", "G07,G08,G11,G19,G20")
+    # too few satellites left in every epoch: every row written, and the run fails loudly
+    msg = _solve(out, "--methods", "wls-ef", "--exclude", "G07,G08,G11,G19,G20", exit_code=2)
+    assert "no epoch could be solved (too_few_sats: 120)" in msg
     rows = list(csv.DictReader((out / "wls-ef.csv").open()))
     assert len(rows) == 120
     bad = [r for r in rows if r["status"] != "ok"]
-    assert bad and all(r["x_ecef_m"] == "nan" for r in bad)
+    assert len(bad) == 120 and all(r["x_ecef_m"] == "nan" for r in bad)
 
 
 @pytest.mark.parametrize(

@@ -31,9 +31,13 @@ def _rtklib_run(obs_path: Path, navs: list[Path], systems: str):  # type: ignore
 
 
 def _parity(batch, sol, pos_path: Path) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """Distance to RTKLIB's fix per epoch RTKLIB outputs; asserts that we output exactly the
+    same epochs (its chi-square and GDOP validation reproduced)."""
     ref = read_rtklib_pos(pos_path)
     j, ok = _match(batch.t_ns, ref.t_ns)
     assert ok.all()
+    assert set(np.flatnonzero(sol.status == "ok").tolist()) == set(j.tolist())
+    assert np.all(np.isnan(sol.x_ecef_m[sol.status == "chi2_fail"]))  # dropped, as RTKLIB
     return np.linalg.norm(sol.x_ecef_m[j] - ref.x_ecef_m, axis=1)
 
 
@@ -55,7 +59,7 @@ def test_geonet_parity_with_rtklib(dataset) -> None:  # type: ignore[no-untyped-
     _, batch, sol = _rtklib_run(d / "07590920.05o", [d / "07590920.05n"], "[G]")
     diff = _parity(batch, sol, d / "rtklib_spp_G.pos")
     assert len(diff) == 115 and np.all(np.isfinite(diff))
-    assert np.median(diff) <= 0.02 and diff.max() <= 0.10
+    assert np.median(diff) <= 0.001 and diff.max() <= 0.01
     # RTKLIB prints az/el with 0.1 deg: the rounding bound is 0.05 deg
     assert _azel_diff(batch, sol, d / "rtklib_spp_G.pos.stat").max() <= 0.05 + 1e-6
     # RTKLIB outputs exactly the epochs our GDOP check keeps
@@ -71,8 +75,8 @@ def test_tst2019_parity_with_rtklib(dataset, systems: str, pos: str) -> None:  #
         d / "COM3_190428_124409.obs", [d / "hksc1180.19n", d / "hksc1180.19b"], systems
     )
     diff = _parity(batch, sol, d / pos)
-    assert np.all(np.isfinite(diff))
-    assert np.median(diff) <= 0.05 and np.percentile(diff, 95) <= 0.30
+    assert np.all(np.isfinite(diff)) and len(diff) == (811 if systems == "[G]" else 623)
+    assert np.median(diff) <= 0.001 and diff.max() <= 0.01
     if systems == "[G,C]":
         assert _azel_diff(batch, sol, d / (pos + ".stat")).max() <= 0.05 + 1e-6
 
@@ -140,4 +144,18 @@ def test_multi_gnss_with_glonass_parity_with_rtklib(dataset) -> None:  # type: i
     )
     assert {"G", "R", "C"} <= set(batch.sys[batch.valid].tolist())
     diff = _parity(batch, sol, d / "f9p_rawx_sfrbx.rtklib_spp_GREJC.pos")
-    assert np.median(diff) <= 0.06 and diff.max() <= 0.15
+    assert np.median(diff) <= 0.001 and diff.max() <= 0.01
+
+
+def test_galileo_parity_with_rtklib(dataset) -> None:  # type: ignore[no-untyped-def]
+    """All five systems, Galileo from RTKLIB's I/NAV decode: BGD(E1,E5b), SISA variance with
+    RTKLIB's index truncation, I/NAV records with toe before the epoch."""
+    d = dataset("ubx")
+    _, batch, sol = _rtklib_run(
+        d / "f9p_rawx_sfrbx.convbin.obs",
+        [d / "f9p_rawx_sfrbx.convbin_gal_logiono.nav"],
+        "[G,R,E,J,C]",
+    )
+    assert {"G", "R", "E", "C"} <= set(batch.sys[sol.used].tolist())
+    diff = _parity(batch, sol, d / "f9p_rawx_sfrbx.rtklib_spp_GREJC_gal_logiono.pos")
+    assert np.median(diff) <= 0.001 and diff.max() <= 0.01

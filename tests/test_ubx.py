@@ -76,6 +76,31 @@ def test_sfrbx_ephemerides_equal_convbin_field_by_field(f9p) -> None:  # type: i
     assert {int(p) for p in k.prn[k.sys == "E"]} == {5, 15, 27, 30, 34}
 
 
+def test_galileo_records_equal_convbin_with_inav_decoding(f9p) -> None:  # type: ignore[no-untyped-def]
+    """The Galileo records against RTKLIB's own I/NAV decoder (8-word pages allowed) field by
+    field. Two fields differ by design: `ttr_s` (RTKLIB writes the time of the last page it
+    saw) and the data-source bits of E05, received on E5b-I: we write 516 (E5b-I, E5b/E1
+    clock), RTKLIB marks every I/NAV record 513 (E1-B). Both have the I/NAV clock bit 9."""
+    d, log = f9p
+    ref = read_nav(d / "f9p_rawx_sfrbx.convbin_gal_logiono.nav").kepler
+    k = log.nav.kepler
+    gal = np.flatnonzero(ref.sys == "E")
+    assert {int(p) for p in ref.prn[gal]} == {5, 15, 27, 30, 34}
+    for i in gal:
+        j = np.flatnonzero((k.sys == "E") & (k.prn == ref.prn[i]) & (k.toe_ns == ref.toe_ns[i]))
+        assert j.size == 1 and k.toc_ns[j[0]] == ref.toc_ns[i]
+        for f in KEPLER_FIELDS:
+            if f == "ttr_s":
+                continue
+            if f == "codes":
+                assert int(k[f][j[0]]) & 512 and int(ref[f][i]) & 512
+                assert int(k[f][j[0]]) == (516 if ref.prn[i] == 5 else 513)
+                continue
+            np.testing.assert_allclose(
+                k[f][j[0]], ref[f][i], rtol=1e-11, atol=1e-25, err_msg=f"E{ref.prn[i]} {f}"
+            )
+
+
 def test_rawx_equals_convbin_observations(f9p) -> None:  # type: ignore[no-untyped-def]
     d, log = f9p
     ours, ref = log.obs, read_obs(d / "f9p_rawx_sfrbx.convbin.obs")
@@ -114,16 +139,40 @@ def test_rawx_matches_pyubx2_parse(f9p) -> None:  # type: ignore[no-untyped-def]
         assert o.values[row, o.types.index("S1C")] == getattr(msg, f"cno_{k:02d}")
 
 
-def test_spp_from_the_ubx_log_alone_matches_rtklib(f9p) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize(
+    "systems,pos",
+    [
+        ("[G,R,J,C]", "f9p_rawx_sfrbx.rtklib_spp_GREJC_logiono.pos"),  # RTKLIB b34: no Galileo
+        ("[G,R,E,J,C]", "f9p_rawx_sfrbx.rtklib_spp_GREJC_gal_logiono.pos"),
+    ],
+)
+def test_spp_from_the_ubx_log_alone_matches_rtklib(f9p, systems: str, pos: str) -> None:  # type: ignore[no-untyped-def]
+    """The log alone (RAWX, SFRBX ephemerides and its own Klobuchar words) against RTKLIB
+    2.4.3 on the same log converted by convbin -oi."""
     d, log = f9p
-    # RTKLIB's reference used convbin's nav, which has no Galileo: compare without Galileo
-    cfg = load_config("rtklib", ["gnss.systems=[G,R,J,C]"])
+    assert log.nav.iono_source["GPS"].endswith("subframe 4 page 18")
+    cfg = load_config("rtklib", [f"gnss.systems={systems}"])
     batch = prepare_epochs(log.obs, log.nav, cfg.gnss)
+    assert batch.iono_info["G"]["source"] == log.nav.iono_source["GPS"]
     sol = solve_epochs(batch, cfg.gnss, cfg.solver, EpochSolverOptions(15.0, "rtklib"))
-    ref = read_rtklib_pos(d / "f9p_rawx_sfrbx.rtklib_spp_GREJC.pos")
+    ref = read_rtklib_pos(d / pos)
     j = np.searchsorted(batch.t_ns, ref.t_ns - 500_000_000)
     diff = np.linalg.norm(sol.x_ecef_m[j] - ref.x_ecef_m, axis=1)
-    assert np.all(np.isfinite(diff)) and np.median(diff) <= 0.10
+    assert np.all(np.isfinite(diff)) and np.median(diff) <= 0.01 and diff.max() <= 0.02
+    if "E" in systems:
+        assert np.any(sol.used & (batch.sys == "E"))
+    # RTKLIB's built-in ionosphere instead of the log's moves the fix by metres: the words count
+    old = read_rtklib_pos(d / "f9p_rawx_sfrbx.rtklib_spp_GREJC.pos")
+    assert np.median(np.linalg.norm(old.x_ecef_m - ref.x_ecef_m, axis=1)) > 1.0
+
+
+def test_log_ionosphere_words_equal_convbin(f9p) -> None:  # type: ignore[no-untyped-def]
+    """GPS subframe 4 page 18, BeiDou D1 subframe 1 and Galileo word 5 against the header
+    convbin -oi wrote from the same log (RINEX prints 4 digits)."""
+    d, log = f9p
+    ref = read_nav(d / "f9p_rawx_sfrbx.convbin_gal_logiono.nav")
+    for model in ("GPS", "BDS", "GAL"):
+        np.testing.assert_allclose(log.nav.iono[model], ref.iono[model], rtol=5e-4)
 
 
 def test_gpsd_log_nav_sat_and_comment_header(dataset) -> None:  # type: ignore[no-untyped-def]

@@ -20,6 +20,9 @@ gnss:
   use_unhealthy: false
   exclude: []                # satellites removed in every epoch, e.g. [G23, C07]
   min_cn0_dbhz: 0.0          # C/N0 mask (0 = none)
+  fde: none                  # none | raim: exclude the worst satellite while the chi-square test fails
+  chi2_alpha: 0.001          # false-alarm rate of each fix's chi-square test (RTKLIB: 0.001)
+  fde_max_exclusions: 5      # satellites FDE may exclude from one epoch
 solver:
   max_iter: 10               # Gauss-Newton iterations before the Levenberg-Marquardt fallback
   tol_m: 1.0e-4              # Gauss-Newton convergence: |dx| below this (m)

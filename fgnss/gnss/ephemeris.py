@@ -13,6 +13,12 @@
   the observation time, within the system's validity window; among equally near records the
   later one (the newer upload, i.e. the new IODE after a change). Galileo prefers the
   navigation message whose clock matches the signal (I/NAV for E1/E5b, F/NAV for E5a).
+  With `rtklib=True` Galileo follows RTKLIB 2.4.3 b34's `seleph`: only I/NAV records (data
+  source bit 9), only toe before the epoch, |t - toe| <= 14,400 s.
+- Ephemeris variance: the URA table value at or above the broadcast URA (GPS, QZSS, BeiDou);
+  Galileo SISA squared (RTKLIB: through its SISA index with its truncation); a record
+  without a SISA (NAPA) gets 500 m. Above 300 m the satellite is not used (RTKLIB's
+  `satexclude`).
 """
 
 from __future__ import annotations
@@ -35,13 +41,16 @@ from fgnss.gnss.constants import (
     RE_GLO_M,
 )
 from fgnss.gnss.ephemeris_types import GlonassEphemerides, KeplerEphemerides, NavData
-from fgnss.gnss.time import NS_PER_S
+from fgnss.gnss.time import NS_PER_S, SECONDS_PER_WEEK
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
 
 # validity windows |t - toe| in s (RTKLIB 2.4.3 MAXDTOE*, + 1 s)
-MAX_DTOE_S = {"G": 7201.0, "J": 7201.0, "E": 10801.0, "C": 21601.0, "R": 1801.0}
+MAX_DTOE_S = {"G": 7201.0, "J": 7201.0, "E": 14400.0, "C": 21601.0, "R": 1801.0}
+MAX_VAR_EPH_M2 = 300.0**2  # RTKLIB MAX_VAR_EPH: a larger ephemeris variance is not used
+STD_GAL_NAPA_M = 500.0  # RTKLIB: Galileo "no accuracy prediction available"
+GAL_INAV_CLOCK_BIT = 1 << 9  # RINEX data source: af0-af2, toc are for E5b,E1 (I/NAV)
 _URA_M = np.array(
     [
         2.4,
@@ -84,6 +93,90 @@ def ura_variance_m2(sva_m: npt.ArrayLike) -> FloatArray:
     return np.asarray(out**2, dtype=np.float64)
 
 
+def galileo_sisa_variance_m2(sisa_m: npt.ArrayLike, rtklib: bool = False) -> FloatArray:
+    """Galileo ephemeris variance (m^2) from the broadcast SISA (m; < 0 or > 6: NAPA).
+
+    `rtklib=True` reproduces RTKLIB 2.4.3: the value is turned back into a SISA index by
+    `sisa_index()` (truncating division; above 2 m the integer part of value - 2 is divided
+    by 0.16) and the variance is that index's value squared.
+    """
+    v = np.asarray(sisa_m, dtype=np.float64)
+    napa = ~np.isfinite(v) | (v < 0.0) | (v > 6.0)
+    if not rtklib:
+        return np.asarray(np.where(napa, STD_GAL_NAPA_M**2, v**2), dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        idx = np.where(
+            v <= 0.5,
+            np.trunc(v / 0.01),
+            np.where(
+                v <= 1.0,
+                np.trunc((v - 0.5) / 0.02) + 50,
+                np.where(
+                    v <= 2.0,
+                    np.trunc((v - 1.0) / 0.04) + 75,
+                    np.trunc(np.trunc(v - 2.0) / 0.16 + 100),
+                ),
+            ),
+        )
+    std = np.where(
+        idx <= 49,
+        idx * 0.01,
+        np.where(
+            idx <= 74,
+            0.5 + (idx - 50) * 0.02,
+            np.where(
+                idx <= 99,
+                1.0 + (idx - 75) * 0.04,
+                np.where(idx <= 125, 2.0 + (idx - 100) * 0.16, STD_GAL_NAPA_M),
+            ),
+        ),
+    )
+    return np.asarray(np.where(napa, STD_GAL_NAPA_M, std) ** 2, dtype=np.float64)
+
+
+def first_record_index(kep: KeplerEphemerides) -> IntArray:
+    """For every record, the index of its satellite's first record in RTKLIB's order (sorted
+    by transmission time, then toe): the record RTKLIB 2.4.3's `gettgd` takes the group
+    delay from, whichever record is selected for the orbit."""
+    n = len(kep)
+    if n == 0:
+        return np.zeros(0, dtype=np.intp)
+    key = sat_key(kep.sys, kep.prn)
+    week_start = (kep.toe_ns // (SECONDS_PER_WEEK * NS_PER_S)) * SECONDS_PER_WEEK
+    ttr = week_start + kep["ttr_s"]
+    toe_s = kep.toe_ns.astype(np.float64) / NS_PER_S
+    ttr = np.where(ttr - toe_s > SECONDS_PER_WEEK / 2, ttr - SECONDS_PER_WEEK, ttr)
+    ttr = np.where(toe_s - ttr > SECONDS_PER_WEEK / 2, ttr + SECONDS_PER_WEEK, ttr)
+    order = np.lexsort((np.arange(n), toe_s, ttr, key))
+    ks = key[order]
+    starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
+    first_of_sorted = order[starts[np.searchsorted(starts, np.arange(n), side="right") - 1]]
+    out = np.empty(n, dtype=np.intp)
+    out[order] = first_of_sorted
+    return out
+
+
+def _latest_before(
+    key_e: npt.NDArray[np.int64],
+    t_e_s: FloatArray,
+    key_o: npt.NDArray[np.int64],
+    t_o_s: FloatArray,
+    max_dt_s: float,
+) -> IntArray:
+    """Index of the record of the same key with the latest time strictly before the
+    observation's, within `max_dt_s`; -1 if none (RTKLIB's Galileo rule)."""
+    n_o = key_o.shape[0]
+    if key_e.shape[0] == 0 or n_o == 0:
+        return np.full(n_o, -1, dtype=np.intp)
+    order = np.lexsort((np.arange(key_e.shape[0]), t_e_s, key_e))
+    comb_e = key_e[order].astype(np.float64) * 4.0e9 + t_e_s[order]
+    comb_o = key_o.astype(np.float64) * 4.0e9 + t_o_s
+    j = np.searchsorted(comb_e, comb_o, side="left") - 1
+    jc = np.maximum(j, 0)
+    ok = (j >= 0) & (key_e[order][jc] == key_o) & (t_o_s - t_e_s[order][jc] <= max_dt_s)
+    return np.where(ok, order[jc], -1).astype(np.intp)
+
+
 def _nearest(
     key_e: npt.NDArray[np.int64],
     t_e_s: FloatArray,
@@ -122,11 +215,13 @@ def select_kepler(
     prn: npt.ArrayLike,
     t_ns: npt.NDArray[np.int64],
     galileo_nav: npt.NDArray[np.str_] | None = None,
+    rtklib: bool = False,
 ) -> IntArray:
     """Ephemeris index per observation (-1 when none is valid).
 
     `galileo_nav` ("inav"/"fnav" per observation) picks the Galileo message type first; the
-    other type is the fallback.
+    other type is the fallback. `rtklib=True`: Galileo only from I/NAV records whose toe lies
+    before the epoch (RTKLIB 2.4.3 b34).
     """
     key_o = sat_key(sys, prn)
     t_o = t_ns.astype(np.float64) / NS_PER_S
@@ -137,6 +232,15 @@ def select_kepler(
     t_e = kep.toe_ns.astype(np.float64) / NS_PER_S
     tie = kep["ttr_s"] + 0.0
     idx = _nearest(key_e, t_e, tie, key_o, t_o, max_o)
+    if rtklib and np.any(sys == "E"):
+        want = sys == "E"
+        sub = np.flatnonzero(
+            (kep.sys == "E") & ((kep["codes"].astype(np.int64) & GAL_INAV_CLOCK_BIT) != 0)
+        )
+        got = _latest_before(key_e[sub], t_e[sub], key_o[want], t_o[want], MAX_DTOE_S["E"])
+        idx[want] = sub[got] if sub.size else -1
+        idx[np.flatnonzero(want)[got < 0]] = -1
+        return idx
     if galileo_nav is not None and np.any(sys == "E"):
         src = kep["codes"].astype(np.int64)
         is_inav = (kep.sys == "E") & ((src & 0b101) != 0)
@@ -334,8 +438,10 @@ def satellite_states(
     t_rx_ns: npt.NDArray[np.int64],
     pr_m: FloatArray,
     galileo_nav: npt.NDArray[np.str_] | None = None,
+    rtklib: bool = False,
 ) -> SatStates:
-    """Satellite position, velocity and clock at transmission for every observation."""
+    """Satellite position, velocity and clock at transmission for every observation
+    (`rtklib`: RTKLIB 2.4.3's Galileo selection and SISA variance)."""
     n = sys.shape[0]
     prn_a = np.asarray(prn, dtype=np.int64)
     pos = np.full((n, 3), np.nan)
@@ -357,13 +463,18 @@ def satellite_states(
             prn_a[k],
             t_rx_ns[k],
             None if galileo_nav is None else galileo_nav[k],
+            rtklib,
         )
         good = idx >= 0
         kk, ii = k[good], idx[good]
         if kk.size:
             p, vv, d = _kepler_states(nav.kepler, ii, t_rx_ns[kk], pr_m[kk])
             pos[kk], vel[kk], dts[kk] = p, vv, d
-            var[kk] = ura_variance_m2(nav.kepler["sva_m"][ii])
+            sva = nav.kepler["sva_m"][ii]
+            gal = nav.kepler.sys[ii] == "E"
+            var[kk] = np.where(
+                gal, galileo_sisa_variance_m2(sva, rtklib), ura_variance_m2(np.where(gal, 0, sva))
+            )
             svh[kk] = nav.kepler["svh"][ii]
             eph_idx[kk] = ii
         reason[k[~good]] = "no_ephemeris"

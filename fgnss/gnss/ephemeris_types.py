@@ -158,7 +158,8 @@ class NavData:
     """Merged broadcast navigation data of one or more files.
 
     `iono` maps a model name to its 8 Klobuchar coefficients: "GPS" (alpha0..3, beta0..3),
-    "BDS", "QZS"; "GAL" holds the 3 NeQuick ai coefficients.
+    "BDS", "QZS"; "GAL" holds the 3 NeQuick ai coefficients. `iono_source` says where each
+    came from (file and header record, or the log's message).
     """
 
     kepler: KeplerEphemerides
@@ -167,6 +168,7 @@ class NavData:
     leap_seconds: int | None = None
     sources: list[Path] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    iono_source: dict[str, str] = field(default_factory=dict)
 
     @classmethod
     def empty(cls) -> NavData:
@@ -203,11 +205,13 @@ class NavData:
             _, gfirst = np.unique(gkey, axis=0, return_index=True)
             glo = glo.take(np.sort(gfirst))
         iono: dict[str, npt.NDArray[np.float64]] = {}
+        source: dict[str, str] = {}
         leap = None
         for p in parts:
             for k, v in p.iono.items():
                 if k not in iono and np.any(v != 0):
                     iono[k] = v
+                    source[k] = p.iono_source.get(k, ", ".join(str(s) for s in p.sources))
             if leap is None:
                 leap = p.leap_seconds
         return NavData(
@@ -217,4 +221,5 @@ class NavData:
             leap_seconds=leap,
             sources=[s for p in parts for s in p.sources],
             warnings=[w for p in parts for w in p.warnings],
+            iono_source=source,
         )

@@ -9,17 +9,22 @@ Levenberg-Marquardt (Nielsen damping) stopped by the relative step criterion
 
 An epoch that cannot be solved is reported through `status`, never by an exception:
 `too_few_sats`, `singular_geometry`, `no_convergence`, `high_gdop` (GDOP above
-`solver.max_gdop`, RTKLIB's geometry check) and upstream `corrupt_record`.
+`solver.max_gdop`, RTKLIB's geometry check) and upstream `corrupt_record`. Every fix is
+validated by the chi-square test of `fgnss.gnss.fde` (`chi2_fail`: dropped under
+`gnss.compat: rtklib`, kept and flagged otherwise); `gnss.fde: raim` excludes satellites from
+failing epochs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import GnssConfig, SolverConfig
+from fgnss.gnss import fde
 from fgnss.gnss.constants import CLIGHT_MPS, OMGE_GPS_RADPS, RE_WGS84_M
 from fgnss.gnss.corrections import klobuchar_bds_m, klobuchar_gps_m, saastamoinen_m, sagnac_m
 from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation, enu_to_azel
@@ -76,6 +81,16 @@ class EpochSolutions:
     dop: FloatArray  # (E, 4): gdop, pdop, hdop, vdop
     cov_ecef_m2: FloatArray  # (E, 3, 3)
     clock_systems: list[str]
+    chi2: FloatArray | None = None  # (E,) test statistic of the fix (NaN: not tested)
+    chi2_limit: FloatArray | None = None  # (E,) its threshold
+    fde_excluded: BoolArray | None = None  # (E, S) excluded by FDE
+
+
+def ref_fixes(sol: EpochSolutions) -> BoolArray:
+    """Epochs where an epoch solver's result carries a position: `ok` and the `chi2_fail`
+    fixes kept outside compat (the graph linearises there)."""
+    ok = (sol.status == "ok") | (sol.status == "chi2_fail")
+    return np.asarray(ok & np.isfinite(sol.x_ecef_m[:, 0]))
 
 
 def evaluate(
@@ -155,6 +170,7 @@ def evaluate(
             gnss.rtklib_weight,
             gnss.iono == "klobuchar",
             gnss.tropo == "saastamoinen",
+            batch.iono_var_scale[epochs],
         )
     else:
         raise ValueError(f"unknown weighting {opts.weighting!r}")
@@ -228,7 +244,67 @@ def solve_epochs(
     var_scale: FloatArray | None = None,
 ) -> EpochSolutions:
     """Solve every epoch of `batch`; `exclude` (E, S) removes observations (e.g. NLOS) and
-    `var_scale` (E, S) inflates their variances."""
+    `var_scale` (E, S) inflates their variances. Fixes are validated; with `gnss.fde: raim`
+    failing epochs lose satellites until they pass (see `fgnss.gnss.fde`)."""
+    sol = _solve_all(batch, gnss, solver, opts, exclude, x0, var_scale)
+    if gnss.fde != "raim" or not np.any(sol.status == "chi2_fail"):
+        return sol
+    n_clk = len(batch.clock_systems)
+    base = np.zeros(batch.valid.shape, bool) if exclude is None else exclude
+    x_all = np.concatenate([sol.x_ecef_m, sol.clock_m], axis=1)
+
+    def rows_of(ep: npt.NDArray[np.intp], s: EpochSolutions, exc: BoolArray) -> fde.EpochRows:
+        x = np.concatenate([s.x_ecef_m, s.clock_m], axis=1)
+        sub = batch.take(ep)
+        vs = None if var_scale is None else var_scale[ep]
+        ev = evaluate(sub, np.arange(ep.size), np.nan_to_num(x), gnss, _test_opts(opts), exc, vs)
+        return fde.EpochRows(x, s.status, s.used, ev.residual_m, ev.var_m2, ev.jac)
+
+    def resolve(ep: npt.NDArray[np.intp], exc: BoolArray, x_start: FloatArray) -> fde.EpochRows:
+        vs = None if var_scale is None else var_scale[ep]
+        s = _solve_all(batch.take(ep), gnss, solver, opts, exc, np.nan_to_num(x_start), vs)
+        return rows_of(ep, s, exc)
+
+    cand = np.flatnonzero(sol.status == "chi2_fail")
+    first = rows_of(cand, _take_rows(sol, cand), base[cand])
+    first.x = x_all[cand]
+    new_exc, fde_mask = fde.exclusion_loop(cand, first, base, batch.clock_col, n_clk, gnss, resolve)
+    changed = np.flatnonzero(np.any(fde_mask, axis=1))
+    if changed.size:  # the epochs that lost satellites, solved with their final exclusions
+        vs = None if var_scale is None else var_scale[changed]
+        s = _solve_all(
+            batch.take(changed), gnss, solver, opts, new_exc[changed], x_all[changed], vs
+        )
+        for f in dataclasses.fields(EpochSolutions):
+            v = getattr(sol, f.name)
+            if isinstance(v, np.ndarray) and f.name != "fde_excluded":
+                v[changed] = getattr(s, f.name)
+    sol.fde_excluded = fde_mask
+    return sol
+
+
+def _test_opts(opts: EpochSolverOptions) -> EpochSolverOptions:
+    """The options of the chi-square test: the method's mask, RTKLIB's variances."""
+    return EpochSolverOptions(opts.elevation_mask_deg, "rtklib")
+
+
+def _take_rows(s: EpochSolutions, ep: npt.NDArray[np.intp]) -> EpochSolutions:
+    kw = {}
+    for f in dataclasses.fields(EpochSolutions):
+        v = getattr(s, f.name)
+        kw[f.name] = v[ep] if isinstance(v, np.ndarray) else v
+    return EpochSolutions(**kw)
+
+
+def _solve_all(
+    batch: EpochBatch,
+    gnss: GnssConfig,
+    solver: SolverConfig,
+    opts: EpochSolverOptions,
+    exclude: BoolArray | None = None,
+    x0: FloatArray | None = None,
+    var_scale: FloatArray | None = None,
+) -> EpochSolutions:
     n_ep = batch.n_epochs
     n_clk = len(batch.clock_systems)
     n_x = 3 + n_clk
@@ -315,9 +391,11 @@ def finalize(
     vs: FloatArray | None = None,
     cov_ecef_m2: FloatArray | None = None,
     gdop_gate: bool = True,
+    validate: bool = True,
 ) -> EpochSolutions:
-    """Residuals, DOPs, the GDOP gate and covariances at the states `x` (E, 3 + K) in m;
-    epochs whose `status` is not `ok` (or `bridged`, kept as is) get NaN states."""
+    """Residuals, DOPs, the GDOP gate, the chi-square test (`validate`) and covariances at
+    the states `x` (E, 3 + K) in m; epochs whose `status` is not `ok` (or `bridged`, kept as
+    is, or `chi2_fail` outside compat) get NaN states."""
     n_ep = batch.n_epochs
     n_clk = len(batch.clock_systems)
     status = status.copy()
@@ -333,7 +411,24 @@ def finalize(
     )
     if gdop_gate:
         status[(status == "ok") & ~(gate[:, 0] <= solver.max_gdop)] = "high_gdop"
+    chi2 = np.full(n_ep, np.nan)
+    limit = np.full(n_ep, np.nan)
+    if validate:
+        tested = status == "ok"
+        ev_t = (
+            ev
+            if opts.weighting == "rtklib"
+            else evaluate(batch, all_idx, x_eval, gnss, _test_opts(opts), exc, vs)
+        )
+        used_t = ev.used & tested[:, None]
+        stat, dof = fde.chi_square(ev.residual_m, ev_t.var_m2, used_t, batch.clock_col, n_clk)
+        lim = fde.chi2_limit(dof, gnss)
+        chi2 = np.where(tested & (dof >= 1), stat, np.nan)
+        limit = np.where(tested & (dof >= 1), lim, np.nan)
+        status[tested & (stat > lim)] = "chi2_fail"
     good = status == "ok"
+    if gnss.compat != "rtklib":  # the paper's baselines keep their fixes: flagged, not dropped
+        good |= status == "chi2_fail"
     used = ev.used & good[:, None]
     if cov_ecef_m2 is None:
         n_mat, _, _ = _normal_equations(ev, n_clk)
@@ -360,6 +455,9 @@ def finalize(
         dop=np.where(good[:, None], dop_all, np.nan),
         cov_ecef_m2=cov,
         clock_systems=list(batch.clock_systems),
+        chi2=chi2,
+        chi2_limit=limit,
+        fde_excluded=np.zeros(batch.valid.shape, dtype=bool),
     )
 
 

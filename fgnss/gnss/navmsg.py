@@ -225,6 +225,44 @@ def decode_gps_lnav(
     return KeplerRecord(sys, prn, toc_ns, toe_ns, v)
 
 
+# Klobuchar alpha0..3, beta0..3: scale factors (IS-GPS-200 Table 20-X; BDS-SIS-ICD 5.2.4.7)
+_KLOB_SCALE = (2.0**-30, 2.0**-27, 2.0**-24, 2.0**-24, 2.0**11, 2.0**14, 2.0**16, 2.0**16)
+# GPS/QZSS subframe 4 page 18 (data ID + SV ID 56): alpha0 at bit 56, then 8 bits each
+_GPS_IONO = [[(56 + 8 * k, 8)] for k in range(8)]
+# BeiDou D1 subframe 1 (300 bits with parity): alpha0 follows TGD2, split over words 5-8
+_BDS_IONO = [
+    [(126, 8)],
+    [(134, 8)],
+    [(150, 8)],
+    [(158, 8)],
+    [(166, 6), (180, 2)],
+    [(182, 8)],
+    [(190, 8)],
+    [(198, 4), (210, 4)],
+]
+
+
+def gps_iono(sf4: int) -> list[float] | None:
+    """Klobuchar coefficients of an LNAV subframe 4 page 18 (SV ID 56), else None."""
+    if bits_u(sf4, 240, [(50, 6)]) != 56:
+        return None
+    return [bits_s(sf4, 240, p) * c for p, c in zip(_GPS_IONO, _KLOB_SCALE, strict=True)]
+
+
+def bds_iono(sf1: int) -> list[float]:
+    """Klobuchar coefficients of a BeiDou D1 subframe 1."""
+    return [bits_s(sf1, 300, p) * c for p, c in zip(_BDS_IONO, _KLOB_SCALE, strict=True)]
+
+
+def galileo_iono(word5: int) -> list[float]:
+    """NeQuick ai0, ai1, ai2 of an I/NAV word type 5 (OS SIS ICD 5.1.6)."""
+    return [
+        bits_u(word5, 128, [(6, 11)]) * 2.0**-2,
+        bits_s(word5, 128, [(17, 11)]) * 2.0**-8,
+        bits_s(word5, 128, [(28, 14)]) * 2.0**-15,
+    ]
+
+
 # --------------------------------------------------------------------------------- BeiDou
 # positions in the 300-bit subframe of ten 30-bit words (parity included)
 _BDS_D1 = [
@@ -728,6 +766,9 @@ class NavDecoder:
     kepler: list[KeplerRecord] = field(default_factory=list)
     glonass: list[GlonassRecord] = field(default_factory=list)
     rejected: dict[str, int] = field(default_factory=dict)
+    # ionosphere coefficients ("GPS", "QZS", "BDS", "GAL"): the latest decoded, and from where
+    iono: dict[str, list[float]] = field(default_factory=dict)
+    iono_source: dict[str, str] = field(default_factory=dict)
     _gps: dict[tuple[str, int], dict[int, int]] = field(default_factory=dict)
     _bds: dict[int, dict[int, int]] = field(default_factory=dict)
     _gal: dict[int, dict[int, int]] = field(default_factory=dict)
@@ -737,6 +778,15 @@ class NavDecoder:
 
     def _reject(self, why: str) -> None:
         self.rejected[why] = self.rejected.get(why, 0) + 1
+
+    def _iono(self, model: str, coeffs: list[float], where: str) -> None:
+        if not any(coeffs):
+            return
+        if model not in self.iono:
+            self.iono_source[model] = where
+        elif self.iono[model] != coeffs:
+            self.iono_source[model] = where + " (latest of several)"
+        self.iono[model] = coeffs
 
     def _emit(self, rec: KeplerRecord) -> None:
         key = (rec.sys, rec.prn, rec.toe_ns, rec.values["iode"], rec.values["af0"])
@@ -766,6 +816,9 @@ class NavDecoder:
                 return
             buf = self._gps.setdefault((sys, sv_id), {})
             buf[sid] = sf
+            if sid == 4 and (ion := gps_iono(sf)) is not None:
+                where = f"RXM-SFRBX {sys}{sv_id:02d} subframe 4 page 18"
+                self._iono("GPS" if sys == "G" else "QZS", ion, where)
             if sid == 3 and 1 in buf and 2 in buf:
                 rec = decode_gps_lnav(sys, sv_id, buf[1], buf[2], buf[3], week_hint)
                 if rec is None:
@@ -794,6 +847,8 @@ class NavDecoder:
                     return
                 sfs = self._bds.setdefault(sv_id, {})
                 sfs[fid] = sf
+                if fid == 1:
+                    self._iono("BDS", bds_iono(sf), f"RXM-SFRBX C{sv_id:02d} D1 subframe 1")
                 if fid == 3:
                     rec = decode_bds_d1(sv_id, sfs)
                     if rec is not None:
@@ -810,6 +865,8 @@ class NavDecoder:
                 return
             buf = self._gal.setdefault(sv_id, {})
             buf[wt] = word
+            if wt == 5:
+                self._iono("GAL", galileo_iono(word), f"RXM-SFRBX E{sv_id:02d} I/NAV word 5")
             iods = {bits_u(buf[k], 128, [(6, 10)]) for k in (1, 2, 3, 4) if k in buf}
             if (
                 len(iods) == 1

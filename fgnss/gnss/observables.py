@@ -5,11 +5,20 @@ computes satellite states at transmission, applies the satellite clock and the s
 group delay, marks unusable observations with a reason, and lays everything out as padded
 (epoch x slot) arrays that the batched solvers and the factor graph consume.
 
-Choices where RTKLIB 2.4.3 departs from the ICDs (`gnss.compat: rtklib` follows RTKLIB):
-- BeiDou ionosphere: the ICD uses the BeiDou Klobuchar form with the BDSA/BDSB coefficients;
-  RTKLIB uses the GPS model and coefficients scaled by (f_L1/f_B1)^2.
-- Galileo E1 group delay: the ICD pairs BGD(E1,E5b) with I/NAV clocks; RTKLIB always uses
-  BGD(E1,E5a).
+In the ICD mode every correction belongs to the signal used: the group delay of that signal
+(TGD scaled by (f_L1/f)^2 for GPS L2, BGD(E1,E5b) with I/NAV and BGD(E1,E5a) with F/NAV
+clocks, BGD scaled for E5a/E5b, TGD1/TGD2 for BeiDou B1I/B2I, none for B3I, the clock's
+reference), the ionosphere scaled from the model's frequency (GPS L1 or BeiDou B1I) to the
+signal's, and the ionosphere variance of the scaled delay.
+
+`gnss.compat: rtklib` follows RTKLIB 2.4.3 b34's SPP instead (docs/gnss.md lists each quirk
+and its measured size):
+- signals: per file and system only the first frequency's highest-priority code of RTKLIB's
+  table (`RTKLIB_FIRST_CODES`); a satellite without it is not used (no B2I/E5 fallback);
+- group delays from the satellite's first ephemeris record (RTKLIB's `gettgd`), BGD(E1,E5b)
+  for Galileo, TGD1 only for BeiDou B1I code I (zero for B1I Q/X and B1C from RINEX 3);
+- ionosphere: the GPS Klobuchar model for every system scaled by (f_L1/f)^2, and its
+  variance scaled by (f_L1/f)^2 too (not its square).
 """
 
 from __future__ import annotations
@@ -23,7 +32,8 @@ import numpy.typing as npt
 from fgnss.config import GnssConfig
 from fgnss.errors import NavigationError
 from fgnss.gnss import constants as k
-from fgnss.gnss.ephemeris import satellite_states
+from fgnss.gnss.corrections import KLOBUCHAR_DEFAULT
+from fgnss.gnss.ephemeris import MAX_VAR_EPH_M2, first_record_index, satellite_states
 from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.rinex import ObsData
 from fgnss.gnss.time import week_tow
@@ -87,6 +97,35 @@ def _band_freq_hz(sys: str, code: str, glo_k: FloatArray) -> FloatArray | float:
     return np.nan
 
 
+# RTKLIB 2.4.3 b34 `codepris` for the first frequency index, per system, as RINEX 3 codes in
+# priority order (RINEX 2 names where RTKLIB maps them: C1 -> 1C, P1 -> 1W (GPS) / 1P (GLO));
+# codes of equal priority are grouped (the header's order decides between them).
+RTKLIB_FIRST_CODES: dict[str, list[tuple[str, ...]]] = {
+    "G": [("C1C", "C1"), ("C1P",), ("C1Y",), ("C1W", "P1"), ("C1M",), ("C1N",), ("C1S",), ("C1L",)],
+    "R": [("C1C", "C1"), ("C1P", "P1")],
+    "E": [("C1C",), ("C1A",), ("C1B",), ("C1X", "C1"), ("C1Z",)],
+    "J": [("C1C", "C1"), ("C1L",), ("C1S",), ("C1X",), ("C1Z",)],
+    "C": [("C2I", "C1I"), ("C2Q", "C1Q"), ("C2X", "C1X", "C2"), ("C1D",), ("C1P",), ("C1A",)],
+}
+
+
+def rtklib_codes(obs: ObsData, systems: list[str]) -> dict[str, list[str]]:
+    """The one pseudorange code per system RTKLIB 2.4.3's SPP reads from this file: the
+    first-frequency code of highest priority among the header's types (`set_index`)."""
+    out: dict[str, list[str]] = {}
+    types = obs.header.obs_types
+    for sys in systems:
+        have = types.get(sys, types.get("G", []) if obs.header.version < 3 else [])
+        for group in RTKLIB_FIRST_CODES.get(sys, []):
+            present = [c for c in have if c in group]
+            if present:
+                out[sys] = [present[0]]
+                break
+        else:
+            out[sys] = []
+    return out
+
+
 def select_signals(obs: ObsData, codes: dict[str, list[str]], glo_k: FloatArray) -> SignalTable:
     """Pick per row the first code of the system's priority list that has a pseudorange."""
     n = obs.values.shape[0]
@@ -117,6 +156,45 @@ def select_signals(obs: ObsData, codes: dict[str, list[str]], glo_k: FloatArray)
             f = _band_freq_hz(sys, code, glo_k)
             out.freq_hz[take] = f[take] if isinstance(f, np.ndarray) else f
     return out
+
+
+def group_delay_s(
+    sys: npt.NDArray[np.str_],
+    code: npt.NDArray[np.str_],
+    freq_hz: FloatArray,
+    tgd1_s: FloatArray,
+    tgd2_s: FloatArray,
+    galileo_nav: npt.NDArray[np.str_],
+    rtklib: bool,
+) -> FloatArray:
+    """The group delay (s) to subtract from each pseudorange (times c) for its signal.
+
+    `tgd1_s`/`tgd2_s` are the ephemeris' TGD/IODC (GPS, QZSS), TGD1/TGD2 (BeiDou) or
+    BGD(E1,E5a)/BGD(E1,E5b) (Galileo). GLONASS gets none (its clock is for G1).
+    """
+    n = sys.shape[0]
+    gd = np.zeros(n)
+    band = np.array([c[1:2] for c in code]) if n else np.zeros(0, dtype="<U1")
+    gps_like = (sys == "G") | (sys == "J")
+    if rtklib:  # prange(): P1 - TGD; E1 - BGD(E1,E5b); B1I code I - TGD1; others nothing
+        gd = np.where(gps_like, tgd1_s, gd)
+        gd = np.where(sys == "E", tgd2_s, gd)
+        b1i_i = (sys == "C") & np.isin(code, ["C2I", "C1I"])
+        return np.asarray(np.where(b1i_i, tgd1_s, gd))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        gamma = (k.FREQ_L1_HZ / freq_hz) ** 2
+    # IS-GPS-200 20.3.3.3.3.2: TGD scaled by (f_L1/f)^2 (L2 P(Y); L2C/L5 without the CNAV
+    # ISCs take the same form)
+    gd = np.where(gps_like, tgd1_s * gamma, gd)
+    e = sys == "E"
+    gd = np.where(e & (band == "1") & (galileo_nav == "inav"), tgd2_s, gd)
+    gd = np.where(e & (band == "1") & (galileo_nav == "fnav"), tgd1_s, gd)
+    gd = np.where(e & (band == "5"), tgd1_s * gamma, gd)
+    gd = np.where(e & (band == "7"), tgd2_s * gamma, gd)
+    c = sys == "C"
+    gd = np.where(c & np.isclose(freq_hz, k.FREQ_B1I_HZ), tgd1_s, gd)
+    gd = np.where(c & np.isclose(freq_hz, k.FREQ_E5B_HZ), tgd2_s, gd)
+    return np.asarray(gd)
 
 
 def _glonass_channels(obs: ObsData, nav: NavData) -> FloatArray:
@@ -157,10 +235,12 @@ class EpochBatch:
     var_eph_m2: FloatArray
     iono_model: npt.NDArray[np.int8]
     iono_scale: FloatArray
+    iono_var_scale: FloatArray
     obs_row: npt.NDArray[np.intp]
     clock_systems: list[str]
     iono_coeffs: dict[str, FloatArray]
     epoch_status: list[str]
+    iono_info: dict[str, dict[str, Any]] = field(default_factory=dict)
     approx_xyz_m: FloatArray | None = None
     warnings: list[str] = field(default_factory=list)
 
@@ -186,6 +266,31 @@ class EpochBatch:
         return EpochBatch(**kw)
 
 
+def ionosphere_in_use(
+    nav: NavData, systems: list[str], cfg: GnssConfig, bds_model: bool
+) -> dict[str, dict[str, Any]]:
+    """Per system: the ionosphere model, its coefficients and where they came from."""
+    out: dict[str, dict[str, Any]] = {}
+    for s in systems:
+        if cfg.iono != "klobuchar":
+            out[s] = {"model": "none", "coefficients": [], "source": "gnss.iono: none"}
+            continue
+        key = "BDS" if (s == "C" and bds_model) else "GPS"
+        if key in nav.iono:
+            coeffs = nav.iono[key]
+            source = nav.iono_source.get(key, ", ".join(str(p) for p in nav.sources))
+        else:
+            coeffs = KLOBUCHAR_DEFAULT
+            source = "built-in default (RTKLIB's ion_default): none in the inputs"
+        model = "klobuchar_bds" if key == "BDS" else "klobuchar_gps"
+        out[s] = {
+            "model": model,
+            "coefficients": [float(c) for c in coeffs],
+            "source": source,
+        }
+    return out
+
+
 def clock_system(sys: str) -> str:
     """Receiver clock a system's observations share: QZSS uses GPS time (as RTKLIB)."""
     return "G" if sys == "J" else sys
@@ -209,7 +314,10 @@ def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
             f"its observations are unused (status no_ephemeris)"
         )
     glo_k = _glonass_channels(obs, nav)
-    codes: dict[str, list[str]] = {str(s): cfg.codes.get(s, []) for s in systems}
+    rtklib = cfg.compat == "rtklib"
+    codes = (
+        rtklib_codes(obs, systems) if rtklib else {str(s): cfg.codes.get(s, []) for s in systems}
+    )
     sig = select_signals(obs, codes, glo_k)
 
     n = obs.values.shape[0]
@@ -221,13 +329,16 @@ def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
     galileo_nav = np.where(
         np.isin(np.char.add("x", sig.code), ["xC5Q", "xC5X", "xC5I"]), "fnav", "inav"
     )
-    st = satellite_states(nav, obs.sat_sys, obs.sat_prn, t_rx, sig.pr_m, galileo_nav)
+    if rtklib:  # RTKLIB's default Galileo ephemeris is I/NAV whatever the signal
+        galileo_nav = np.full(n, "inav", dtype="<U4")
+    st = satellite_states(nav, obs.sat_sys, obs.sat_prn, t_rx, sig.pr_m, galileo_nav, rtklib)
     reason = np.where((reason == "") & ~st.ok & (st.reason != ""), st.reason, reason)
     reason = np.where((reason == "") & ~st.ok, "no_ephemeris", reason)
     svh = st.svh.astype(np.int64)
     svh = np.where(obs.sat_sys == "J", svh & 0xFE, svh)
     if not cfg.use_unhealthy:
         reason = np.where((reason == "") & (svh != 0), "unhealthy", reason)
+    reason = np.where((reason == "") & (st.var_eph_m2 > MAX_VAR_EPH_M2), "bad_ura", reason)
     if cfg.min_cn0_dbhz > 0:
         reason = np.where((reason == "") & (sig.cn0_dbhz < cfg.min_cn0_dbhz), "low_cn0", reason)
     names = np.char.add(obs.sat_sys.astype("<U1"), np.char.zfill(obs.sat_prn.astype("<U2"), 2))
@@ -236,37 +347,37 @@ def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
     reason = np.where((reason == "") & ~np.isfinite(sig.freq_hz), "unknown_freq", reason)
 
     # group delay of the selected signal (s)
-    gd = np.zeros(n)
     kep_rows = (obs.sat_sys != "R") & (st.eph_index >= 0)
     ei = st.eph_index[kep_rows]
+    if rtklib:  # RTKLIB's gettgd: the satellite's first record, not the selected one
+        ei = first_record_index(nav.kepler)[ei]
     tgd1 = np.zeros(n)
     tgd2 = np.zeros(n)
     tgd1[kep_rows] = nav.kepler["tgd1_s"][ei]
     tgd2[kep_rows] = nav.kepler["tgd2_s"][ei]
     f = sig.freq_hz
     sys = obs.sat_sys
-    gps_like = (sys == "G") | (sys == "J")
-    gd = np.where(gps_like, tgd1 * (k.FREQ_L1_HZ / f) ** 2, gd)
-    b1i = (sys == "C") & np.isclose(f, k.FREQ_B1I_HZ)
-    if cfg.compat == "rtklib":
-        gd = np.where(sys == "E", tgd1, gd)
-        gd = np.where(b1i, tgd1, gd)
-    else:
-        band = np.array([c[1:2] for c in sig.code]) if n else np.zeros(0, dtype="<U1")
-        e1 = (sys == "E") & (band == "1")
-        gd = np.where(e1 & (galileo_nav == "inav"), tgd2, gd)
-        gd = np.where(e1 & (galileo_nav == "fnav"), tgd1, gd)
-        gd = np.where((sys == "E") & (band == "5"), tgd1 * (k.FREQ_L1_HZ / f) ** 2, gd)
-        gd = np.where((sys == "E") & (band == "7"), tgd2 * (k.FREQ_L1_HZ / f) ** 2, gd)
-        b2i = (sys == "C") & np.isclose(f, k.FREQ_E5B_HZ)
-        gd = np.where(b1i, tgd1, np.where(b2i, tgd2, gd))
+    gd = group_delay_s(sys, sig.code, f, tgd1, tgd2, galileo_nav, rtklib)
     pr_corr = sig.pr_m + k.CLIGHT_MPS * (st.dts_s - gd)
 
-    bds_model = cfg.compat == "icd" and "BDS" in nav.iono
+    bds_model = not rtklib and "BDS" in nav.iono
     iono_model = np.where((sys == "C") & bds_model, IONO_BDS, IONO_GPS).astype(np.int8)
-    iono_scale = np.where(iono_model == IONO_BDS, 1.0, (k.FREQ_L1_HZ / f) ** 2)
-    if cfg.compat == "rtklib":  # RTKLIB scales by the system's first-frequency wavelength
-        iono_scale = np.where(sys == "C", (k.FREQ_L1_HZ / k.FREQ_B1I_HZ) ** 2, iono_scale)
+    f_model = np.where(iono_model == IONO_BDS, k.FREQ_B1I_HZ, k.FREQ_L1_HZ)
+    iono_scale = (f_model / f) ** 2  # model delay -> the signal's delay
+    # variance of the delay: (0.5 I_signal)^2 = (0.5 I_model)^2 scale^2; RTKLIB scales the L1
+    # variance by (f1/f)^2 once
+    iono_var_scale = iono_scale if rtklib else iono_scale**2
+    iono_info = ionosphere_in_use(nav, systems, cfg, bds_model)
+    if (
+        cfg.iono == "klobuchar"
+        and "GPS" not in nav.iono
+        and any(v["model"] == "klobuchar_gps" for v in iono_info.values())
+    ):
+        warnings.append(
+            "no GPS ionosphere coefficients in "
+            f"{', '.join(str(p) for p in nav.sources) or 'the inputs'}: the built-in Klobuchar "
+            "defaults (RTKLIB's) are used; they can be metres off"
+        )
 
     # padded layout
     n_ep = obs.n_epochs
@@ -309,9 +420,11 @@ def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
         var_eph_m2=pad(np.nan_to_num(st.var_eph_m2), 0.0),
         iono_model=pad(iono_model, 0),
         iono_scale=pad(np.nan_to_num(iono_scale), 0.0),
+        iono_var_scale=pad(np.nan_to_num(iono_var_scale), 0.0),
         obs_row=pad(np.arange(n, dtype=np.intp), -1),
         clock_systems=clock_systems,
         iono_coeffs=dict(nav.iono),
+        iono_info=iono_info,
         epoch_status=list(obs.epoch_status),
         approx_xyz_m=obs.header.approx_xyz_m,
         warnings=warnings,

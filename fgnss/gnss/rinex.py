@@ -496,6 +496,7 @@ class _NavHeader:
     version: float
     system: str
     iono: dict[str, npt.NDArray[np.float64]]
+    iono_source: dict[str, str]
     leap_seconds: int | None
     end: int
 
@@ -511,6 +512,7 @@ def _parse_nav_header(path: Path, lines: list[str]) -> _NavHeader:
             raise RinexError(path, f"file type {ftype!r} is not a navigation file ('N')", 1)
         system = sys3.strip() or "M"
     iono: dict[str, npt.NDArray[np.float64]] = {}
+    where: dict[str, str] = {}
     alpha: list[float] = []
     beta: list[float] = []
     leap = None
@@ -520,7 +522,8 @@ def _parse_nav_header(path: Path, lines: list[str]) -> _NavHeader:
             if label == "END OF HEADER":
                 if alpha and beta:
                     iono["GPS"] = np.array(alpha + beta)
-                return _NavHeader(version, system, iono, leap, i)
+                    where["GPS"] = f"{path}:{i - 1}: header ION ALPHA/BETA"
+                return _NavHeader(version, system, iono, where, leap, i)
             if label == "ION ALPHA":
                 alpha = [_float(line[2 + 12 * k : 14 + 12 * k]) for k in range(4)]
             elif label == "ION BETA":
@@ -537,6 +540,8 @@ def _parse_nav_header(path: Path, lines: list[str]) -> _NavHeader:
                     "QZSB": "QZS",
                     "GAL": "GAL",
                 }.get(kind)
+                if model:
+                    where[model] = f"{path}:{i}: header IONOSPHERIC CORR {kind}"
                 if model == "GAL":
                     iono["GAL"] = np.array(vals[:3])
                 elif model:
@@ -677,6 +682,7 @@ def read_nav(path: str | Path, strict: bool = False) -> NavData:
         leap_seconds=hdr.leap_seconds,
         sources=[p],
         warnings=warnings,
+        iono_source=hdr.iono_source,
     )
     if len(nav.kepler) == 0 and len(nav.glonass) == 0:
         raise RinexError(p, "no usable ephemeris records", hdr.end + 1)

@@ -14,6 +14,7 @@ RTKLIB_ERR_BRDCI = 0.5  # broadcast iono model error factor
 RTKLIB_ERR_SAAS_M = 0.3  # Saastamoinen model error std
 RTKLIB_ERR_ION_M = 5.0  # no iono correction
 RTKLIB_ERR_TROP_M = 3.0  # no tropo correction
+RTKLIB_MIN_EL_DEG = 5.0  # elevation floor of the receiver error term
 
 
 def paper_cofactor(el_deg: FloatArray, cn0_dbhz: FloatArray, p: PaperWeightConfig) -> FloatArray:
@@ -41,13 +42,23 @@ def rtklib_variance_m2(
     p: RtklibWeightConfig,
     iono_on: bool,
     tropo_on: bool,
+    iono_var_scale: FloatArray | float = 1.0,
 ) -> FloatArray:
-    """RTKLIB 2.4.3 `rescode` variance: varerr + ephemeris + code bias + iono + tropo (m^2)."""
-    sin_el = np.sin(np.radians(el_deg))
+    """RTKLIB 2.4.3 `rescode` variance: varerr + ephemeris + code bias + iono + tropo (m^2).
+
+    `iono_l1_m` is the ionosphere model's delay at its own frequency; `iono_var_scale` takes
+    its variance to the signal's (RTKLIB: (f_L1/f)^2; the ICD mode: its square). The
+    elevation is floored at 5 deg in the receiver term (RTKLIB's MIN_EL).
+    """
+    sin_el = np.sin(np.radians(np.maximum(el_deg, RTKLIB_MIN_EL_DEG)))
+    sin_el_t = np.sin(np.radians(el_deg))
     fact = np.where(sys == "R", p.efact_glonass, 1.0)
     e0, e1, e2 = p.err[0], p.err[1], p.err[2]
     var = fact**2 * e0**2 * (e1**2 + e2**2 / sin_el)
     var = var + var_eph_m2 + RTKLIB_ERR_CBIAS_M**2
-    var = var + ((RTKLIB_ERR_BRDCI * iono_l1_m) ** 2 if iono_on else RTKLIB_ERR_ION_M**2)
-    var = var + ((RTKLIB_ERR_SAAS_M / (sin_el + 0.1)) ** 2 if tropo_on else RTKLIB_ERR_TROP_M**2)
+    if iono_on:
+        var = var + (RTKLIB_ERR_BRDCI * iono_l1_m) ** 2 * iono_var_scale
+    else:
+        var = var + RTKLIB_ERR_ION_M**2
+    var = var + ((RTKLIB_ERR_SAAS_M / (sin_el_t + 0.1)) ** 2 if tropo_on else RTKLIB_ERR_TROP_M**2)
     return np.asarray(var)

@@ -26,7 +26,13 @@ import numpy.typing as npt
 
 from fgnss.config import Config
 from fgnss.gnss.constants import CLIGHT_MPS
-from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, evaluate, finalize
+from fgnss.gnss.epoch_solvers import (
+    EpochSolutions,
+    EpochSolverOptions,
+    evaluate,
+    finalize,
+    ref_fixes,
+)
 from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation, rot_rpy
 from fgnss.gnss.observables import EpochBatch
 from fgnss.gnss.velocity import DopplerVelocity, doppler_velocity
@@ -404,7 +410,7 @@ def drive_inputs(
     Under `gating.policy: robust` only the `gated` pseudoranges get the kernel unless
     `graph.robust_all`."""
     t0 = int(batch.t_ns[0])
-    ok = ref.status == "ok"
+    ok = ref_fixes(ref)
     # the model is evaluated at each epoch's WLS fix, or the last one before it
     last = np.where(ok, np.arange(batch.n_epochs), -1)
     last = np.maximum.accumulate(last)
@@ -506,7 +512,7 @@ def stationary_epochs(
     if not cfg.graph.stationary_detection:
         return np.zeros(n, bool)
     if vel is None:
-        vel = doppler_velocity(batch, ref.x_ecef_m, ref.status == "ok")
+        vel = doppler_velocity(batch, ref.x_ecef_m, ref_fixes(ref))
     slow = np.linalg.norm(vel.v_ecef_mps, axis=1) < cfg.graph.stationary_speed_mps
     slow &= vel.n_used >= 5
     t_s = (batch.t_ns - batch.t_ns[0]) * 1e-9
@@ -529,7 +535,7 @@ def is_static(ref: EpochSolutions, cfg: Config) -> bool:
     """`graph.motion`, with `auto` deciding from the spread of the WLS fixes."""
     if cfg.graph.motion != "auto":
         return cfg.graph.motion == "static"
-    x = ref.x_ecef_m[ref.status == "ok"]
+    x = ref.x_ecef_m[ref_fixes(ref)]
     if len(x) < 10:
         return False
     d = np.linalg.norm(x - np.median(x, axis=0), axis=1)
@@ -807,6 +813,7 @@ def to_solutions(
         var_scale,
         cov_ecef_m2=run.cov_ecef_m2,
         gdop_gate=False,
+        validate=False,
     )
     sol.status = np.where(flagged & (sol.status == "ok"), run.status, sol.status)
     return sol

@@ -14,7 +14,7 @@ import numpy.typing as npt
 
 from fgnss.config import Config
 from fgnss.gnss.constants import CLIGHT_MPS
-from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, finalize
+from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, finalize, ref_fixes
 from fgnss.gnss.observables import EpochBatch
 from fgnss.graph.factors import epoch_measurements, key_clk, key_pos, pseudorange_factors
 
@@ -43,7 +43,8 @@ def solve_epoch_graphs(
     gn.setRelativeErrorTol(1e-14)  # tiny position steps against the 1e8-scaled clock column
     gn.setAbsoluteErrorTol(1e-14)
     prev: FloatArray | None = None
-    for e in np.flatnonzero(ref.status == "ok").tolist():
+    for e in np.flatnonzero(ref_fixes(ref)).tolist():
+        status[e] = "ok"  # finalize validates the graph's fix again
         if prev is None:
             x0 = np.concatenate([ref.x_ecef_m[e] + 100.0, np.nan_to_num(ref.clock_m[e])])
         else:

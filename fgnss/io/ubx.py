@@ -412,7 +412,9 @@ def _nav_from_decoder(dec: NavDecoder, p: Path) -> NavData:
             freq_num=np.array([x.freq_num for x in g], dtype=np.int16),
             age_d=np.array([float(x.age_d) for x in g]),
         )
-    return NavData(kep, glo, {}, None, [p], [])
+    iono = {m: np.array(c, dtype=np.float64) for m, c in dec.iono.items()}
+    source = {m: f"{p}: {w}" for m, w in dec.iono_source.items()}
+    return NavData(kep, glo, iono, None, [p], [], source)
 
 
 def _obs_from_rawx(
