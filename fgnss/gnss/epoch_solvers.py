@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -289,7 +290,7 @@ def _test_opts(opts: EpochSolverOptions) -> EpochSolverOptions:
 
 
 def _take_rows(s: EpochSolutions, ep: npt.NDArray[np.intp]) -> EpochSolutions:
-    kw = {}
+    kw: dict[str, Any] = {}
     for f in dataclasses.fields(EpochSolutions):
         v = getattr(s, f.name)
         kw[f.name] = v[ep] if isinstance(v, np.ndarray) else v

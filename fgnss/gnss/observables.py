@@ -23,6 +23,7 @@ and its measured size):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -109,7 +110,7 @@ RTKLIB_FIRST_CODES: dict[str, list[tuple[str, ...]]] = {
 }
 
 
-def rtklib_codes(obs: ObsData, systems: list[str]) -> dict[str, list[str]]:
+def rtklib_codes(obs: ObsData, systems: Sequence[str]) -> dict[str, list[str]]:
     """The one pseudorange code per system RTKLIB 2.4.3's SPP reads from this file: the
     first-frequency code of highest priority among the header's types (`set_index`)."""
     out: dict[str, list[str]] = {}
@@ -267,7 +268,7 @@ class EpochBatch:
 
 
 def ionosphere_in_use(
-    nav: NavData, systems: list[str], cfg: GnssConfig, bds_model: bool
+    nav: NavData, systems: Sequence[str], cfg: GnssConfig, bds_model: bool
 ) -> dict[str, dict[str, Any]]:
     """Per system: the ionosphere model, its coefficients and where they came from."""
     out: dict[str, dict[str, Any]] = {}
