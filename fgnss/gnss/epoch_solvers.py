@@ -247,34 +247,53 @@ def solve_epochs(
     """Solve every epoch of `batch`; `exclude` (E, S) removes observations (e.g. NLOS) and
     `var_scale` (E, S) inflates their variances. Fixes are validated; with `gnss.fde: raim`
     failing epochs lose satellites until they pass (see `fgnss.gnss.fde`)."""
-    sol = _solve_all(batch, gnss, solver, opts, exclude, x0, var_scale)
-    if gnss.fde != "raim" or not np.any(sol.status == "chi2_fail"):
-        return sol
-    n_clk = len(batch.clock_systems)
-    base = np.zeros(batch.valid.shape, bool) if exclude is None else exclude
-    x_all = np.concatenate([sol.x_ecef_m, sol.clock_m], axis=1)
+    rtklib = gnss.compat == "rtklib"
+    raim = gnss.fde == "raim"
+    sol = _solve_all(batch, gnss, solver, opts, exclude, x0, var_scale, raim or not rtklib)
+    if raim and np.any(sol.status == "chi2_fail"):
+        sol = _fault_exclusion(batch, gnss, solver, opts, sol, exclude, var_scale)
+        if rtklib:  # as RTKLIB: what still fails is dropped
+            _drop_rows(sol, sol.status == "chi2_fail")
+    return sol
 
-    def rows_of(ep: npt.NDArray[np.intp], s: EpochSolutions, exc: BoolArray) -> fde.EpochRows:
+
+def _fault_exclusion(
+    batch: EpochBatch,
+    gnss: GnssConfig,
+    solver: SolverConfig,
+    opts: EpochSolverOptions,
+    sol: EpochSolutions,
+    exclude: BoolArray | None,
+    var_scale: FloatArray | None,
+) -> EpochSolutions:
+    """`gnss.fde: raim` on the `chi2_fail` epochs of `sol` (their fixes kept): see fde."""
+
+    def rows(s: EpochSolutions) -> fde.EpochRows:
         x = np.concatenate([s.x_ecef_m, s.clock_m], axis=1)
-        sub = batch.take(ep)
-        vs = None if var_scale is None else var_scale[ep]
-        ev = evaluate(sub, np.arange(ep.size), np.nan_to_num(x), gnss, _test_opts(opts), exc, vs)
-        return fde.EpochRows(x, s.status, s.used, ev.residual_m, ev.var_m2, ev.jac)
+        assert s.chi2 is not None and s.chi2_limit is not None
+        return fde.EpochRows(x, s.status, s.used, s.chi2, s.chi2_limit)
 
     def resolve(ep: npt.NDArray[np.intp], exc: BoolArray, x_start: FloatArray) -> fde.EpochRows:
         vs = None if var_scale is None else var_scale[ep]
-        s = _solve_all(batch.take(ep), gnss, solver, opts, exc, np.nan_to_num(x_start), vs)
-        return rows_of(ep, s, exc)
+        return rows(_solve_all(batch.take(ep), gnss, solver, opts, exc, x_start, vs, True))
 
+    base = np.zeros(batch.valid.shape, bool) if exclude is None else exclude
     cand = np.flatnonzero(sol.status == "chi2_fail")
-    first = rows_of(cand, _take_rows(sol, cand), base[cand])
-    first.x = x_all[cand]
-    new_exc, fde_mask = fde.exclusion_loop(cand, first, base, batch.clock_col, n_clk, gnss, resolve)
+    new_exc, fde_mask = fde.exclusion_loop(
+        cand,
+        rows(_take_rows(sol, cand)),
+        base,
+        batch.clock_col,
+        len(batch.clock_systems),
+        gnss,
+        resolve,
+    )
     changed = np.flatnonzero(np.any(fde_mask, axis=1))
     if changed.size:  # the epochs that lost satellites, solved with their final exclusions
         vs = None if var_scale is None else var_scale[changed]
+        x_all = np.concatenate([sol.x_ecef_m, sol.clock_m], axis=1)
         s = _solve_all(
-            batch.take(changed), gnss, solver, opts, new_exc[changed], x_all[changed], vs
+            batch.take(changed), gnss, solver, opts, new_exc[changed], x_all[changed], vs, True
         )
         for f in dataclasses.fields(EpochSolutions):
             v = getattr(sol, f.name)
@@ -282,6 +301,14 @@ def solve_epochs(
                 v[changed] = getattr(s, f.name)
     sol.fde_excluded = fde_mask
     return sol
+
+
+def _drop_rows(sol: EpochSolutions, rows: BoolArray) -> None:
+    """No position for `rows` (in place): what finalize does to an epoch that is not a fix."""
+    for name in ("x_ecef_m", "clock_m", "residual_m", "dop"):
+        getattr(sol, name)[rows] = np.nan
+    sol.used[rows] = False
+    sol.n_sats[rows] = 0
 
 
 def _test_opts(opts: EpochSolverOptions) -> EpochSolverOptions:
@@ -305,6 +332,7 @@ def _solve_all(
     exclude: BoolArray | None = None,
     x0: FloatArray | None = None,
     var_scale: FloatArray | None = None,
+    keep_failed: bool = True,
 ) -> EpochSolutions:
     n_ep = batch.n_epochs
     n_clk = len(batch.clock_systems)
@@ -377,7 +405,7 @@ def _solve_all(
         status[i] = st
         n_iter[i] += nit
 
-    return finalize(batch, x, status, n_iter, gnss, solver, opts, exc, vs)
+    return finalize(batch, x, status, n_iter, gnss, solver, opts, exc, vs, keep_failed=keep_failed)
 
 
 def finalize(
@@ -393,10 +421,11 @@ def finalize(
     cov_ecef_m2: FloatArray | None = None,
     gdop_gate: bool = True,
     validate: bool = True,
+    keep_failed: bool | None = None,
 ) -> EpochSolutions:
     """Residuals, DOPs, the GDOP gate, the chi-square test (`validate`) and covariances at
     the states `x` (E, 3 + K) in m; epochs whose `status` is not `ok` (or `bridged`, kept as
-    is, or `chi2_fail` outside compat) get NaN states."""
+    is, or `chi2_fail` when `keep_failed`, by default outside compat) get NaN states."""
     n_ep = batch.n_epochs
     n_clk = len(batch.clock_systems)
     status = status.copy()
@@ -428,7 +457,9 @@ def finalize(
         limit = np.where(tested & (dof >= 1), lim, np.nan)
         status[tested & (stat > lim)] = "chi2_fail"
     good = status == "ok"
-    if gnss.compat != "rtklib":  # the paper's baselines keep their fixes: flagged, not dropped
+    if keep_failed is None:  # the paper's baselines keep their fixes: flagged, not dropped
+        keep_failed = gnss.compat != "rtklib"
+    if keep_failed:
         good |= status == "chi2_fail"
     used = ev.used & good[:, None]
     if cov_ecef_m2 is None:

@@ -8,10 +8,15 @@ WLS-EF (a unit or eq. (8) weight is a relative weight, not a measurement sigma).
 `gnss.compat: rtklib` the threshold is RTKLIB's rounded table and a failing epoch is dropped,
 as RTKLIB's `valsol` drops it; otherwise the fix is kept with status `chi2_fail`.
 
-FDE (`gnss.fde: raim`): while an epoch fails the test, the pseudorange with the largest
-standardized residual (Baarda's w: v_i / sqrt(Q_v,ii), Q_v = R - H N^-1 H^T) is excluded and
-the epoch solved again, as long as the geometry guard allows (one redundant observation
-left, at most `gnss.fde_max_exclusions` per epoch, the re-solved fix `ok` or `chi2_fail`).
+FDE (`gnss.fde: raim`): while an epoch fails the test, the satellite whose exclusion gives
+the smallest test statistic (relative to its threshold) is excluded, as RTKLIB's RAIM picks
+among leave-one-out solutions but repeated, as long as the geometry guard allows (one
+redundant pseudorange left, a fix that passes the GDOP check, at most
+`gnss.fde_max_exclusions` per epoch) and the exclusion is identifiable: when two different
+exclusions would both pass, the epoch keeps `chi2_fail` rather than a fix that may be the
+wrong one's. Leave-one-out rather than the largest standardized
+residual: with the few redundant ranges of an urban epoch, one biased range leaks into the
+others' residuals and the largest is often not the biased one.
 """
 
 from __future__ import annotations
@@ -82,34 +87,18 @@ def chi_square(
     return np.asarray(stat, dtype=np.float64), np.asarray(dof, dtype=np.int64)
 
 
-def standardized_residuals(
-    residual_m: FloatArray, jac: FloatArray, var_m2: FloatArray, used: BoolArray
-) -> FloatArray:
-    """Baarda's w per pseudorange (n, S): v / sqrt(Q_v,ii); NaN where not used or where the
-    pseudorange alone determines a parameter (Q_v,ii ~ 0)."""
-    w8 = np.where(used, 1.0 / np.where(used, var_m2, 1.0), 0.0)
-    h = np.where(used[..., None], jac, 0.0)
-    n_mat = np.einsum("nsi,ns,nsj->nij", h, w8, h)
-    absent = np.all(h == 0.0, axis=1)  # a clock without pseudoranges: hold it
-    idx = np.arange(n_mat.shape[1])
-    n_mat[:, idx, idx] += np.where(absent, 1.0, 0.0)
-    q = np.linalg.pinv(n_mat)
-    hqh = np.einsum("nsi,nij,nsj->ns", h, q, h)
-    qv = var_m2 - hqh
-    good = used & (qv > 1e-9 * var_m2)
-    return np.where(good, residual_m / np.sqrt(np.where(good, qv, 1.0)), np.nan)
-
-
 @dataclasses.dataclass
 class EpochRows:
     """What FDE reads of a (re-)solved set of epochs."""
 
-    x: FloatArray  # (n, 3 + K) state at the fix, NaN where none
+    x: FloatArray  # (n, 3 + K) state at the fix
     status: npt.NDArray[np.str_]
-    used: BoolArray
-    residual_m: FloatArray
-    test_var_m2: FloatArray  # the variances of the chi-square test
-    jac: FloatArray
+    used: BoolArray  # (n, S)
+    chi2: FloatArray  # (n,) test statistic (NaN: not tested)
+    chi2_limit: FloatArray
+
+
+Resolve = Callable[[npt.NDArray[np.intp], BoolArray, FloatArray], EpochRows]
 
 
 def exclusion_loop(
@@ -119,52 +108,67 @@ def exclusion_loop(
     clock_col: npt.NDArray[np.intp],
     n_clk: int,
     gnss: GnssConfig,
-    resolve: Callable[[npt.NDArray[np.intp], BoolArray, FloatArray], EpochRows],
+    resolve: Resolve,
 ) -> tuple[BoolArray, BoolArray]:
     """Exclude satellites from the failing `candidates` epochs one at a time (no I/O).
 
-    `rows` holds the current solution of the candidates (same order); `exclude` (E, S) is
-    the exclusion mask so far and is returned updated, with the mask of FDE's own
-    exclusions. `resolve(epochs, exclude_rows, x0)` solves those epochs again.
+    Each round solves every failing epoch once without each of its used satellites (all
+    trials in one batched `resolve(epochs, exclude_rows, x0)` call) and keeps, per epoch, the
+    exclusion with the smallest statistic / threshold among the trials that still give a fix;
+    a trial is allowed only while one redundant pseudorange remains. `rows` is the current
+    solution of the candidates; returns the updated exclusion mask (E, S) and FDE's own.
     """
     exclude = exclude.copy()
     fde = np.zeros_like(exclude)
-    active = np.arange(candidates.size)
     cur = rows
+    active = np.arange(candidates.size)
     for _ in range(gnss.fde_max_exclusions):
-        fail = cur.status[active] == "chi2_fail"
-        active = active[fail]
+        active = active[cur.status[active] == "chi2_fail"]
         if active.size == 0:
             break
-        w = standardized_residuals(
-            cur.residual_m[active], cur.jac[active], cur.test_var_m2[active], cur.used[active]
-        )
-        has_w = np.any(np.isfinite(w), axis=1)
-        worst = np.argmax(np.where(np.isfinite(w), np.abs(w), -1.0), axis=1)
-        used_after = cur.used[active].copy()
-        used_after[np.arange(active.size), worst] = False
-        eps = candidates[active]
-        cc = clock_col[eps]
-        redundant = used_after.sum(axis=1) - n_parameters(used_after, cc, n_clk) >= 1
-        go = has_w & redundant
-        active, worst = active[go], worst[go]
-        if active.size == 0:
+        # trials: (active epoch k, satellite s) with s used and one redundancy left without it
+        k_idx, s_idx = np.nonzero(cur.used[active])
+        after = cur.used[active][k_idx].copy()
+        after[np.arange(k_idx.size), s_idx] = False
+        eps = candidates[active][k_idx]
+        spare = after.sum(axis=1) - n_parameters(after, clock_col[eps], n_clk)
+        ok = spare >= 1
+        k_idx, s_idx, eps = k_idx[ok], s_idx[ok], eps[ok]
+        if k_idx.size == 0:
             break
-        eps = candidates[active]
         trial = exclude[eps].copy()
-        trial[np.arange(active.size), worst] = True
-        new = resolve(eps, trial, cur.x[active])
-        accept = np.isin(new.status, ["ok", "chi2_fail"])
-        acc = active[accept]
-        exclude[eps[accept]] = trial[accept]
-        fde[eps[accept], worst[accept]] = True
-        cur = _replace_rows(cur, acc, new, accept)
-        active = acc
+        trial[np.arange(k_idx.size), s_idx] = True
+        new = resolve(eps, trial, cur.x[active][k_idx])
+        fixed = np.isin(new.status, ["ok", "chi2_fail"]) & np.isfinite(new.chi2)
+        score = np.where(fixed, new.chi2 / new.chi2_limit, np.inf)
+        order = np.lexsort((score, k_idx))  # per epoch, its trials by score
+        head = np.flatnonzero(np.r_[True, k_idx[order][1:] != k_idx[order][:-1]])
+        first = order[head]
+        # the runner-up: an epoch where two different exclusions both pass is ambiguous
+        nxt = np.minimum(head + 1, order.size - 1)
+        second = np.where(
+            (head + 1 < order.size) & (k_idx[order][nxt] == k_idx[first]),
+            score[order][nxt],
+            np.inf,
+        )
+        ambiguous = (score[first] <= 1.0) & (second <= 1.0)
+        best = np.full(active.size, -1)
+        good = np.isfinite(score[first]) & ~ambiguous
+        best[k_idx[first[good]]] = first[good]
+        take = best >= 0
+        if not np.any(take):
+            break
+        tk = best[take]
+        e_acc = candidates[active[take]]
+        exclude[e_acc] = trial[tk]
+        fde[e_acc, s_idx[tk]] = True
+        cur = _replace_rows(cur, active[take], new, tk)
+        active = active[take]
     return exclude, fde
 
 
 def _replace_rows(
-    cur: EpochRows, where: npt.NDArray[np.intp], new: EpochRows, take: BoolArray
+    cur: EpochRows, where: npt.NDArray[np.intp], new: EpochRows, take: npt.NDArray[np.intp]
 ) -> EpochRows:
     out = {}
     for f in dataclasses.fields(EpochRows):
