@@ -195,7 +195,12 @@ def _status_summary(res: SolveResult) -> str:
     c: Counter[str] = Counter()
     for r in res.methods.values():
         c.update(str(s) for s in r.sol.status if s != "ok")
-    return ", ".join(f"{k}: {v}" for k, v in c.most_common(4)) or "no epochs"
+    b = res.batch
+    why: Counter[str] = Counter(str(x) for x in b.reason[(b.obs_row >= 0) & ~b.valid])
+    text = ", ".join(f"{k}: {v}" for k, v in c.most_common(4)) or "no epochs"
+    if why:
+        text += "; unused observations: " + ", ".join(f"{k} {v}" for k, v in why.most_common(3))
+    return text
 
 
 def _print_solved(res: SolveResult) -> bool:

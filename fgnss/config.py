@@ -165,6 +165,7 @@ class GraphConfig(_Model):
     prior_pos_m: float = 100.0  # first epoch: position prior sigma about the WLS fix
     prior_vel_mps: float = 30.0  # first-epoch velocity prior sigma (m/s)
     lag_s: float = 10.0  # fixed-lag smoother window
+    max_gap_s: float = 120.0  # a longer gap between epochs cuts the motion and clock links
     relinearize_threshold: float = 5.0  # iSAM2 (m, m/s, rad): see docs/graph.md
     relinearize_skip: int = 10  # iSAM2: check for relinearisation every this many updates
     online_extra_updates: int = 0  # online: relinearisation passes per epoch after its update

@@ -253,10 +253,12 @@ def solve_gated(
 
 def is_fix(status: npt.NDArray[np.str_]) -> npt.NDArray[np.bool_]:
     """Epochs with a GNSS fix: `ok` and its graph variants (`ok_yaw_rejected`, `ok_no_scan`,
-    `ok_no_yaw`, `clock_jump`) and `chi2_fail` fixes kept outside compat (their coordinates
-    are NaN under `gnss.compat: rtklib`); not `bridged` (motion model only) nor failures."""
+    `ok_no_yaw`, `clock_jump`, `gap_restart`) and `chi2_fail` fixes kept outside compat
+    (their coordinates are NaN under `gnss.compat: rtklib`); not `bridged` (motion model
+    only) nor failures."""
     return np.asarray(
-        np.char.startswith(status, "ok") | (status == "clock_jump") | (status == "chi2_fail")
+        np.char.startswith(status, "ok")
+        | np.isin(status, ["clock_jump", "gap_restart", "chi2_fail"])
     )
 
 

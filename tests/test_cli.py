@@ -86,7 +86,7 @@ def test_failed_epochs_are_rows_with_status(tmp_path: Path) -> None:
     out = tmp_path / "o"
     # too few satellites left in every epoch: every row written, and the run fails loudly
     msg = _solve(out, "--methods", "wls-ef", "--exclude", "G07,G08,G11,G19,G20", exit_code=2)
-    assert "no epoch could be solved (too_few_sats: 120)" in msg
+    assert "no epoch could be solved (too_few_sats: 120; unused observations: user_excluded" in msg
     rows = list(csv.DictReader((out / "wls-ef.csv").open()))
     assert len(rows) == 120
     bad = [r for r in rows if r["status"] != "ok"]

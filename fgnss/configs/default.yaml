@@ -44,6 +44,7 @@ graph:
   prior_pos_m: 100.0         # first-epoch priors about the WLS fix
   prior_vel_mps: 30.0
   lag_s: 10.0                # fixed-lag-ne window (s)
+  max_gap_s: 120.0          # a longer time gap restarts the graph (status gap_restart)
   relinearize_threshold: 5.0 # iSAM2: relinearise a state that moved more (m, m/s, rad); pseudoranges
                              # are linear to 1e-7 m over metres; 0.1 put tst2019's p99 update at 190 ms
   relinearize_skip: 10       # iSAM2: relinearisation check every N updates

@@ -23,6 +23,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,7 +41,12 @@ from fgnss.gnss.constants import (
     OMGE_GPS_RADPS,
     RE_GLO_M,
 )
-from fgnss.gnss.ephemeris_types import GlonassEphemerides, KeplerEphemerides, NavData
+from fgnss.gnss.ephemeris_types import (
+    KEPLER_FIELDS,
+    GlonassEphemerides,
+    KeplerEphemerides,
+    NavData,
+)
 from fgnss.gnss.time import NS_PER_S, SECONDS_PER_WEEK
 
 FloatArray = npt.NDArray[np.float64]
@@ -91,6 +97,78 @@ def ura_variance_m2(sva_m: npt.ArrayLike) -> FloatArray:
     idx = np.searchsorted(_URA_M, v, side="left")
     out = np.where(idx < len(_URA_M), _URA_M[np.minimum(idx, len(_URA_M) - 1)], 6144.0)
     return np.asarray(out**2, dtype=np.float64)
+
+
+MAX_TOE_TOC_S = 4 * 3600.0  # toe (from week + toes) and the record date (toc) agree within this
+SQRTA_RANGE = (4000.0, 7000.0)  # sqrt(m): MEO to GEO orbits
+GLO_RADIUS_M = (2.0e7, 3.0e7)  # GLONASS orbit radius (25,500 km)
+GLO_MAX_SPEED_MPS = 5000.0
+
+
+def check_ephemerides(nav: NavData) -> NavData:
+    """`nav` without the records that cannot be right, each warned about with its file:line.
+
+    Rejected: non-finite fields; sqrtA or eccentricity outside any GNSS orbit; a toe (week +
+    toe seconds) more than 4 h from the record's own date (a week off by 1024 or 100, or a
+    date edited a day off); GLONASS states off the orbit radius or speed. A system that loses
+    every record is named.
+    """
+    warnings = list(nav.warnings)
+    kep, glo = nav.kepler, nav.glonass
+    why_k = np.full(len(kep), "", dtype=object)
+    if len(kep):
+        vals = np.stack([kep[f] for f in KEPLER_FIELDS], axis=1)
+        bad = ~np.isfinite(vals)
+        for i in np.flatnonzero(bad.any(axis=1)).tolist():
+            names = [f for f, b in zip(KEPLER_FIELDS, bad[i], strict=True) if b]
+            why_k[i] = f"non-finite {', '.join(names)}"
+        sqrta, ecc = kep["sqrta"], kep["e"]
+        with np.errstate(invalid="ignore"):
+            off = (why_k == "") & ~((sqrta >= SQRTA_RANGE[0]) & (sqrta <= SQRTA_RANGE[1]))
+            for i in np.flatnonzero(off).tolist():
+                why_k[i] = f"sqrtA {sqrta[i]:g} is no GNSS orbit"
+            off = (why_k == "") & ~((ecc >= 0.0) & (ecc < 0.5))
+            for i in np.flatnonzero(off).tolist():
+                why_k[i] = f"eccentricity {ecc[i]:g} out of range"
+        d_s = (kep.toe_ns - kep.toc_ns).astype(np.float64) / NS_PER_S
+        off = (why_k == "") & (np.abs(d_s) > MAX_TOE_TOC_S)
+        for i in np.flatnonzero(off).tolist():
+            why_k[i] = (
+                f"week {int(kep['week'][i])} and toe {kep['toes'][i]:.0f} s put toe "
+                f"{d_s[i] / 86400.0:+.2f} days from the record date"
+            )
+    why_g = np.full(len(glo), "", dtype=object)
+    if len(glo):
+        st = np.concatenate(
+            [glo.pos_m, glo.vel_mps, glo.acc_mps2, glo.taun_s[:, None], glo.gamn[:, None]], axis=1
+        )
+        why_g[~np.all(np.isfinite(st), axis=1)] = "non-finite state or clock"
+        r = np.linalg.norm(np.where(np.isfinite(glo.pos_m), glo.pos_m, 0.0), axis=1)
+        v = np.linalg.norm(np.where(np.isfinite(glo.vel_mps), glo.vel_mps, 0.0), axis=1)
+        off = (why_g == "") & ((r < GLO_RADIUS_M[0]) | (r > GLO_RADIUS_M[1]))
+        why_g[off] = "position off the GLONASS orbit"
+        why_g[(why_g == "") & (v > GLO_MAX_SPEED_MPS)] = "velocity out of range"
+    if not (np.any(why_k != "") or np.any(why_g != "")):
+        return nav
+    before = nav.systems()
+    for i in np.flatnonzero(why_k != "").tolist():
+        warnings.append(
+            f"{nav.where(str(kep.sys[i]), i)}: {kep.sys[i]}{int(kep.prn[i]):02d} ephemeris "
+            f"rejected: {why_k[i]}"
+        )
+    for i in np.flatnonzero(why_g != "").tolist():
+        warnings.append(
+            f"{nav.where('R', i)}: R{int(glo.prn[i]):02d} ephemeris rejected: {why_g[i]}"
+        )
+    out = dataclasses.replace(
+        nav,
+        kepler=kep.take(np.flatnonzero(why_k == "")),
+        glonass=glo.take(np.flatnonzero(why_g == "")),
+        warnings=warnings,
+    )
+    for s in sorted(before - out.systems()):
+        warnings.append(f"system {s}: every ephemeris record was rejected; it is not used")
+    return out
 
 
 def galileo_sisa_variance_m2(sisa_m: npt.ArrayLike, rtklib: bool = False) -> FloatArray:

@@ -57,6 +57,11 @@ class KeplerEphemerides:
     toe_ns: npt.NDArray[np.int64]
     line: npt.NDArray[np.int32]  # first line of the record in its file (1-based)
     values: dict[str, npt.NDArray[np.float64]] = field(default_factory=dict)
+    src: npt.NDArray[np.int16] = field(default_factory=lambda: np.zeros(0, np.int16))
+
+    def __post_init__(self) -> None:  # src: index into NavData.sources (0 by default)
+        if self.src.shape[0] != self.sys.shape[0]:
+            self.src = np.zeros(self.sys.shape[0], dtype=np.int16)
 
     def __len__(self) -> int:
         return int(self.sys.shape[0])
@@ -83,6 +88,7 @@ class KeplerEphemerides:
             toe_ns=self.toe_ns[idx],
             line=self.line[idx],
             values={k: v[idx] for k, v in self.values.items()},
+            src=self.src[idx],
         )
 
     @staticmethod
@@ -96,6 +102,7 @@ class KeplerEphemerides:
             toe_ns=np.concatenate([p.toe_ns for p in parts]),
             line=np.concatenate([p.line for p in parts]),
             values={k: np.concatenate([p.values[k] for p in parts]) for k in KEPLER_FIELDS},
+            src=np.concatenate([p.src for p in parts]),
         )
 
 
@@ -117,6 +124,11 @@ class GlonassEphemerides:
     svh: npt.NDArray[np.float64]
     freq_num: npt.NDArray[np.int16]
     age_d: npt.NDArray[np.float64]
+    src: npt.NDArray[np.int16] = field(default_factory=lambda: np.zeros(0, np.int16))
+
+    def __post_init__(self) -> None:  # src: index into NavData.sources (0 by default)
+        if self.src.shape[0] != self.prn.shape[0]:
+            self.src = np.zeros(self.prn.shape[0], dtype=np.int16)
 
     def __len__(self) -> int:
         return int(self.prn.shape[0])
@@ -174,6 +186,14 @@ class NavData:
     def empty(cls) -> NavData:
         return cls(KeplerEphemerides.empty(), GlonassEphemerides.empty())
 
+    def where(self, sys: str, idx: int) -> str:
+        """`file:line` of record `idx` of the Kepler (or, `sys` "R", GLONASS) table."""
+        t = self.glonass if sys == "R" else self.kepler
+        src = int(t.src[idx])
+        name = str(self.sources[src]) if src < len(self.sources) else "nav"
+        ln = int(t.line[idx])
+        return f"{name}:{ln}" if ln > 0 else name
+
     def systems(self) -> set[str]:
         s = {str(x) for x in np.unique(self.kepler.sys)}
         if len(self.glonass):
@@ -185,6 +205,14 @@ class NavData:
         """Merge several files' data; duplicate records (same satellite, toe, IODE) kept once."""
         kep = KeplerEphemerides.concat([p.kepler for p in parts])
         glo = GlonassEphemerides.concat([p.glonass for p in parts])
+        offset = np.cumsum([0] + [len(p.sources) for p in parts])[:-1]  # into merged sources
+        if parts:
+            kep.src = np.concatenate(
+                [p.kepler.src + o for p, o in zip(parts, offset, strict=True)]
+            ).astype(np.int16)
+            glo.src = np.concatenate(
+                [p.glonass.src + o for p, o in zip(parts, offset, strict=True)]
+            ).astype(np.int16)
         if len(kep):
             key = np.stack(
                 [

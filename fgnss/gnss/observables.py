@@ -36,7 +36,7 @@ from fgnss.gnss import constants as k
 from fgnss.gnss.corrections import KLOBUCHAR_DEFAULT
 from fgnss.gnss.ephemeris import MAX_VAR_EPH_M2, first_record_index, satellite_states
 from fgnss.gnss.ephemeris_types import NavData
-from fgnss.gnss.rinex import ObsData
+from fgnss.gnss.rinex import ObsData, order_epochs
 from fgnss.gnss.time import week_tow
 
 FloatArray = npt.NDArray[np.float64]
@@ -267,6 +267,28 @@ class EpochBatch:
         return EpochBatch(**kw)
 
 
+DAY_NS = 86_400 * 10**9
+
+
+def span_warnings(obs: ObsData, nav: NavData) -> list[str]:
+    """Ephemeris records dated more than a day outside the observation span (not used)."""
+    ok = np.array([not st for st in obs.epoch_status], dtype=bool)
+    if obs.n_epochs == 0 or not np.any(ok):
+        return []
+    t0, t1 = int(obs.epoch_time_ns[ok].min()), int(obs.epoch_time_ns[ok].max())
+    out = []
+    for sys_, table in (("K", nav.kepler), ("R", nav.glonass)):
+        far = np.flatnonzero((table.toe_ns < t0 - DAY_NS) | (table.toe_ns > t1 + DAY_NS))
+        if far.size:
+            i = int(far[0])
+            s = str(nav.kepler.sys[i]) if sys_ == "K" else "R"
+            out.append(
+                f"{far.size} ephemeris record(s) dated more than a day outside the observation "
+                f"span, first at {nav.where(s, i)}: not used"
+            )
+    return out
+
+
 def ionosphere_in_use(
     nav: NavData, systems: Sequence[str], cfg: GnssConfig, bds_model: bool
 ) -> dict[str, dict[str, Any]]:
@@ -298,7 +320,9 @@ def clock_system(sys: str) -> str:
 
 
 def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
-    """Signals, satellite states and corrections' inputs for every epoch of `obs`."""
+    """Signals, satellite states and corrections' inputs for every epoch of `obs` (epochs
+    sorted and de-duplicated first, see `order_epochs`)."""
+    obs = order_epochs(obs)
     systems = list(dict.fromkeys(cfg.systems))
     have = nav.systems()
     in_obs = set(np.unique(obs.sat_sys).tolist())
@@ -314,6 +338,7 @@ def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
             f"no navigation data for system {s} in {', '.join(str(p) for p in nav.sources)}: "
             f"its observations are unused (status no_ephemeris)"
         )
+    warnings += span_warnings(obs, nav)
     glo_k = _glonass_channels(obs, nav)
     rtklib = cfg.compat == "rtklib"
     codes = (
@@ -335,6 +360,13 @@ def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
     st = satellite_states(nav, obs.sat_sys, obs.sat_prn, t_rx, sig.pr_m, galileo_nav, rtklib)
     reason = np.where((reason == "") & ~st.ok & (st.reason != ""), st.reason, reason)
     reason = np.where((reason == "") & ~st.ok, "no_ephemeris", reason)
+    for s_ in systems:  # a system with ephemerides of which none covers an epoch
+        rows = (obs.sat_sys == s_) & (sig.code != "")
+        if s_ in have and np.any(rows) and not np.any(st.ok[rows]):
+            warnings.append(
+                f"system {s_}: no ephemeris in {', '.join(str(p) for p in nav.sources)} "
+                "covers any observation epoch; its observations are unused (no_ephemeris)"
+            )
     svh = st.svh.astype(np.int64)
     svh = np.where(obs.sat_sys == "J", svh & 0xFE, svh)
     if not cfg.use_unhealthy:

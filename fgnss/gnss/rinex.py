@@ -10,8 +10,10 @@ middle of an epoch keeps the epochs before it and reports the truncation.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,6 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.errors import RinexError
+from fgnss.gnss.ephemeris import check_ephemerides
 from fgnss.gnss.ephemeris_types import (
     KEPLER_FIELDS,
     KEPLER_REQUIRED,
@@ -108,6 +111,84 @@ class ObsData:
         if obs_type not in self.types:
             return np.full(self.values.shape[0], np.nan)
         return self.values[:, self.types.index(obs_type)]
+
+
+OUTLIER_MIN_S = 2 * 86400.0  # an epoch this far from the drive's median time (at least)
+
+
+def order_epochs(obs: ObsData) -> ObsData:
+    """Epochs in time order, each once, each satellite once per epoch (no I/O).
+
+    Duplicated epochs (a time already seen) and repeated satellites in an epoch keep their
+    first record; epochs out of order are sorted; an epoch dated far from all others (more
+    than 2 days, or 10 interquartile spans, from the median: a 2099 time tag) gets the
+    status `bad_time`. Each kind is warned about once with its count and a first line.
+    """
+    t = obs.epoch_time_ns
+    n = t.shape[0]
+    warnings = list(obs.warnings)
+    name = obs.path.name
+
+    def where(idx: npt.NDArray[np.intp]) -> str:
+        ln = int(obs.epoch_line[idx[0]]) if obs.epoch_line.size else 0
+        return f", first at {name}:{ln}" if ln > 0 else f", first at epoch {int(idx[0]) + 1}"
+
+    status = list(obs.epoch_status)
+    if n:
+        med = float(np.median(t))
+        q1, q3 = np.percentile(t.astype(np.float64), [25, 75])
+        lim = max(OUTLIER_MIN_S * 1e9, 10.0 * (q3 - q1))
+        far = np.flatnonzero(np.abs(t.astype(np.float64) - med) > lim)
+        for e in far.tolist():
+            status[e] = status[e] or f"bad_time: {name}:{int(obs.epoch_line[e])}"
+        if far.size:
+            warnings.append(
+                f"{obs.path}: {far.size} epoch(s) dated far from the rest of the file"
+                f"{where(far)}: status bad_time"
+            )
+    order = np.argsort(t, kind="stable")
+    ts = t[order]
+    dup = np.r_[False, ts[1:] == ts[:-1]]
+    keep = order[~dup]
+    n_back = int(np.sum(np.diff(t) < 0)) if n > 1 else 0
+    # rows: drop those of dropped epochs and repeated satellites, reorder by the new epochs
+    new_of_old = np.full(n, -1, dtype=np.int64)
+    new_of_old[keep] = np.arange(keep.size)
+    row_ep = new_of_old[obs.sat_epoch] if obs.sat_epoch.size else np.zeros(0, np.int64)
+    sys_code = np.frombuffer(obs.sat_sys.astype("<U1").tobytes(), dtype=np.uint32)
+    key = (row_ep * 256 + sys_code.astype(np.int64)) * 1024 + obs.sat_prn.astype(np.int64)
+    rows = np.flatnonzero(row_ep >= 0)
+    rows = rows[np.argsort(row_ep[rows], kind="stable")]
+    _, first = np.unique(key[rows], return_index=True)
+    rep = rows.size - first.size
+    rows = rows[np.sort(first)]
+    if not dup.any() and n_back == 0 and rep == 0:
+        if len(warnings) == len(obs.warnings):
+            return obs
+        return dataclasses.replace(obs, epoch_status=status, warnings=warnings)
+    if dup.any():
+        warnings.append(
+            f"{obs.path}: {int(dup.sum())} epoch(s) repeat an earlier time{where(order[dup])}; "
+            "the first record of each time kept"
+        )
+    if n_back:
+        back = np.flatnonzero(np.r_[False, np.diff(t) < 0])
+        warnings.append(f"{obs.path}: {n_back} epoch(s) out of time order{where(back)}; sorted")
+    if rep:
+        warnings.append(f"{obs.path}: {rep} repeated satellite record(s) in an epoch dropped")
+    return dataclasses.replace(
+        obs,
+        epoch_time_ns=t[keep],
+        epoch_flag=obs.epoch_flag[keep],
+        epoch_line=obs.epoch_line[keep],
+        epoch_status=[status[i] for i in keep.tolist()],
+        sat_epoch=row_ep[rows].astype(np.int32),
+        sat_sys=obs.sat_sys[rows],
+        sat_prn=obs.sat_prn[rows],
+        sat_line=obs.sat_line[rows],
+        values=obs.values[rows],
+        warnings=warnings,
+    )
 
 
 def _read_lines(path: Path) -> list[str]:
@@ -313,14 +394,17 @@ def _parse_obs3(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
             t_ns = _time_from_rinex3(line)
             flag = int(line[31])
             nsat = int(line[32:35])
-        except (ValueError, IndexError):
-            b.warnings.append(f"{path}:{i + 1}: unreadable epoch record {line.rstrip()!r}; skipped")
+        except (ValueError, IndexError) as err:
+            why = f" ({err})" if "day" in str(err) or "month" in str(err) else ""
+            b.warnings.append(
+                f"{path}:{i + 1}: unreadable epoch record {line.rstrip()!r}{why}; skipped"
+            )
             i += 1
             while i < n and not lines[i].startswith(">"):
                 i += 1
             continue
         if flag > 1:  # event records: header lines or cycle-slip records follow
-            i += 1 + nsat
+            i = _skip_event(path, lines, i, nsat, lambda ln: ln.startswith(">"), b.warnings)
             continue
         ep = b.add_epoch(t_ns, flag, i + 1)
         bad = ""
@@ -370,6 +454,31 @@ def _parse_obs3(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
         i += 1 + nsat
 
 
+def _is_rnx2_data_epoch(line: str) -> bool:
+    return bool(_RNX2_EPOCH.match(line)) and line[28:29] in ("0", "1")
+
+
+def _skip_event(
+    path: Path,
+    lines: list[str],
+    i: int,
+    count: int,
+    is_epoch: Callable[[str], bool],
+    warnings: list[str],
+) -> int:
+    """Index of the line after the event record at `i` and its `count` special records; an
+    observation epoch met before the count is reached ends the event there (warned)."""
+    end = min(i + 1 + max(count, 0), len(lines))
+    for j in range(i + 1, end):
+        if is_epoch(lines[j]):
+            warnings.append(
+                f"{path}:{i + 1}: event record announces {count} special records but line "
+                f"{j + 1} starts an observation epoch after {j - i - 1}; read from there"
+            )
+            return j
+    return end
+
+
 def _parse_obs2(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _ObsBuilder) -> None:
     n = len(lines)
     n_types = len(hdr.obs_types["G"])
@@ -381,7 +490,9 @@ def _parse_obs2(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
             i += 1
             continue
         if not line[:26].strip() and line[28:29] in ("2", "3", "4", "5"):
-            i += 1 + int(line[29:32])  # event without a time tag: special records follow
+            # an event without a time tag: special records follow
+            count = int(line[29:32]) if line[29:32].strip().isdigit() else 0
+            i = _skip_event(path, lines, i, count, _is_rnx2_data_epoch, b.warnings)
             continue
         if not _RNX2_EPOCH.match(line):
             b.warnings.append(
@@ -392,20 +503,30 @@ def _parse_obs2(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
             while i < n and not _RNX2_EPOCH.match(lines[i]):
                 i += 1
             continue
-        yy = int(line[1:3])
-        year = yy + (1900 if yy >= 80 else 2000)
-        t_ns = calendar_to_gpst_ns(
-            year,
-            int(line[4:6]),
-            int(line[7:9]),
-            int(line[10:12]),
-            int(line[13:15]),
-            float(line[15:26]),
-        )
         flag = int(line[28])
         nsat = int(line[29:32])
         if flag > 1:
-            i += 1 + nsat
+            i = _skip_event(path, lines, i, nsat, _is_rnx2_data_epoch, b.warnings)
+            continue
+        yy = int(line[1:3])
+        year = yy + (1900 if yy >= 80 else 2000)
+        try:
+            t_ns = calendar_to_gpst_ns(
+                year,
+                int(line[4:6]),
+                int(line[7:9]),
+                int(line[10:12]),
+                int(line[13:15]),
+                float(line[15:26]),
+            )
+        except ValueError as err:
+            b.warnings.append(
+                f"{path}:{i + 1}: impossible date in epoch record {line[:26].strip()!r} "
+                f"({err}); epoch skipped"
+            )
+            i += 1
+            while i < n and not _RNX2_EPOCH.match(lines[i]):
+                i += 1
             continue
         # satellite list: 12 per line, continuation lines start at column 32
         sats: list[str] = []
@@ -668,22 +789,33 @@ def read_nav(path: str | Path, strict: bool = False) -> NavData:
                 raise RinexError(p, str(err), start + 1) from err
             warnings.append(f"{p}:{start + 1}: {err}; record skipped")
             continue
-        toc = calendar_to_gpst_ns(*ep)
+        try:
+            toc = calendar_to_gpst_ns(*ep)
+        except ValueError as err:
+            msg = f"{name}: impossible record date ({err})"
+            if strict:
+                raise RinexError(p, msg, start + 1) from err
+            warnings.append(f"{p}:{start + 1}: {msg}; record skipped")
+            continue
         if sys == "R":
             glo_rows.append((prn, toc, start + 1, vals))
         else:
             kep_rows.append((sys, prn, toc, start + 1, 0, vals))
-    for w in warnings:
-        log.warning(w)
-    nav = NavData(
-        kepler=_build_kepler(kep_rows),
-        glonass=_build_glonass(glo_rows),
-        iono=hdr.iono,
-        leap_seconds=hdr.leap_seconds,
-        sources=[p],
-        warnings=warnings,
-        iono_source=hdr.iono_source,
+    nav = check_ephemerides(
+        NavData(
+            kepler=_build_kepler(kep_rows),
+            glonass=_build_glonass(glo_rows),
+            iono=hdr.iono,
+            leap_seconds=hdr.leap_seconds,
+            sources=[p],
+            warnings=warnings,
+            iono_source=hdr.iono_source,
+        )
     )
+    if strict and len(nav.warnings) > len(warnings):
+        raise RinexError(p, nav.warnings[len(warnings)].split(": ", 1)[-1])
+    for w in nav.warnings:
+        log.warning(w)
     if len(nav.kepler) == 0 and len(nav.glonass) == 0:
         raise RinexError(p, "no usable ephemeris records", hdr.end + 1)
     return nav

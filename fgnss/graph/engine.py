@@ -11,7 +11,8 @@ white-noise acceleration, zero velocity at stationary epochs, the INS attitude a
 the pose and a non-holonomic constraint, clock random walk driven by the drift, drift random
 walk, and priors at the first epoch. Epochs without enough satellites are
 bridged by the motion model (status `bridged`); receiver clock jumps seen in the WLS clocks
-cut the clock link (status `clock_jump`).
+cut the clock link (status `clock_jump`); a time gap longer than `graph.max_gap_s` starts a
+new segment with first-epoch priors at the next WLS fix (status `gap_restart`).
 """
 
 from __future__ import annotations
@@ -244,29 +245,38 @@ class DriveGraphBuilder:
         """Factors and values for the next epoch; None until the first WLS fix starts the graph."""
         if not self.started and inp.x0_ecef_m is None:
             return None
+        k = self.k + 1
+        restart = k > 0 and inp.t_s - self.t_prev > self.g.max_gap_s
+        if restart and inp.x0_ecef_m is None:  # no motion model across the gap: wait for a fix
+            return None
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
-        k = self.k + 1
-        status = "ok"
+        status = "gap_restart" if restart else "ok"
         dt = 0.0
         clk_sigma = 0.0
         cv_q = 0.0
-        if k == 0:
+        if k == 0 or restart:  # a new segment: priors about the fix, no links to the last
             assert inp.x0_ecef_m is not None
-            self.frame = NavFrame.at(inp.x0_ecef_m)
-            self.x = -self._arm_nav(inp.yaw_rad)
+            if k == 0:
+                self.frame = NavFrame.at(inp.x0_ecef_m)
+            assert self.frame is not None
+            self.x = self.frame.to_nav(inp.x0_ecef_m) - self._arm_nav(inp.yaw_rad)
+            self.v = np.zeros(3)
+            self.drift = 0.0
+            self.wls_clk = None
+            self.wls_rate_known = False
             if inp.clock0_m is not None:
                 self.clk_s = np.nan_to_num(inp.clock0_m) / CLIGHT_MPS
             graph.add(
                 gtsam.PoseTranslationPrior3D(
-                    key_pose(0),
+                    key_pose(k),
                     gtsam.Pose3(gtsam.Rot3(), gtsam.Point3(*self.x)),
                     gtsam.noiseModel.Isotropic.Sigma(3, self.g.prior_pos_m),
                 )
             )
             graph.add(
                 gtsam.PriorFactorVector(
-                    key_vel(0),
+                    key_vel(k),
                     np.zeros(3),
                     gtsam.noiseModel.Isotropic.Sigma(3, self.g.prior_vel_mps),
                 )
@@ -274,14 +284,14 @@ class DriveGraphBuilder:
             for c in range(self.n_clk):
                 graph.add(
                     gtsam.PriorFactorDouble(
-                        key_clk(c, 0),
+                        key_clk(c, k),
                         float(self.clk_s[c]),
                         gtsam.noiseModel.Isotropic.Sigma(1, 1e-2),
                     )
                 )
             graph.add(
                 gtsam.PriorFactorDouble(
-                    key_drift(0), 0.0, gtsam.noiseModel.Isotropic.Sigma(1, 1e-5)
+                    key_drift(k), 0.0, gtsam.noiseModel.Isotropic.Sigma(1, 1e-5)
                 )
             )
             self._clock_jump(inp.t_s, inp.clock0_m)
@@ -326,7 +336,7 @@ class DriveGraphBuilder:
         graph.add(attitude_prior(k, rot, self.att_sigma_rad))
         pose_lin = gtsam.Pose3(gtsam.Rot3(rot), gtsam.Point3(*t_lin))
         v_lin = frame.ecef_r_nav @ self.v
-        if k > 0:
+        if k > 0 and not restart:
             graph.add(
                 cv_factor(
                     k,
@@ -338,7 +348,8 @@ class DriveGraphBuilder:
                 )
             )
         self.prev_pose_lin, self.prev_v_lin = pose_lin, v_lin
-        if k > 0 and status != "clock_jump" and inp.meas is not None and self.g.doppler:
+        linked = k > 0 and not restart
+        if linked and status != "clock_jump" and inp.meas is not None and self.g.doppler:
             doppler_factors(graph, inp.meas, k, dt, self.g.doppler_sigma_mps, self.kernel)
         if inp.stationary:
             graph.add(zero_velocity_factor(k, self.g.zero_velocity_mps))
@@ -351,7 +362,7 @@ class DriveGraphBuilder:
         for c in range(self.n_clk):
             values.insert(key_clk(c, k), float(self.clk_s[c]))
         values.insert(key_drift(k), float(self.drift))
-        if k > 0:  # linearised at this and the last epoch's first guesses (no scalar inserts)
+        if linked:  # linearised at this and the last epoch's first guesses (no scalar inserts)
             lp = gtsam.Values()
             lp.insert(self.prev_values)
             lp.insert(values)
@@ -797,8 +808,13 @@ def to_solutions(
     """Residuals, DOPs and per-satellite outputs at the graph's states (no GDOP gate: the
     motion model carries weak geometry)."""
     status = run.status.copy()
-    # fixes with a note (clock_jump, ok_yaw_rejected, ok_no_scan, ok_no_yaw) are fixes
-    flagged = (run.status == "clock_jump") | np.char.startswith(run.status, "ok_")
+    for e, why in enumerate(batch.epoch_status):  # unreadable or misdated epochs say so
+        if why and status[e] == "no_fix_yet":
+            status[e] = why.split(":")[0]
+    # fixes with a note (clock_jump, gap_restart, ok_yaw_rejected, ok_no_scan, ok_no_yaw)
+    flagged = np.isin(run.status, ["clock_jump", "gap_restart"]) | np.char.startswith(
+        run.status, "ok_"
+    )
     status[flagged] = "ok"
     n_iter = np.zeros(batch.n_epochs, dtype=np.int64)
     sol = finalize(

@@ -20,6 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.errors import InputError
+from fgnss.gnss.ephemeris import check_ephemerides
 from fgnss.gnss.ephemeris_types import KEPLER_FIELDS, GlonassEphemerides, KeplerEphemerides, NavData
 from fgnss.gnss.navmsg import NavDecoder, crc24q
 from fgnss.gnss.rinex import ObsData, ObsHeader
@@ -414,7 +415,7 @@ def _nav_from_decoder(dec: NavDecoder, p: Path) -> NavData:
         )
     iono = {m: np.array(c, dtype=np.float64) for m, c in dec.iono.items()}
     source = {m: f"{p}: {w}" for m, w in dec.iono_source.items()}
-    return NavData(kep, glo, iono, None, [p], [], source)
+    return check_ephemerides(NavData(kep, glo, iono, None, [p], [], source))
 
 
 def _obs_from_rawx(
