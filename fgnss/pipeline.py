@@ -437,6 +437,7 @@ def run_solve(
     for w in batch.warnings:
         log.warning(w)
     write_text(out / "config.yaml", dump_config(cfg))
+    write_json(out / "run.json", run_record(batch, nav, [obs_path, *nav_paths]))
     if ubx is not None:
         write_receiver_outputs(out, ubx)
     inputs = [str(obs_path)] + [str(p) for p in nav_paths]
@@ -515,6 +516,30 @@ def run_solve(
     return res
 
 
+def run_record(batch: EpochBatch, nav: NavData, inputs: list[str | Path]) -> dict[str, Any]:
+    """run.json: the inputs, the ionosphere each system used and where its coefficients came
+    from, the ephemerides per system, the epochs and the warnings of the measurement model."""
+    eph = {str(s): int(np.sum(nav.kepler.sys == s)) for s in np.unique(nav.kepler.sys)}
+    if len(nav.glonass):
+        eph["R"] = len(nav.glonass)
+    return {
+        "fgnss_version": __version__,
+        "inputs": [str(p) for p in inputs],
+        "epochs": batch.n_epochs,
+        "ionosphere": batch.iono_info,
+        "ephemerides": eph,
+        "warnings": list(batch.warnings),
+    }
+
+
+def iono_notes(batch: EpochBatch) -> list[str]:
+    """One report line per ionosphere source."""
+    by: dict[str, list[str]] = {}
+    for s, v in batch.iono_info.items():
+        by.setdefault(f"{v['model']} from {v['source']}", []).append(s)
+    return [f"Ionosphere for {', '.join(v)}: {k}." for k, v in by.items()]
+
+
 def _export_origin(
     batch: EpochBatch, truth_llh: npt.NDArray[np.float64] | None
 ) -> npt.NDArray[np.float64] | None:
@@ -570,6 +595,7 @@ def write_run_report(
         online=online,
         paper_mae_m=paper_mae_m or {},
         origin_llh=origin_llh,
+        notes=iono_notes(b),
     )
     return write_report(out, r)
 

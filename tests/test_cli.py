@@ -50,6 +50,16 @@ def test_solve_writes_the_output_contract(tmp_path: Path) -> None:
     assert list(sat[0])[:7] == ["gps_week", "tow_s", "sys", "prn", "az_deg", "el_deg", "cn0_dbhz"]
     assert {"residual_m", "label", "reason", "used_ls", "used_wls-ef"} <= set(sat[0])
     assert sat[0]["sys"] == "G" and sat[0]["prn"] == "3"
+    run = json.loads((out / "run.json").read_text())
+    iono = run["ionosphere"]["G"]
+    assert (
+        iono["model"] == "klobuchar_gps"
+        and "07590920.05n:8: header ION ALPHA/BETA" in iono["source"]
+    )
+    assert iono["coefficients"][0] == pytest.approx(1.118e-08)
+    assert run["ephemerides"] == {"G": 162} and run["epochs"] == 120
+    report = (out / "report.md").read_text()
+    assert "Ionosphere for G: klobuchar_gps from" in report
     metrics = json.loads((out / "metrics.json").read_text())["methods"]
     for key in (
         "n_epochs",

@@ -89,3 +89,71 @@ def test_glonass_rk4_round_trip_and_next_record(dataset) -> None:  # type: ignor
     assert np.max(np.linalg.norm(p_b - glo.pos_m, axis=1)) < 0.01
     r = np.linalg.norm(p_f, axis=1)
     assert np.all((r > 25.4e6) & (r < 25.6e6))  # GLONASS orbit radius
+
+
+def _galileo_table(toe_s: list[float], codes: list[int]):  # type: ignore[no-untyped-def]
+    from fgnss.gnss.ephemeris_types import KEPLER_FIELDS, KeplerEphemerides
+
+    n = len(toe_s)
+    toe = (np.array(toe_s) * NS_PER_S).astype(np.int64)
+    vals = {f: np.zeros(n) for f in KEPLER_FIELDS}
+    vals["codes"] = np.array(codes, dtype=float)
+    return KeplerEphemerides(
+        sys=np.full(n, "E"), prn=np.full(n, 5, np.int16), toc_ns=toe, toe_ns=toe,
+        line=np.arange(n, dtype=np.int32), values=vals,
+    )  # fmt: skip
+
+
+def test_galileo_selection_rtklib_rules() -> None:
+    """RTKLIB 2.4.3 b34 seleph: I/NAV clock bit 9 needed, toe strictly before the epoch,
+    |t - toe| <= 14400 s; the ICD mode takes the nearest toe of the matching message type."""
+    kep = _galileo_table([1000.0, 1600.0, 2200.0, 2800.0], [513, 258, 513, 516])
+    t = np.array([2199.0, 2200.0, 2201.0, 2800.0 + 14400.0, 2800.0 + 14401.0]) * NS_PER_S
+    sys = np.full(t.size, "E")
+    prn = np.full(t.size, 5)
+    got = select_kepler(kep, sys, prn, t.astype(np.int64), None, rtklib=True)
+    # 2199: 2200 lies after -> 1000 (1600 is F/NAV); 2200: toe == t is skipped -> 1000
+    assert got.tolist() == [0, 0, 2, 3, -1]
+    icd = select_kepler(kep, sys, prn, t.astype(np.int64), np.full(t.size, "inav"))
+    assert icd[:3].tolist() == [2, 2, 2]
+
+
+def test_galileo_sisa_variance_rtklib_truncation() -> None:
+    from fgnss.gnss.ephemeris import galileo_sisa_variance_m2
+
+    v = np.array([0.29, 0.5, 0.98, 1.96, 3.12, 3.6, -1.0, 7.0])
+    rtk = np.sqrt(galileo_sisa_variance_m2(v, rtklib=True))
+    # 0.29/0.01 = 28.9999...: index 28; 3.12 and 3.6: (int)(v - 2)/0.16 + 100 = 106 -> 2.96 m
+    np.testing.assert_allclose(rtk, [0.28, 0.50, 0.98, 1.96, 2.96, 2.96, 500.0, 500.0], atol=1e-9)
+    icd = np.sqrt(galileo_sisa_variance_m2(v))
+    np.testing.assert_allclose(icd, [0.29, 0.5, 0.98, 1.96, 3.12, 3.6, 500.0, 500.0], atol=1e-12)
+
+
+def test_first_record_index_by_transmission_time() -> None:
+    from fgnss.gnss.ephemeris import first_record_index
+
+    kep = _galileo_table([7200.0, 0.0, 3600.0], [513, 513, 513])
+    kep.values["ttr_s"] = np.array([7000.0, -100.0 + 604800.0, 3500.0])  # last week's ttr
+    kep.prn[2] = 6
+    assert first_record_index(kep).tolist() == [1, 1, 2]
+
+
+def test_rtklib_code_choice_per_file() -> None:
+    from fgnss.gnss.observables import rtklib_codes
+    from fgnss.gnss.rinex import ObsHeader
+
+    class Obs:  # only the header matters
+        header = ObsHeader(
+            version=3.04,
+            system="M",
+            obs_types={
+                "G": ["C1W", "C1C", "C2W"],
+                "R": ["C1P", "C1C"],
+                "E": ["C1X", "C7Q", "C5Q"],
+                "C": ["C7I", "C2X", "C1X", "C6I"],
+                "J": ["C2L"],
+            },
+        )
+
+    got = rtklib_codes(Obs(), ["G", "R", "E", "C", "J"])  # type: ignore[arg-type]
+    assert got == {"G": ["C1C"], "R": ["C1C"], "E": ["C1X"], "C": ["C2X"], "J": []}

@@ -60,6 +60,7 @@ class ReportInputs:
     online: dict[str, Any] = field(default_factory=dict)
     paper_mae_m: dict[str, float] = field(default_factory=dict)
     origin_llh: FloatArray | None = None  # ENU origin of the maps (the exports' origin)
+    notes: list[str] = field(default_factory=list)  # lines under the inputs (e.g. ionosphere)
 
 
 Block = tuple[str, Any]  # ("h1" | "h2" | "p" | "table" | "img", content)
@@ -147,6 +148,7 @@ def build_blocks(r: ReportInputs, figs: list[tuple[str, Path]], out: Path) -> li
     blocks: list[Block] = [
         ("h1", r.title),
         ("p", f"fgnss {__version__}; inputs: " + ", ".join(r.inputs)),
+        *[("p", n) for n in r.notes],
     ]
     if r.metrics:
         blocks.append(("h2", "Accuracy against the truth"))

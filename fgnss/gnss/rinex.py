@@ -636,6 +636,7 @@ def _parse_nav_header(path: Path, lines: list[str]) -> _NavHeader:
     where: dict[str, str] = {}
     alpha: list[float] = []
     beta: list[float] = []
+    alpha_line = 0
     leap = None
     for i, line in enumerate(lines[1:], start=2):
         label = line[60:].strip()
@@ -643,9 +644,10 @@ def _parse_nav_header(path: Path, lines: list[str]) -> _NavHeader:
             if label == "END OF HEADER":
                 if alpha and beta:
                     iono["GPS"] = np.array(alpha + beta)
-                    where["GPS"] = f"{path}:{i - 1}: header ION ALPHA/BETA"
+                    where["GPS"] = f"{path}:{alpha_line}: header ION ALPHA/BETA"
                 return _NavHeader(version, system, iono, where, leap, i)
             if label == "ION ALPHA":
+                alpha_line = i
                 alpha = [_float(line[2 + 12 * k : 14 + 12 * k]) for k in range(4)]
             elif label == "ION BETA":
                 beta = [_float(line[2 + 12 * k : 14 + 12 * k]) for k in range(4)]
