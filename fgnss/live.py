@@ -64,6 +64,7 @@ class LivePositioner:
         self.t0_ns: int | None = None
         self.slow_since_ns: int | None = None
         self.last_fix_m: FloatArray | None = None  # the last WLS fix: x, y, z, clocks (m)
+        self.last_t_ns: int | None = None  # the last epoch taken (later ones only)
 
     def _stationary(self, t_ns: int, speed_mps: float) -> bool:
         """Causal stop detection: Doppler speed below `graph.stationary_speed_mps` for at
@@ -85,6 +86,9 @@ class LivePositioner:
         t_start = time.perf_counter()
         t_ns = int(obs.epoch_time_ns[0])
         nan3 = np.full(3, np.nan)
+        if self.last_t_ns is not None and t_ns <= self.last_t_ns:  # a repeated or late epoch
+            return LiveFix(t_ns, nan3, nan3, "out_of_order", 0, 0.0)
+        self.last_t_ns = t_ns
         try:
             batch = prepare_epochs(obs, nav, self.cfg.gnss)
         except FgnssError:  # e.g. no ephemeris decoded yet on a fresh stream

@@ -21,12 +21,12 @@ from typing import Any
 import numpy as np
 
 from fgnss.config import DEFAULT_CODES, Config, load_config
-from fgnss.gnss import ephemeris, observables
 from fgnss.gnss import constants as k
+from fgnss.gnss import ephemeris, observables
+from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, solve_epochs
 from fgnss.gnss.observables import IONO_BDS, EpochBatch, prepare_epochs
 from fgnss.gnss.rinex import ObsData, read_navs, read_obs
-from fgnss.gnss.ephemeris_types import NavData
 from fgnss.io.rtklib import read_rtklib_pos
 from fgnss.io.ubx import read_ubx
 
@@ -137,6 +137,7 @@ def main() -> None:
     d = data_root()
     t, u, g = d / "tst2019", d / "ubx", d / "geonet0759"
     log = read_ubx(u / "f9p_rawx_sfrbx.ubx")
+    assert log.obs is not None
     drives = {
         "geonet0759 G": (read_obs(g / "07590920.05o"), read_navs([g / "07590920.05n"]), "[G]",
                          g / "rtklib_spp_G.pos"),
@@ -168,7 +169,8 @@ def main() -> None:
             r["epochs_changed_status"] = int(np.sum(base.status != s.status))
             rows.append({"drive": name, "what": quirk, **r})
     w = max(len(r["what"]) for r in rows)
-    print(f"{'drive':16s} {'ICD choice instead of RTKLIB quirk':{w}s}     n  median mm     max mm  status")
+    head = f"{'drive':16s} {'ICD choice instead of RTKLIB quirk':{w}s}"
+    print(f"{head}     n  median mm     max mm  status")
     for r in rows:
         if r.get("n", 0) == 0:
             print(f"{r['drive']:16s} {r['what']:{w}s}     0")

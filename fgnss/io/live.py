@@ -4,6 +4,7 @@ with the ephemerides known at that moment."""
 
 from __future__ import annotations
 
+import logging
 import socket
 import time
 from collections.abc import Iterator
@@ -12,8 +13,10 @@ from pathlib import Path
 from fgnss.drive import DriveSource, Frame, iter_frames
 from fgnss.errors import FgnssError, InputError
 from fgnss.gnss.ephemeris_types import NavData
-from fgnss.gnss.rinex import ObsData, read_navs, read_obs
+from fgnss.gnss.rinex import ObsData, order_epochs, read_navs, read_obs
 from fgnss.io.ubx import UbxStream, is_ubx
+
+log = logging.getLogger(__name__)
 
 CHUNK = 4096
 
@@ -112,6 +115,10 @@ def iter_epochs(
     if files is None:
         raise FgnssError(f"{path}: no navigation file given (--nav)")
     obs_all = read_obs(path)
+    n_warn = len(obs_all.warnings)
+    obs_all = order_epochs(obs_all)  # sorted, de-duplicated, misdated epochs flagged
+    for w in obs_all.warnings[n_warn:]:
+        log.warning(w)
     frames = None
     if drive is not None:
         frames = iter_frames(obs_all.epoch_time_ns, drive.scans(), drive.attitude(), tolerance_s)
