@@ -328,3 +328,12 @@ def test_nav_record_with_an_impossible_date_is_skipped(tmp_path: Path) -> None:
     assert any(
         f"d.05n:{len(header) + 25}:" in w and "impossible record date" in w for w in nav.warnings
     )
+
+
+def test_a_nav_file_of_another_day_is_named(dataset) -> None:  # type: ignore[no-untyped-def]
+    nav = dataset("tst2019") / "hksc1180.19n"
+    cfg = load_config(None, ["gnss.systems=[G]"])
+    b = prepare_epochs(read_obs(OBS), read_navs([OBS.with_suffix(".05n"), nav]), cfg.gnss)
+    w = [x for x in b.warnings if "hksc1180.19n: 203 of 203 ephemeris records" in x]
+    assert len(w) == 1 and "another day" in w[0]
+    assert not any("07590920.05n:" in x for x in b.warnings)  # the right day's file is fine

@@ -271,20 +271,29 @@ DAY_NS = 86_400 * 10**9
 
 
 def span_warnings(obs: ObsData, nav: NavData) -> list[str]:
-    """Ephemeris records dated more than a day outside the observation span (not used)."""
+    """A nav file most of whose records are dated more than a day outside the observation
+    span (a file for another day): named, with its first such record. A few stray records of
+    the previous day in a daily file are normal and not reported."""
     ok = np.array([not st for st in obs.epoch_status], dtype=bool)
     if obs.n_epochs == 0 or not np.any(ok):
         return []
     t0, t1 = int(obs.epoch_time_ns[ok].min()), int(obs.epoch_time_ns[ok].max())
     out = []
-    for sys_, table in (("K", nav.kepler), ("R", nav.glonass)):
-        far = np.flatnonzero((table.toe_ns < t0 - DAY_NS) | (table.toe_ns > t1 + DAY_NS))
-        if far.size:
-            i = int(far[0])
-            s = str(nav.kepler.sys[i]) if sys_ == "K" else "R"
+    for src, path in enumerate(nav.sources):
+        far_n, total, first = 0, 0, ""
+        for s_, table in (("K", nav.kepler), ("R", nav.glonass)):
+            mine = table.src == src
+            far = mine & ((table.toe_ns < t0 - DAY_NS) | (table.toe_ns > t1 + DAY_NS))
+            total += int(mine.sum())
+            far_n += int(far.sum())
+            if far.any() and not first:
+                i = int(np.flatnonzero(far)[0])
+                first = nav.where(str(nav.kepler.sys[i]) if s_ == "K" else "R", i)
+        if total and far_n > total / 2:
             out.append(
-                f"{far.size} ephemeris record(s) dated more than a day outside the observation "
-                f"span, first at {nav.where(s, i)}: not used"
+                f"{path}: {far_n} of {total} ephemeris records are dated more than a day "
+                f"outside the observation span (first at {first}): not used; a nav file for "
+                "another day?"
             )
     return out
 
