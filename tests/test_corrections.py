@@ -51,3 +51,58 @@ def test_sagnac_magnitude() -> None:
     rx = np.array([6378137.0, 0.0, 0.0])
     sv = np.array([0.0, 26560e3, 0.0])
     assert abs(float(sagnac_m(sv, rx)) + 7.2921151467e-5 * 6378137.0 * 26560e3 / CLIGHT_MPS) < 1e-9
+
+
+def test_group_delay_and_ionosphere_belong_to_the_signal_used() -> None:
+    """ICD mode: each fallback signal gets its own group delay and ionosphere scaling;
+    compat: RTKLIB's first-frequency rules (BGD E5b, TGD1 only for B1I code I)."""
+    import numpy as np
+
+    from fgnss.gnss import constants as k
+    from fgnss.gnss.observables import group_delay_s
+
+    sys = np.array(["G", "G", "E", "E", "E", "E", "C", "C", "C", "C"])
+    code = np.array(["C1C", "C2W", "C1C", "C1C", "C5Q", "C7Q", "C2I", "C7I", "C6I", "C2X"])
+    f = np.array(
+        [k.FREQ_L1_HZ, k.FREQ_L2_HZ, k.FREQ_L1_HZ, k.FREQ_L1_HZ, k.FREQ_L5_HZ, k.FREQ_E5B_HZ]
+        + [k.FREQ_B1I_HZ, k.FREQ_E5B_HZ, k.FREQ_B3I_HZ, k.FREQ_B1I_HZ]
+    )
+    nav = np.array(["inav", "inav", "inav", "fnav", "fnav", "inav", "", "", "", ""])
+    t1 = np.full(10, 2e-9)  # TGD / BGD(E1,E5a) / TGD1
+    t2 = np.full(10, 3e-9)  # IODC / BGD(E1,E5b) / TGD2
+    g5 = (k.FREQ_L1_HZ / k.FREQ_L5_HZ) ** 2
+    g7 = (k.FREQ_L1_HZ / k.FREQ_E5B_HZ) ** 2
+    g2 = (k.FREQ_L1_HZ / k.FREQ_L2_HZ) ** 2
+    icd = group_delay_s(sys, code, f, t1, t2, nav, rtklib=False)
+    np.testing.assert_allclose(
+        icd, [2e-9, g2 * 2e-9, 3e-9, 2e-9, g5 * 2e-9, g7 * 3e-9, 2e-9, 3e-9, 0.0, 2e-9]
+    )
+    rtk = group_delay_s(sys, code, f, t1, t2, nav, rtklib=True)
+    np.testing.assert_allclose(rtk, [2e-9, 2e-9, 3e-9, 3e-9, 3e-9, 3e-9, 2e-9, 0.0, 0.0, 0.0])
+
+
+def test_ionosphere_scaling_per_signal_and_model(dataset) -> None:  # type: ignore[no-untyped-def]
+    """BeiDou B1I: the BeiDou model at its own frequency (ICD) or the GPS model scaled to B1
+    (RTKLIB); the variance scale is the delay scale squared (ICD) or (f1/f)^2 once (RTKLIB)."""
+    import numpy as np
+
+    from fgnss.config import load_config
+    from fgnss.gnss import constants as k
+    from fgnss.gnss.observables import IONO_BDS, prepare_epochs
+    from fgnss.gnss.rinex import read_navs, read_obs
+
+    d = dataset("tst2019")
+    obs = read_obs(d / "COM3_190428_124409.obs")
+    nav = read_navs([d / "hksc1180.19n", d / "hksc1180.19b"])
+    for preset in (None, "rtklib"):
+        cfg = load_config(preset, ["gnss.systems=[G,C]"])
+        b = prepare_epochs(obs, nav, cfg.gnss)
+        c = b.valid & (b.sys == "C")
+        if preset is None:
+            assert np.all(b.iono_model[c] == IONO_BDS)
+            np.testing.assert_allclose(b.iono_scale[c], 1.0)
+            np.testing.assert_allclose(b.iono_var_scale[c], 1.0)
+        else:
+            s = (k.FREQ_L1_HZ / k.FREQ_B1I_HZ) ** 2
+            np.testing.assert_allclose(b.iono_scale[c], s)
+            np.testing.assert_allclose(b.iono_var_scale[c], s)
