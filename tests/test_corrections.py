@@ -63,10 +63,8 @@ def test_group_delay_and_ionosphere_belong_to_the_signal_used() -> None:
 
     sys = np.array(["G", "G", "E", "E", "E", "E", "C", "C", "C", "C"])
     code = np.array(["C1C", "C2W", "C1C", "C1C", "C5Q", "C7Q", "C2I", "C7I", "C6I", "C2X"])
-    f = np.array(
-        [k.FREQ_L1_HZ, k.FREQ_L2_HZ, k.FREQ_L1_HZ, k.FREQ_L1_HZ, k.FREQ_L5_HZ, k.FREQ_E5B_HZ]
-        + [k.FREQ_B1I_HZ, k.FREQ_E5B_HZ, k.FREQ_B3I_HZ, k.FREQ_B1I_HZ]
-    )
+    l1, l2, l5, e5b = k.FREQ_L1_HZ, k.FREQ_L2_HZ, k.FREQ_L5_HZ, k.FREQ_E5B_HZ
+    f = np.array([l1, l2, l1, l1, l5, e5b, k.FREQ_B1I_HZ, e5b, k.FREQ_B3I_HZ, k.FREQ_B1I_HZ])
     nav = np.array(["inav", "inav", "inav", "fnav", "fnav", "inav", "", "", "", ""])
     t1 = np.full(10, 2e-9)  # TGD / BGD(E1,E5a) / TGD1
     t2 = np.full(10, 3e-9)  # IODC / BGD(E1,E5b) / TGD2
