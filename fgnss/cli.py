@@ -87,6 +87,19 @@ def metrics_table(title: str, metrics: dict[str, dict[str, Any]]) -> Table:
     return t
 
 
+def _satellite_name(text: str) -> str:
+    """'g5' -> 'G05'; anything that is not a system letter and a PRN is an error."""
+    import re
+
+    m = re.fullmatch(r"\s*([GRECJgrecj])\s*0*([1-9][0-9]?)\s*", text)
+    if m is None:
+        raise FgnssError(
+            f"--exclude {text.strip()[:20]!r}: not a satellite (a RINEX letter G R E C J and a "
+            "PRN, e.g. G05,C06)"
+        )
+    return f"{m.group(1).upper()}{int(m.group(2)):02d}"
+
+
 def _truth(truth: Path | None, truth_ecef: str | None, truth_llh: str | None) -> Any:
     from fgnss.io.truth import parse_triplet, read_truth, static_truth_ecef, static_truth_llh
 
@@ -150,7 +163,7 @@ def solve(
     try:
         sets = list(set_ or [])
         if exclude:
-            sats = [s.strip().upper() for s in exclude.split(",") if s.strip()]
+            sats = [_satellite_name(s) for s in exclude.split(",") if s.strip()]
             sets.append(f"gnss.exclude=[{','.join(sats)}]")
         cfg = load_config(config, sets)
         meths = [m.strip() for m in methods.split(",")] if methods else cfg.output.methods
@@ -313,7 +326,9 @@ def live(
     out: Annotated[
         Path | None, typer.Option("--out", help="Folder for live-<mode>.csv and .json.")
     ] = None,
-    max_epochs: Annotated[int, typer.Option("--max-epochs", help="Stop after N epochs.")] = 0,
+    max_epochs: Annotated[
+        int | None, typer.Option("--max-epochs", help="Stop after N epochs (N >= 1).")
+    ] = None,
     config: Annotated[str | None, typer.Option("--config", help="YAML file or preset.")] = None,
     sets: Annotated[list[str] | None, typer.Option("--set", help="key=value (YAML value).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No line per fix.")] = False,
@@ -331,6 +346,8 @@ def live(
     from fgnss.live import LivePositioner, run_live
 
     try:
+        if max_epochs is not None and max_epochs < 1:
+            raise FgnssError(f"--max-epochs {max_epochs}: give 1 or more (or leave it out)")
         cfg = load_config(config, list(sets or []))
         pos = LivePositioner(cfg, mode)
         drive = None
@@ -347,12 +364,14 @@ def live(
             pos,
             iter_epochs(obs, list(nav or []), pace, drive=drive),
             out,
-            max_epochs,
+            max_epochs or 0,
             None if quiet else out_console.print,
             name=mode + ("-ne" if drive is not None else ""),
         )
     except FgnssError as err:
         _fail(err)
+    if summary["n_epochs"] == 0:
+        _fail(FgnssError(f"{obs}: the stream delivered no epoch (no RXM-RAWX / observations)"))
     lat = summary["latency_ms"]
     out_console.print(
         f"{summary['n_epochs']} epochs, {summary['n_fixes']} fixes; latency per epoch "
@@ -361,11 +380,25 @@ def live(
 
 
 def main() -> None:
+    """The `fgnss` entry point: an unexpected error is one line (the traceback with --debug)."""
+    debug = "--debug" in sys.argv[1:]
+    if debug:
+        sys.argv.remove("--debug")
     try:
-        app()
+        app()  # click handles usage errors and exits itself
     except KeyboardInterrupt:
         console.print("interrupted: files already written are complete")
         sys.exit(130)
+    except Exception as err:  # the last resort: never a bare traceback for a user
+        if debug:
+            raise
+        msg = str(err).splitlines()[0][:200] if str(err) else ""
+        typer.echo(
+            f"error: {type(err).__name__}: {msg} (an fgnss bug or an input it does not know; "
+            "rerun with --debug for the traceback)",
+            err=True,
+        )
+        sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ from __future__ import annotations
 import difflib
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -17,6 +17,15 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from fgnss.errors import ConfigError
 
 SystemLetter = Literal["G", "R", "E", "C", "J"]
+SATELLITE_PATTERN = r"^[GRECJ](0[1-9]|[1-9][0-9])$"  # G05, C06, R24: RINEX letter + 2 digits
+# value ranges of the numeric keys (a value outside is an error naming the key)
+Pos = Annotated[float, Field(gt=0)]
+NonNeg = Annotated[float, Field(ge=0)]
+Deg90 = Annotated[float, Field(ge=0, le=90)]
+Unit = Annotated[float, Field(ge=0, le=1)]
+Prob = Annotated[float, Field(gt=0, lt=1)]
+PosInt = Annotated[int, Field(ge=1)]
+NonNegInt = Annotated[int, Field(ge=0)]
 
 DEFAULT_CODES: dict[str, list[str]] = {
     # priority per system; RINEX 2 names (C1, P1, ...) included for RINEX 2 files
@@ -29,7 +38,7 @@ DEFAULT_CODES: dict[str, list[str]] = {
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class PaperWeightConfig(_Model):
@@ -40,48 +49,50 @@ class PaperWeightConfig(_Model):
     and the top of a u-blox receiver's C/N0 range, so weights vary over all observed values.
     """
 
-    T_dbhz: float = 50.0  # C/N0 (dB-Hz) from which only the elevation term remains
-    a: float = 30.0  # eq. (8) a
-    A: float = 32.0  # eq. (8) A (Table I)
-    F_dbhz: float = 10.0  # eq. (8) F (dB-Hz)
+    T_dbhz: NonNeg = 50.0  # C/N0 (dB-Hz) from which only the elevation term remains
+    a: Pos = 30.0  # eq. (8) a
+    A: Pos = 32.0  # eq. (8) A (Table I)
+    F_dbhz: NonNeg = 10.0  # eq. (8) F (dB-Hz)
 
 
 class RtklibWeightConfig(_Model):
     """RTKLIB 2.4.3 SPP error model: err = (factor, base m, elevation m), EFACT per system."""
 
     err: list[float] = Field(default_factory=lambda: [100.0, 0.003, 0.003])  # factor, a, b (m)
-    efact_glonass: float = 1.5  # GLONASS error factor (RTKLIB EFACT_GLO)
+    efact_glonass: Pos = 1.5  # GLONASS error factor (RTKLIB EFACT_GLO)
 
 
 class GnssConfig(_Model):
-    systems: list[SystemLetter] = Field(default_factory=lambda: list[SystemLetter](["G", "C"]))
-    elevation_mask_deg: float = 20.0
+    systems: list[SystemLetter] = Field(
+        default_factory=lambda: list[SystemLetter](["G", "C"]), min_length=1
+    )
+    elevation_mask_deg: Deg90 = 20.0
     weighting: Literal["paper", "rtklib", "unit"] = "paper"
     iono: Literal["klobuchar", "none"] = "klobuchar"
     tropo: Literal["saastamoinen", "none"] = "saastamoinen"
-    snr_threshold_dbhz: float = 45.0
+    snr_threshold_dbhz: NonNeg = 45.0
     codes: dict[str, list[str]] = Field(
         default_factory=lambda: dict(DEFAULT_CODES)
     )  # pseudorange code priority per system
     compat: Literal["icd", "rtklib"] = "icd"
     paper_weight: PaperWeightConfig = Field(default_factory=PaperWeightConfig)
     rtklib_weight: RtklibWeightConfig = Field(default_factory=RtklibWeightConfig)
-    sigma0_m: float = 1.0
-    humidity: float = 0.7
+    sigma0_m: Pos = 1.0
+    humidity: Unit = 0.7
     use_unhealthy: bool = False  # also use satellites whose ephemeris says unhealthy
-    exclude: list[str] = Field(default_factory=list)
-    min_cn0_dbhz: float = 0.0
+    exclude: list[Annotated[str, Field(pattern=SATELLITE_PATTERN)]] = Field(default_factory=list)
+    min_cn0_dbhz: NonNeg = 0.0
     fde: Literal["none", "raim"] = "none"  # fault detection and exclusion in the epoch solvers
-    chi2_alpha: float = 0.001  # false-alarm rate of the chi-square test of each fix
-    fde_max_exclusions: int = 5  # satellites FDE may exclude from one epoch
+    chi2_alpha: Prob = 0.001  # false-alarm rate of the chi-square test of each fix
+    fde_max_exclusions: NonNegInt = 5  # satellites FDE may exclude from one epoch
 
 
 class SolverConfig(_Model):
-    max_iter: int = 10
-    tol_m: float = 1e-4
-    lm_max_iter: int = 50  # Levenberg-Marquardt fallback iterations
-    lm_rel_tol: float = 1e-12
-    max_gdop: float = 30.0
+    max_iter: PosInt = 10
+    tol_m: Pos = 1e-4
+    lm_max_iter: NonNegInt = 50  # Levenberg-Marquardt fallback iterations
+    lm_rel_tol: Pos = 1e-12
+    max_gdop: Pos = 30.0
 
 
 class VehicleClass(_Model):
@@ -89,8 +100,8 @@ class VehicleClass(_Model):
 
     length_m: tuple[float, float]
     width_m: tuple[float, float]
-    height_m: float
-    min_observed_height_m: float = 2.0
+    height_m: Pos
+    min_observed_height_m: NonNeg = 2.0
 
 
 def _default_classes() -> dict[str, VehicleClass]:
@@ -113,44 +124,44 @@ def _default_classes() -> dict[str, VehicleClass]:
 class LidarConfig(_Model):
     """Detection of tall vehicles (Wen et al. 2019 Alg. 1-2, with the thresholds configurable)."""
 
-    min_range_m: float = 1.5  # points closer to the LiDAR are dropped (m)
-    max_range_m: float = 40.0  # a bus farther away hides less than 4 deg of sky
+    min_range_m: NonNeg = 1.5  # points closer to the LiDAR are dropped (m)
+    max_range_m: Pos = 40.0  # a bus farther away hides less than 4 deg of sky
     ego_box_m: tuple[float, float, float, float] = (
         -3.0,
         3.0,
         -1.2,
         1.2,
     )  # ego-vehicle box x0, x1, y0, y1 (LiDAR frame, m): its points are dropped
-    ground_cell_m: float = 1.0  # grid cell of the ground height estimate (m)
-    ground_height_m: float = 0.3  # points below ground + this are ground (kerbs are lower)
-    max_height_m: float = 6.0  # above ground: higher points (trees, facades) are dropped
-    cluster_cell_m: float = 0.35  # Euclidean clustering tolerance (grid connectivity)
-    min_points: int = 30  # smallest cluster considered a vehicle
-    min_spread_m: float = 0.8  # point spread along the long axis (eq. 2-3)
-    max_observed_height_m: float = 4.8  # taller objects are buildings
+    ground_cell_m: Pos = 1.0  # grid cell of the ground height estimate (m)
+    ground_height_m: NonNeg = 0.3  # points below ground + this are ground (kerbs are lower)
+    max_height_m: Pos = 6.0  # above ground: higher points (trees, facades) are dropped
+    cluster_cell_m: Pos = 0.35  # Euclidean clustering tolerance (grid connectivity)
+    min_points: PosInt = 30  # smallest cluster considered a vehicle
+    min_spread_m: NonNeg = 0.8  # point spread along the long axis (eq. 2-3)
+    max_observed_height_m: Pos = 4.8  # taller objects are buildings
     classes: dict[str, VehicleClass] = Field(
         default_factory=_default_classes
     )  # size classes of tall vehicles
     # long vehicles whose top is above the LiDAR's field of view are assumed to be this class
     default_tall_class: str = "double_decker"  # class of long vehicles topping the field of view
-    voxel_m: float = 0.0  # 0 = no downsampling
-    track_gate_m: float = 3.0  # tracking: association distance between scans (m)
-    track_max_missed: int = 2  # tracking: scans a track survives undetected
-    max_points: int = 2_000_000  # larger scans are thinned to this many points
+    voxel_m: NonNeg = 0.0  # 0 = no downsampling
+    track_gate_m: Pos = 3.0  # tracking: association distance between scans (m)
+    track_max_missed: NonNegInt = 2  # tracking: scans a track survives undetected
+    max_points: PosInt = 2_000_000  # larger scans are thinned to this many points
     units: Literal["m", "mm", "auto"] = "auto"  # point units (auto: mm if the median range > 500)
 
 
 class GatingConfig(_Model):
-    detector: Literal["bus", "bus-ray", "panorama", "none"] = "none"
+    detector: Literal["bus", "bus-ray", "panorama", "none"] = "bus-ray"
     policy: Literal["drop", "robust", "inflate"] = "drop"
-    theta_thres_deg: float = 5.0  # paper criterion: elevation margin above the bus edge (deg)
-    s_threshold: float = 10.0  # paper criterion: S threshold (Table I)
-    yaw_sigma_deg: float = 0.2  # bus-ray: yaw uncertainty -> `uncertain` margin
-    margin_m: float = 0.0  # bus-ray: extra box margin (m) for extrinsic/box uncertainty
-    panorama_window_deg: float = 2.0  # panorama detector: window about the satellite (deg)
-    panorama_threshold: float = 0.3  # panorama detector: occupied fraction that means NLOS
+    theta_thres_deg: Deg90 = 5.0  # paper criterion: elevation margin above the bus edge (deg)
+    s_threshold: NonNeg = 10.0  # paper criterion: S threshold (Table I)
+    yaw_sigma_deg: NonNeg = 0.2  # bus-ray: yaw uncertainty -> `uncertain` margin
+    margin_m: NonNeg = 0.0  # bus-ray: extra box margin (m) for extrinsic/box uncertainty
+    panorama_window_deg: Pos = 2.0  # panorama detector: window about the satellite (deg)
+    panorama_threshold: Unit = 0.3  # panorama detector: occupied fraction that means NLOS
     uncertain_as_nlos: bool = True  # gate satellites at an obstacle edge too
-    max_pdop: float = 10.0  # geometry guard: never drop below 4 + (systems - 1) or above this PDOP
+    max_pdop: Pos = 10.0  # geometry guard: never drop below 4 + (systems - 1) or above this PDOP
 
 
 class GraphConfig(_Model):
@@ -158,34 +169,34 @@ class GraphConfig(_Model):
 
     robust_kernel: Literal["huber", "cauchy", "dcs", "gm", "tukey", "none"] = "huber"
     robust_all: bool = True  # drive graphs: the kernel on every pseudorange, not only gated ones
-    accel_psd_m2ps3: float = 1.0  # constant-velocity model: white-acceleration PSD
-    clock_rw_m: float = 1.0  # receiver clock random walk (m / sqrt(s))
-    drift_rw_mps: float = 0.1  # clock drift random walk (m/s / sqrt(s))
-    clock_jump_m: float = 1000.0  # a clock step larger than this (vs the drift) is a jump
-    prior_pos_m: float = 100.0  # first epoch: position prior sigma about the WLS fix
-    prior_vel_mps: float = 30.0  # first-epoch velocity prior sigma (m/s)
-    lag_s: float = 10.0  # fixed-lag smoother window
-    max_gap_s: float = 120.0  # a longer gap between epochs cuts the motion and clock links
-    relinearize_threshold: float = 5.0  # iSAM2 (m, m/s, rad): see docs/graph.md
-    relinearize_skip: int = 10  # iSAM2: check for relinearisation every this many updates
-    online_extra_updates: int = 0  # online: relinearisation passes per epoch after its update
+    accel_psd_m2ps3: Pos = 1.0  # constant-velocity model: white-acceleration PSD
+    clock_rw_m: Pos = 1.0  # receiver clock random walk (m / sqrt(s))
+    drift_rw_mps: Pos = 0.1  # clock drift random walk (m/s / sqrt(s))
+    clock_jump_m: Pos = 1000.0  # a clock step larger than this (vs the drift) is a jump
+    prior_pos_m: Pos = 100.0  # first epoch: position prior sigma about the WLS fix
+    prior_vel_mps: Pos = 30.0  # first-epoch velocity prior sigma (m/s)
+    lag_s: Pos = 10.0  # fixed-lag smoother window
+    max_gap_s: Pos = 120.0  # a longer gap between epochs cuts the motion and clock links
+    relinearize_threshold: NonNeg = 5.0  # iSAM2 (m, m/s, rad): see docs/graph.md
+    relinearize_skip: PosInt = 10  # iSAM2: check for relinearisation every this many updates
+    online_extra_updates: NonNegInt = 0  # online: relinearisation passes per epoch after its update
     covariance: bool = True  # batch: marginal covariances per epoch
-    batch_rel_tol: float = 1e-5  # LM stop: relative cost decrease (1e-10 for um agreement)
+    batch_rel_tol: Pos = 1e-5  # LM stop: relative cost decrease (1e-10 for um agreement)
     motion: Literal["auto", "static", "dynamic"] = (
         "auto"  # auto: static when the WLS fixes stay put
     )
-    static_spread_m: float = 30.0  # auto: 68 % of WLS fixes within this of their median (m)
-    zero_velocity_mps: float = 0.01  # static: zero-velocity factor sigma
+    static_spread_m: Pos = 30.0  # auto: 68 % of WLS fixes within this of their median (m)
+    zero_velocity_mps: Pos = 0.01  # static: zero-velocity factor sigma
     doppler: bool = True  # GTSAM DopplerFactors when the observations carry Doppler
-    doppler_sigma_mps: float = 0.2  # range-rate sigma (m/s)
+    doppler_sigma_mps: Pos = 0.2  # range-rate sigma (m/s)
     heading_factor: bool = True  # use the INS yaw (when a drive gives one): attitude prior
-    attitude_sigma_deg: tuple[float, float, float] = (2.0, 2.0, 0.5)  # roll, pitch, yaw prior
+    attitude_sigma_deg: tuple[Pos, Pos, Pos] = (2.0, 2.0, 0.5)  # roll, pitch, yaw prior
     nonholonomic: bool = True  # with a yaw: the lateral velocity is ~0
-    heading_lateral_mps: float = 0.3  # its sigma: lateral velocity in the yaw's frame (m/s)
+    heading_lateral_mps: Pos = 0.3  # its sigma: lateral velocity in the yaw's frame (m/s)
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # antenna in the body frame
     stationary_detection: bool = True  # dynamic drives: zero velocity where the car stands
-    stationary_speed_mps: float = 0.2  # Doppler speed below this ...
-    stationary_min_s: float = 3.0  # ... for at least this long is a stop
+    stationary_speed_mps: NonNeg = 0.2  # Doppler speed below this ...
+    stationary_min_s: NonNeg = 3.0  # ... for at least this long is a stop
 
 
 class ExtrinsicsConfig(_Model):
@@ -203,9 +214,9 @@ class OutputConfig(_Model):
     """What `fgnss solve` writes besides <method>.csv / .pos, satellites.csv, metrics.json."""
 
     methods: list[str] = Field(
-        default_factory=lambda: ["ls", "ls-ef", "wls-ef"]
+        default_factory=lambda: ["ls", "ls-ef", "wls-ef"], min_length=1
     )  # when --methods is not given
-    truth_max_gap_s: float = 1.5
+    truth_max_gap_s: Pos = 1.5
     report: bool = True  # report.md, report.html and plots/
     exports: list[Literal["kml", "geojson", "tum"]] = Field(default_factory=lambda: list(EXPORTS))
 
@@ -223,6 +234,28 @@ class Config(_Model):
 def preset_path(name: str) -> Path:
     """Path of a packaged preset (`default`, `paper`, ...)."""
     return Path(str(resources.files("fgnss") / "configs" / f"{name}.yaml"))
+
+
+def preset_names() -> list[str]:
+    return sorted(
+        Path(str(f)).stem for f in (resources.files("fgnss") / "configs").iterdir()
+        if str(f).endswith(".yaml")
+    )  # fmt: skip
+
+
+def resolve_config_path(path: str | Path) -> Path:
+    """`--config`: a preset name first (`rtklib`, even beside a folder of that name), else a
+    YAML file; anything else is an error that lists the presets."""
+    name = str(path)
+    if "/" not in name and not name.endswith((".yaml", ".yml")) and preset_path(name).exists():
+        return preset_path(name)
+    p = Path(path)
+    presets = ", ".join(preset_names())
+    if p.is_dir():
+        raise ConfigError(f"--config {name}: a folder, not a YAML file; presets: {presets}")
+    if not p.exists():
+        raise ConfigError(f"--config {name}: no such file or preset; presets: {presets}")
+    return p
 
 
 def _valid_keys(model: type[BaseModel], prefix: str = "") -> list[str]:
@@ -261,13 +294,57 @@ def _check_keys(
             _check_keys(v, ann, source, key + ".")
 
 
+MAX_YAML_NODES = 100_000  # a config expands to far fewer; an alias bomb to billions
+MAX_MESSAGE_CHARS = 160  # values quoted in error messages are cut to this
+
+
+def _short(v: Any) -> str:
+    r = repr(v)
+    return r if len(r) <= MAX_MESSAGE_CHARS else r[: MAX_MESSAGE_CHARS - 3] + "..."
+
+
+def safe_yaml(text: str, source: str) -> Any:
+    """yaml.safe_load with the expanded size bounded: aliases are counted as often as they
+    are used, so a 1 KB 'billion laughs' document is refused before it is built."""
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{source}: not valid YAML: {_short(str(err))}") from err
+    if node is None:
+        return None
+    sizes: dict[int, int] = {}
+
+    def size(n: yaml.Node) -> int:
+        if id(n) in sizes:
+            return sizes[id(n)]
+        sizes[id(n)] = 1  # cycles count once
+        total = 1
+        if isinstance(n, yaml.SequenceNode):
+            total += sum(size(c) for c in n.value)
+        elif isinstance(n, yaml.MappingNode):
+            total += sum(size(a) + size(b) for a, b in n.value)
+        total = min(total, MAX_YAML_NODES + 1)
+        sizes[id(n)] = total
+        return total
+
+    if size(node) > MAX_YAML_NODES:
+        raise ConfigError(
+            f"{source}: the YAML expands to more than {MAX_YAML_NODES} nodes (aliases); refused"
+        )
+    try:
+        return yaml.safe_load(text)
+    except (yaml.YAMLError, ValueError) as err:  # ValueError: e.g. a 5000-digit integer
+        raise ConfigError(f"{source}: not valid YAML: {_short(str(err))}") from err
+
+
 def _load_yaml(path: Path) -> dict[str, Any]:
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        text = path.read_bytes().decode("utf-8")
     except OSError as err:
         raise ConfigError(f"{path}: cannot read config: {err.strerror}") from err
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML: {err}") from err
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not a text (UTF-8) file, byte {err.start}") from err
+    data = safe_yaml(text, str(path)) or {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: a config file must be a mapping of sections")
     return data
@@ -278,10 +355,7 @@ def _apply_set(data: dict[str, Any], assignment: str) -> dict[str, Any]:
         raise ConfigError(f"--set {assignment!r}: expected key=value")
     key, raw = assignment.split("=", 1)
     key = key.strip()
-    try:
-        value = yaml.safe_load(raw)
-    except yaml.YAMLError as err:
-        raise ConfigError(f"--set {key}: value {raw!r} is not valid YAML") from err
+    value = safe_yaml(raw, f"--set {key}")
     parts = key.split(".")
     nested: Any = value
     for p in reversed(parts):
@@ -309,9 +383,7 @@ def load_config(path: str | Path | None = None, sets: list[str] | None = None) -
     """Resolve the configuration from the default preset, a user file and overrides."""
     data = _deep_merge(Config().model_dump(), _load_yaml(preset_path("default")))
     if path is not None:
-        p = Path(path)
-        if not p.exists() and not p.suffix and preset_path(str(path)).exists():
-            p = preset_path(str(path))
+        p = resolve_config_path(path)
         user = _load_yaml(p)
         _check_keys(_strip_dict_fields(user), Config, str(p))
         data = _deep_merge(data, user)
@@ -323,7 +395,7 @@ def load_config(path: str | Path | None = None, sets: list[str] | None = None) -
         first = err.errors()[0]
         loc = ".".join(str(x) for x in first["loc"])
         raise ConfigError(
-            f"config key '{loc}': {first['msg']} (got {first.get('input')!r})"
+            f"config key '{loc}': {first['msg']} (got {_short(first.get('input'))})"
         ) from err
 
 

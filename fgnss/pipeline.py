@@ -77,8 +77,21 @@ def epoch_methods(cfg: Config) -> dict[str, EpochSolverOptions]:
     }
 
 
-def check_methods(methods: list[str], cfg: Config) -> None:
+def check_methods(methods: list[str], cfg: Config, have_obstacles: bool | None = None) -> None:
+    """Known method names, and a gated method only with a detector that gates and (when
+    `have_obstacles` is known) something to gate with."""
     known = list(epoch_methods(cfg)) + list(GRAPH_METHODS)
+    gated = [m for m in methods if m in NE_METHODS or GRAPH_METHODS.get(m, ("", False))[1]]
+    if gated and cfg.gating.detector == "none":
+        raise ConfigError(
+            f"method(s) {', '.join(gated)} gate NLOS satellites but gating.detector is none: "
+            "set --set gating.detector=bus-ray (or bus, panorama) or leave them out"
+        )
+    if gated and have_obstacles is False:
+        raise ConfigError(
+            f"method '{gated[0]}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) or "
+            "--obstacles"
+        )
     for m in methods:
         if m not in known:
             import difflib
@@ -419,7 +432,7 @@ def run_solve(
     progress: bool = False,
 ) -> SolveResult:
     """Read the inputs, solve every method, write all outputs to `out_dir`."""
-    check_methods(methods, cfg)
+    check_methods(methods, cfg, drive is not None or obstacles_path is not None)
     if drive is not None:
         drive.validate()
     out = Path(out_dir)
@@ -444,6 +457,13 @@ def run_solve(
     truth_llh = None
     if truth is not None:
         truth_llh = truth.resolve_week(batch.t_ns).at(batch.t_ns, cfg.output.truth_max_gap_s)
+        if not np.any(np.isfinite(truth_llh[:, 0])):
+            log.warning(
+                "the truth (%s) covers none of the %d epochs (%s): nothing will be scored",
+                truth.source,
+                batch.n_epochs,
+                _span_text(batch.t_ns),
+            )
     origin = _export_origin(batch, truth_llh)
     if truth_llh is not None and origin is not None and "tum" in cfg.output.exports:
         from fgnss.gnss.frames import geodetic_to_ecef
@@ -498,6 +518,10 @@ def run_solve(
             )
             doc["methods_on_rtklib_epochs"] = res.metrics_rtklib_subset
         write_json(out / "metrics.json", doc)
+    solved = any(np.any(is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0]))
+                 for r in results.values())  # fmt: skip
+    # (a run that solved nothing is the caller's to report: it knows why)
+    scored = not solved or truth is None or any(m.get("n_solved", 0) for m in res.metrics.values())
     if cfg.output.report:
         try:
             write_run_report(
@@ -513,7 +537,19 @@ def run_solve(
             )
         except Exception as err:  # the results are written; a figure must not lose them
             log.warning("report not written: %s: %s", type(err).__name__, err)
+    if not scored:
+        raise FgnssError(
+            f"nothing was scored: no fix at an epoch with truth ({truth.source if truth else ''}); "
+            f"results in {out}"
+        )
     return res
+
+
+def _span_text(t_ns: npt.NDArray[np.int64]) -> str:
+    from fgnss.gnss.time import week_tow
+
+    w, tow = week_tow(np.array([t_ns.min(), t_ns.max()]))
+    return f"GPS week {int(w[0])} TOW {tow[0]:.0f} to week {int(w[1])} TOW {tow[1]:.0f}"
 
 
 def run_record(batch: EpochBatch, nav: NavData, inputs: list[str | Path]) -> dict[str, Any]:

@@ -109,6 +109,16 @@ def test_failed_epochs_are_rows_with_status(tmp_path: Path) -> None:
         (["--methods", "wls-ef-ne"], "needs obstacles: a LiDAR drive"),
         (["--methods", "magic"], "unknown method 'magic'"),
         (["--set", "gnss.elevation_mask=5"], "did you mean 'gnss.elevation_mask_deg'"),
+        (
+            ["--methods", "wls-ef-ne,fgo", "--set", "gating.detector=none"],
+            "wls-ef-ne gate NLOS satellites but gating.detector is none",
+        ),
+        (["--exclude", "G05,Z9"], "--exclude 'Z9': not a satellite"),
+        (["--truth-llh", "95,114"], "latitude within ±90"),
+        (["--truth-llh", "22,114,1e9"], "height 1000000000.0 m out of range"),
+        (["--truth-ecef", "1,2,3"], "not on the ground"),
+        (["--set", "gnss.systems=[]"], "'gnss.systems': List should have at least 1 item"),
+        (["--config", "rtklibb"], "presets: default, online, paper, rtklib, urbannav"),
     ],
 )
 def test_user_mistakes_are_one_line_errors(tmp_path: Path, args: list[str], message: str) -> None:
@@ -125,7 +135,63 @@ def test_user_mistakes_are_one_line_errors(tmp_path: Path, args: list[str], mess
             *args,
         ],
     )
-    assert res.exit_code == 2 and message in res.output
+    assert res.exit_code == 2 and message in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()  # nothing written before the inputs are validated
+
+
+def test_exclude_names_are_normalised(tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    _solve(out, "--methods", "wls-ef", "--exclude", "g7, G011")
+    cfg = (out / "config.yaml").read_text()
+    assert "- G07" in cfg and "- G11" in cfg
+
+
+def test_truth_in_milliseconds_is_named(tmp_path: Path) -> None:
+    t = tmp_path / "truth.csv"
+    t.write_text("".join(f"1316,{(518400 + k) * 1000},36.1,139.2,50.0\n" for k in range(10)))
+    res = runner.invoke(
+        app,
+        ["solve", "--obs", str(G / "07590920.05o"), "--nav", str(G / "07590920.05n"),
+         "--truth", str(t), "--out", str(tmp_path / "o")],
+    )  # fmt: skip
+    assert res.exit_code == 2 and "milliseconds?" in res.output
+
+
+def test_truth_covering_no_epoch_fails_the_run_after_writing(tmp_path: Path) -> None:
+    t = tmp_path / "truth.csv"
+    t.write_text("".join(f"1316,{100 + k},36.1,139.2,50.0\n" for k in range(10)))
+    out = tmp_path / "o"
+    res = runner.invoke(
+        app,
+        ["solve", "--obs", str(G / "07590920.05o"), "--nav", str(G / "07590920.05n"),
+         "--truth", str(t), "--methods", "wls-ef", "--set", "gnss.systems=[G]",
+         "--out", str(out)],
+    )  # fmt: skip
+    assert res.exit_code == 2 and "nothing was scored" in res.output
+    assert len((out / "wls-ef.csv").read_text().splitlines()) == 121  # the results are kept
+
+
+def test_an_unexpected_error_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, fgnss.pipeline as p\n"
+        "def boom(*a, **k): raise ZeroDivisionError('deep inside')\n"
+        "p.prepare_epochs = boom\n"
+        "from fgnss.cli import main\n"
+        "a = sys.argv\n"
+        "sys.argv = ['fgnss', 'solve', '--obs', a[1], '--nav', a[2], '--out', a[3], *a[4:]]\n"
+        "main()\n"
+    )
+    args = [sys.executable, "-c", code, str(G / "07590920.05o"), str(G / "07590920.05n"),
+            str(tmp_path / "o")]  # fmt: skip
+    r = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "ZeroDivisionError: deep inside" in r.stderr and "rerun with --debug" in r.stderr
+    r = subprocess.run([*args, "--debug"], capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "Traceback" in r.stderr
 
 
 def test_missing_file_names_it(tmp_path: Path) -> None:

@@ -30,7 +30,7 @@ solver:
   lm_rel_tol: 1.0e-12        # LM relative step criterion |h| <= eps (|x| + eps)
   max_gdop: 30.0             # epochs with a larger GDOP get status high_gdop (RTKLIB: 30)
 gating:
-  detector: none             # bus | bus-ray | panorama | none
+  detector: bus-ray          # bus (paper's Alg. 3) | bus-ray | panorama | none (no -ne method)
   policy: drop               # drop | robust | inflate
   theta_thres_deg: 5.0
   s_threshold: 10.0

@@ -73,13 +73,35 @@ class Truth:
 
 
 def static_truth_ecef(xyz: tuple[float, float, float]) -> Truth:
+    r = float(np.linalg.norm(xyz))
+    if not np.isfinite(r) or not 6.2e6 <= r <= 6.6e6:
+        raise TruthError(
+            None, f"--truth-ecef {xyz}: {r:.0f} m from the Earth's centre, not on the ground"
+        )
     llh = ecef_to_geodetic(np.array(xyz, dtype=np.float64))
     return Truth(None, llh[None, :], "static ECEF")
 
 
 def static_truth_llh(llh: tuple[float, ...]) -> Truth:
     v = list(llh) + [np.nan] * (3 - len(llh))
+    lat, lon, h = v[:3]
+    if not (np.isfinite(lat) and abs(lat) <= 90 and np.isfinite(lon) and abs(lon) <= 180):
+        raise TruthError(None, f"--truth-llh {llh}: latitude within ±90, longitude within ±180")
+    if (np.isfinite(h) and not -1000.0 <= h <= 100_000.0) or np.isinf(h):
+        raise TruthError(None, f"--truth-llh {llh}: height {h} m out of range (-1 km .. 100 km)")
     return Truth(None, np.array([v[:3]], dtype=np.float64), "static geodetic")
+
+
+def _check_seconds(p: Path, tow_s: npt.NDArray[np.float64], what: str) -> None:
+    """Seconds of week must lie in [0, 604800]; milliseconds are named as such."""
+    top = float(np.nanmax(tow_s)) if tow_s.size else 0.0
+    if top > SECONDS_PER_WEEK or float(np.nanmin(tow_s)) < 0:
+        hint = (
+            " (milliseconds? seconds of week are expected)"
+            if top / 1000 <= SECONDS_PER_WEEK
+            else ""
+        )
+        raise TruthError(p, f"{what} runs to {top:.0f}, beyond a week's 604800 s{hint}")
 
 
 def parse_triplet(text: str, what: str) -> tuple[float, ...]:
@@ -142,12 +164,15 @@ def read_truth(path: str | Path) -> Truth:
                 + "; ".join(LAYOUTS),
                 lines[0][0] - 1 if lines else 1,
             )
+        _check_seconds(p, a[:, 1], "tow_s")
         t = from_week_tow(a[:, 0].astype(np.int64), a[:, 1])
         return _checked(p, Truth(t, a[:, 2:5], str(p)))
     if ncol == 5 and np.all(a[:, 0] == np.round(a[:, 0])) and np.all(a[:, 0] > 100):
+        _check_seconds(p, a[:, 1], "the seconds-of-week column")
         t = from_week_tow(a[:, 0].astype(np.int64), a[:, 1])
         return _checked(p, Truth(t, a[:, 2:5], str(p)))
-    if ncol in (3, 4) and np.all(a[:, 0] >= 0) and np.all(a[:, 0] <= SECONDS_PER_WEEK):
+    if ncol in (3, 4):
+        _check_seconds(p, a[:, 0], "the seconds-of-week column")
         h = a[:, 3] if ncol == 4 else np.full(a.shape[0], np.nan)
         t = np.round(a[:, 0] * NS_PER_S).astype(np.int64)
         return _checked(p, Truth(t, np.column_stack([a[:, 1], a[:, 2], h]), str(p), True))
