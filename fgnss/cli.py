@@ -247,38 +247,49 @@ def demo(
 ) -> None:
     """The paper's comparison on the embedded simulated drives (generated on first use):
     every method, the paper's table, and a report folder per drive (report.md/.html)."""
+    from fgnss.io.results import prepare_out_dir
+
+    index = ["# fgnss demo", ""]
+    try:
+        root = prepare_out_dir(out, force)
+    except FgnssError as err:
+        _fail(err)
+    try:
+        with root:
+            _demo_drives(out, index)
+    except FgnssError as err:
+        _fail(err)
+    out_console.print(f"results and reports in {out}")
+
+
+def _demo_drives(out: Path, index: list[str]) -> None:
+    """Solve each embedded drive into out/<drive> and write the index report."""
     from fgnss.config import load_config
     from fgnss.datasets import DATASETS, ensure_dataset
     from fgnss.drive import sim_drive
     from fgnss.eval.report import PAPER_MAE_M
-    from fgnss.io.results import prepare_out_dir, write_text
+    from fgnss.io.results import write_text
     from fgnss.io.truth import read_truth
     from fgnss.pipeline import run_solve
 
-    index = ["# fgnss demo", ""]
-    try:
-        prepare_out_dir(out, force)
-        for name, spec in DATASETS.items():
-            cfg = load_config(None, ["gating.detector=bus-ray", *spec.solve_sets])
-            d = ensure_dataset(name, progress=sys.stderr.isatty())
-            res = run_solve(
-                d / "rover.obs",
-                [d / "rover.nav"],
-                cfg,
-                DEMO_METHODS,
-                out / name,
-                read_truth(d / "truth.csv"),
-                drive=sim_drive(d),
-                report_title=f"{name}: {spec.description}",
-                paper_mae_m=PAPER_MAE_M.get(name),
-                progress=sys.stderr.isatty(),
-            )
-            out_console.print(metrics_table(f"{name}: {spec.description}", res.metrics))
-            index += [f"- [{name}]({name}/report.html): {spec.description}", ""]
-        write_text(out / "report.md", "\n".join(index))
-    except FgnssError as err:
-        _fail(err)
-    out_console.print(f"results and reports in {out}")
+    for name, spec in DATASETS.items():
+        cfg = load_config(None, ["gating.detector=bus-ray", *spec.solve_sets])
+        d = ensure_dataset(name, progress=sys.stderr.isatty())
+        res = run_solve(
+            d / "rover.obs",
+            [d / "rover.nav"],
+            cfg,
+            DEMO_METHODS,
+            out / name,
+            read_truth(d / "truth.csv"),
+            drive=sim_drive(d),
+            report_title=f"{name}: {spec.description}",
+            paper_mae_m=PAPER_MAE_M.get(name),
+            progress=sys.stderr.isatty(),
+        )
+        out_console.print(metrics_table(f"{name}: {spec.description}", res.metrics))
+        index += [f"- [{name}]({name}/report.html): {spec.description}", ""]
+    write_text(out / "report.md", "\n".join(index))
 
 
 @app.command()
@@ -294,14 +305,19 @@ def simulate(
     nav: Annotated[
         list[Path] | None, typer.Option("--nav", help="Real RINEX nav for the constellation.")
     ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Write into an --out folder holding other files.")
+    ] = False,
 ) -> None:
     """Simulate an urban drive with buses: RINEX + ROS bag + truth + NLOS labels."""
+    from fgnss.io.results import prepare_out_dir
     from fgnss.sim.run import simulate as run_sim
     from fgnss.sim.scenario import load_scenario
 
     try:
         sc = load_scenario(scenario, duration)
-        res = run_sim(sc, seed, out, list(nav) if nav else None, progress=sys.stderr.isatty())
+        with prepare_out_dir(out, force):  # never over a user's rover.obs
+            res = run_sim(sc, seed, out, list(nav) if nav else None, progress=sys.stderr.isatty())
     except FgnssError as err:
         _fail(err)
     out_console.print(

@@ -30,6 +30,10 @@ class TruthError(InputError):
     """A ground-truth file that cannot be read."""
 
 
+class OutputError(InputError):
+    """An output that cannot be written: names the file and the reason (fatal)."""
+
+
 class ConfigError(FgnssError):
     """An invalid configuration key or value."""
 

@@ -9,7 +9,6 @@ graph, the NLOS gate, and the online engine (iSAM2 or fixed-lag)."""
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable, Iterable
@@ -153,16 +152,19 @@ def run_live(
     n_ep = n_fix = 0
     f = None
     stage: FrameObstacles | None = None
-    if out is not None:
-        from fgnss.io.results import prepare_out_dir
+    from fgnss.io.results import RunFolder, note_written, write_json
 
-        if out.is_dir() and any(out.iterdir()):
-            prepare_out_dir(out)  # refuse a folder of someone else's files before any input
+    folder = None if out is None else RunFolder(out)
+    if folder is not None:
+        folder.check()  # refuse a folder of someone else's (or a running) files before any input
+    ok = False
     try:
         for obs, nav, frame in epochs:
-            if out is not None and f is None:  # the first epoch read: the inputs are good
-                prepare_out_dir(out)
-                f = (out / f"live-{name}.csv").open("w")
+            if folder is not None and f is None:  # the first epoch read: the inputs are good
+                folder.start()
+                csv_path = folder.out / f"live-{name}.csv"
+                note_written(csv_path)
+                f = csv_path.open("w")
                 f.write(LIVE_HEADER)
             obstacles = None
             t_frame = time.perf_counter()
@@ -196,6 +198,7 @@ def run_live(
                 )
             if max_epochs and n_ep >= max_epochs:
                 break
+        ok = True
     finally:
         a = np.array(lat) * 1e3 if lat else np.array([np.nan])
         summary = {
@@ -209,8 +212,8 @@ def run_live(
                 "max": float(np.max(a)),
             },
         }
-        if f is not None:
+        if f is not None and folder is not None:
             f.close()
-            assert out is not None
-            (out / f"live-{name}.json").write_text(json.dumps(summary, indent=2) + "\n")
+            write_json(folder.out / f"live-{name}.json", summary)
+            folder.finish(ok, "" if ok else "interrupted or failed")
     return summary

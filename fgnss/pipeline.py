@@ -21,11 +21,12 @@ import numpy.typing as npt
 from fgnss import __version__
 from fgnss.config import Config, dump_config
 from fgnss.drive import DriveSource, PairingStats, iter_frames
-from fgnss.errors import ConfigError, FgnssError, InputError
+from fgnss.errors import ConfigError, FgnssError, InputError, OutputError
 from fgnss.eval.metrics import compute_metrics, enu_errors
 from fgnss.gating.gate import EpochObstacles, GateResult, apply_policy, label_epochs
 from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, solve_epochs
+from fgnss.gnss.files import DESCRIPTION, require_text, sniff
 from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.observables import EpochBatch, prepare_epochs
 from fgnss.gnss.rinex import ObsData, read_nav, read_navs, read_obs
@@ -41,6 +42,7 @@ from fgnss.graph.engine import (
 from fgnss.graph.epoch import solve_epoch_graphs
 from fgnss.io.results import (
     atomic_write,
+    note_written,
     prepare_out_dir,
     write_json,
     write_pos,
@@ -446,101 +448,105 @@ def run_solve(
     obstacles: list[EpochObstacles | None] | None = None
     if obstacles_path is not None:
         obstacles = read_obstacles_file(Path(obstacles_path), batch.n_epochs)
-    prepare_out_dir(out, force)  # only once every input has been read
-    for w in batch.warnings:
-        log.warning(w)
-    write_text(out / "config.yaml", dump_config(cfg))
-    write_json(out / "run.json", run_record(batch, nav, [obs_path, *nav_paths]))
-    if ubx is not None:
-        write_receiver_outputs(out, ubx)
-    inputs = [str(obs_path)] + [str(p) for p in nav_paths]
-    truth_llh = None
-    if truth is not None:
-        truth_llh = truth.resolve_week(batch.t_ns).at(batch.t_ns, cfg.output.truth_max_gap_s)
-        if not np.any(np.isfinite(truth_llh[:, 0])):
-            log.warning(
-                "the truth (%s) covers none of the %d epochs (%s): nothing will be scored",
-                truth.source,
-                batch.n_epochs,
-                _span_text(batch.t_ns),
+    rtk_subset = None if rtklib_pos is None else rtklib_epochs(Path(rtklib_pos), batch.t_ns)
+    with prepare_out_dir(out, force):  # only once every input has been read
+        for w in batch.warnings:
+            log.warning(w)
+        write_text(out / "config.yaml", dump_config(cfg))
+        write_json(out / "run.json", run_record(batch, nav, [obs_path, *nav_paths]))
+        if ubx is not None:
+            write_receiver_outputs(out, ubx)
+        inputs = [str(obs_path)] + [str(p) for p in nav_paths]
+        truth_llh = None
+        if truth is not None:
+            truth_llh = truth.resolve_week(batch.t_ns).at(batch.t_ns, cfg.output.truth_max_gap_s)
+            if not np.any(np.isfinite(truth_llh[:, 0])):
+                log.warning(
+                    "the truth (%s) covers none of the %d epochs (%s): nothing will be scored",
+                    truth.source,
+                    batch.n_epochs,
+                    _span_text(batch.t_ns),
+                )
+        origin = _export_origin(batch, truth_llh)
+        if truth_llh is not None and origin is not None and "tum" in cfg.output.exports:
+            from fgnss.gnss.frames import geodetic_to_ecef
+            from fgnss.io.exports import write_tum
+
+            t = truth_llh.copy()
+            t[~np.isfinite(t[:, 2]), 2] = origin[2]
+            t[~np.isfinite(t[:, 0])] = np.nan
+            write_tum(out / "truth.tum", batch.week, batch.tow_s, geodetic_to_ecef(t), origin)
+
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(methods), desc="methods", unit="method", disable=not progress)
+
+        def on_method(r: MethodResult) -> None:
+            nonlocal origin
+            bar.set_postfix_str(r.name)
+            bar.update()
+            fixed = is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0])
+            if origin is None and np.any(fixed):
+                origin = ecef_to_geodetic(r.sol.x_ecef_m[fixed][0])
+            write_method(out, batch, r, inputs, list(cfg.output.exports), origin)
+
+        if drive is not None:
+            timings["frames_with_scan"], obstacles = write_frames_and_detections(
+                out, batch, drive, cfg, pairing_tolerance_s, progress
             )
-    origin = _export_origin(batch, truth_llh)
-    if truth_llh is not None and origin is not None and "tum" in cfg.output.exports:
-        from fgnss.gnss.frames import geodetic_to_ecef
-        from fgnss.io.exports import write_tum
-
-        t = truth_llh.copy()
-        t[~np.isfinite(t[:, 2]), 2] = origin[2]
-        t[~np.isfinite(t[:, 0])] = np.nan
-        write_tum(out / "truth.tum", batch.week, batch.tow_s, geodetic_to_ecef(t), origin)
-
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(methods), desc="methods", unit="method", disable=not progress)
-
-    def on_method(r: MethodResult) -> None:
-        nonlocal origin
-        bar.set_postfix_str(r.name)
-        bar.update()
-        fixed = is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0])
-        if origin is None and np.any(fixed):
-            origin = ecef_to_geodetic(r.sol.x_ecef_m[fixed][0])
-        write_method(out, batch, r, inputs, list(cfg.output.exports), origin)
-
-    if drive is not None:
-        timings["frames_with_scan"], obstacles = write_frames_and_detections(
-            out, batch, drive, cfg, pairing_tolerance_s, progress
-        )
-    try:
-        results = solve_batch(batch, cfg, methods, on_method, obstacles)
-    finally:
-        bar.close()
-    if obstacles is not None:
-        plot_gated_skyplots(out, batch, results, obstacles)
-    for m, r in results.items():
-        timings[f"{m}_s"] = r.seconds
-    write_satellites_csv(out / "satellites.csv", batch, results)
-    consistency = online_consistency(results)
-    if consistency:
-        write_json(out / "online_consistency.json", consistency)
-    res = SolveResult(batch, results, timings_s=timings)
-    if truth is not None:
-        res.metrics = evaluate_methods(batch, results, truth, cfg.output.truth_max_gap_s)
-        doc: dict[str, Any] = {
-            "fgnss_version": __version__,
-            "truth": truth.source,
-            "methods": res.metrics,
-        }
-        if rtklib_pos is not None:
-            subset = rtklib_epochs(Path(rtklib_pos), batch.t_ns)
-            res.metrics_rtklib_subset = evaluate_methods(
-                batch, results, truth, cfg.output.truth_max_gap_s, subset
-            )
-            doc["methods_on_rtklib_epochs"] = res.metrics_rtklib_subset
-        write_json(out / "metrics.json", doc)
-    solved = any(np.any(is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0]))
-                 for r in results.values())  # fmt: skip
-    # (a run that solved nothing is the caller's to report: it knows why)
-    scored = not solved or truth is None or any(m.get("n_solved", 0) for m in res.metrics.values())
-    if cfg.output.report:
         try:
-            write_run_report(
-                out,
-                res,
-                truth_llh,
-                obstacles,
-                inputs,
-                consistency,
-                report_title,
-                paper_mae_m,
-                origin,
-            )
-        except Exception as err:  # the results are written; a figure must not lose them
-            log.warning("report not written: %s: %s", type(err).__name__, err)
+            results = solve_batch(batch, cfg, methods, on_method, obstacles)
+        finally:
+            bar.close()
+        if obstacles is not None:
+            plot_gated_skyplots(out, batch, results, obstacles)
+        for m, r in results.items():
+            timings[f"{m}_s"] = r.seconds
+        write_satellites_csv(out / "satellites.csv", batch, results)
+        consistency = online_consistency(results)
+        if consistency:
+            write_json(out / "online_consistency.json", consistency)
+        res = SolveResult(batch, results, timings_s=timings)
+        if truth is not None:
+            res.metrics = evaluate_methods(batch, results, truth, cfg.output.truth_max_gap_s)
+            doc: dict[str, Any] = {
+                "fgnss_version": __version__,
+                "truth": truth.source,
+                "methods": res.metrics,
+            }
+            if rtk_subset is not None:
+                res.metrics_rtklib_subset = evaluate_methods(
+                    batch, results, truth, cfg.output.truth_max_gap_s, rtk_subset
+                )
+                doc["methods_on_rtklib_epochs"] = res.metrics_rtklib_subset
+            write_json(out / "metrics.json", doc)
+        solved = any(np.any(is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0]))
+                     for r in results.values())  # fmt: skip
+        # (a run that solved nothing is the caller's to report: it knows why)
+        scored = (
+            not solved or truth is None or any(m.get("n_solved", 0) for m in res.metrics.values())
+        )
+        if cfg.output.report:
+            try:
+                write_run_report(
+                    out,
+                    res,
+                    truth_llh,
+                    obstacles,
+                    inputs,
+                    consistency,
+                    report_title,
+                    paper_mae_m,
+                    origin,
+                )
+            except OutputError:  # a write that failed (disk full, limits) is fatal
+                raise
+            except Exception as err:  # the results are written; a figure must not lose them
+                log.warning("report not written: %s: %s", type(err).__name__, err)
     if not scored:
+        src = truth.source if truth else ""
         raise FgnssError(
-            f"nothing was scored: no fix at an epoch with truth ({truth.source if truth else ''}); "
-            f"results in {out}"
+            f"nothing was scored: no fix at an epoch with truth ({src}); results in {out}"
         )
     return res
 
@@ -680,9 +686,17 @@ def online_consistency(results: dict[str, MethodResult]) -> dict[str, Any]:
 def read_inputs(obs_path: Path, nav_paths: list[Path]) -> tuple[ObsData, NavData, UbxLog | None]:
     """Observations from RINEX or a u-blox log (by content), ephemerides from the nav files
     and/or the log's RXM-SFRBX."""
-    if not obs_path.exists():
-        raise InputError(obs_path, "observation file not found")
-    if is_ubx(obs_path):
+    kind = sniff(obs_path)
+    if kind in ("missing", "folder", "empty", "zeros", "nmea", "rinex_nav", "binary"):
+        what = "observation file not found" if kind == "missing" else DESCRIPTION[kind]
+        hint = "" if kind == "missing" else "; --obs takes RINEX observations or a u-blox log"
+        raise InputError(obs_path, what + hint)
+    for p in nav_paths:
+        k = sniff(p)
+        if k in ("missing", "folder", "empty", "zeros", "nmea", "rinex_obs", "ubx", "binary"):
+            what = "navigation file not found" if k == "missing" else DESCRIPTION[k]
+            raise InputError(p, what + ("" if k == "missing" else "; --nav takes RINEX nav files"))
+    if kind == "ubx" and is_ubx(obs_path):
         ubx = read_ubx(obs_path)
         if ubx.obs is None:
             raise InputError(
@@ -777,6 +791,7 @@ def write_frames_and_detections(
             )
     if best is not None:
         (out / "plots").mkdir(exist_ok=True)
+        note_written(out / "plots" / "scan_topdown.png")
         plot_scan(
             best[1],
             best[2],
@@ -808,6 +823,7 @@ def plot_gated_skyplots(
         m = batch.valid[e]
         names = [f"{s}{int(p):02d}" for s, p in zip(batch.sys[e][m], batch.prn[e][m], strict=True)]
         tow = float(batch.tow_s[e])
+        note_written(out / "plots" / f"skyplot_{tow:.0f}.png")
         plot_skyplot(
             out / "plots" / f"skyplot_{tow:.0f}.png",
             f"GPS week {int(batch.week[e])} TOW {tow:.1f}: "
@@ -820,25 +836,45 @@ def plot_gated_skyplots(
         )
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+OBSTACLE_COLUMNS = ("e_m", "n_m", "u_m", "length_m", "width_m", "height_m", "yaw_deg")
+
+
 def read_obstacles_file(path: Path, n_epochs: int) -> list[EpochObstacles | None]:
     """Static boxes for every epoch: CSV `e_m,n_m,u_m,length_m,width_m,height_m,yaw_deg` (base
     centre in ENU relative to the antenna, yaw of the long axis counter-clockwise from east)."""
     from fgnss.gating.criteria import BoxENU
 
+    require_text(path, "an obstacles CSV")
     try:
-        rows = [ln for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+        lines = path.read_text(errors="replace").splitlines()
     except OSError as err:
         raise InputError(path, f"cannot read obstacles: {err.strerror}") from err
+    rows = [(i, ln) for i, ln in enumerate(lines, start=1) if ln.strip() and not ln.startswith("#")]
+    if rows and not any(_is_number(c) for c in rows[0][1].split(",")):
+        rows = rows[1:]  # a header row: no field is a number (later rows must be all numbers)
     boxes = []
-    for i, ln in enumerate(rows, start=1):
-        if any(c.isalpha() for c in ln):
-            continue
+    for i, ln in rows:
         try:
-            e, n, u, ln_m, w, h, yaw = (float(x) for x in ln.split(","))
+            vals = [float(x) for x in ln.split(",")]
         except ValueError as err:
             raise InputError(
-                path, f"expected e_m,n_m,u_m,length_m,width_m,height_m,yaw_deg: {ln!r}", i
+                path, f"expected numbers {','.join(OBSTACLE_COLUMNS)}: {ln[:80]!r}", i
             ) from err
+        if len(vals) != len(OBSTACLE_COLUMNS) or not all(np.isfinite(vals)):
+            raise InputError(
+                path, f"expected 7 finite numbers {','.join(OBSTACLE_COLUMNS)}: {ln[:80]!r}", i
+            )
+        e, n, u, ln_m, w, h, yaw = vals
+        if ln_m <= 0 or w <= 0 or h <= 0:
+            raise InputError(path, f"length, width and height must be > 0: {ln[:80]!r}", i)
         yr = np.radians(yaw)
         perp = np.array([-np.sin(yr), np.cos(yr)])
         side = 1.0 if float(np.dot([e, n], perp)) >= 0 else -1.0  # the antenna is on the other side

@@ -10,6 +10,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from fgnss.io.results import save_figure
+
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -62,7 +64,7 @@ def plot_error_time(
     axes[k].set_xlabel("time since start (s)")
     axes[k].grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -85,7 +87,7 @@ def plot_error_cdf(path: Path, err_3d_m: dict[str, FloatArray], title: str) -> N
         ax.legend(fontsize=8)
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -128,7 +130,7 @@ def plot_trajectory(
     if sc is not None:
         fig.colorbar(sc, ax=axes.ravel().tolist(), shrink=0.8, label="3D error (m)")
     fig.suptitle(title, fontsize=10)
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -148,5 +150,5 @@ def plot_dop(path: Path, t_s: FloatArray, dops: dict[str, FloatArray], title: st
         ax.legend(fontsize=8)
     axes[0].set_title(title, fontsize=10)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)

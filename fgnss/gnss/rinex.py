@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from fgnss.errors import RinexError
+from fgnss.errors import InputError, RinexError
 from fgnss.gnss.ephemeris import check_ephemerides
 from fgnss.gnss.ephemeris_types import (
     KEPLER_FIELDS,
@@ -29,6 +29,7 @@ from fgnss.gnss.ephemeris_types import (
     KeplerEphemerides,
     NavData,
 )
+from fgnss.gnss.files import DESCRIPTION, rinex_bytes, sniff_bytes
 from fgnss.gnss.time import (
     NS_PER_S,
     SECONDS_PER_WEEK,
@@ -192,10 +193,11 @@ def order_epochs(obs: ObsData) -> ObsData:
 
 
 def _read_lines(path: Path) -> list[str]:
+    """The file's lines, decompressed first when it is gzip, .Z, bzip2, zip or Hatanaka."""
     try:
-        data = path.read_bytes()
-    except OSError as err:
-        raise RinexError(path, f"cannot read file: {err.strerror}") from err
+        data = rinex_bytes(path)
+    except InputError as err:
+        raise RinexError(path, err.message) from err
     if not data.strip():
         raise RinexError(path, "file is empty")
     return data.decode("latin-1").splitlines()
@@ -211,9 +213,11 @@ def _float(s: str) -> float:
 def _version_line(path: Path, lines: list[str]) -> tuple[float, str, str]:
     first = lines[0]
     if "RINEX VERSION / TYPE" not in first:
-        raise RinexError(
-            path, "first line is not a 'RINEX VERSION / TYPE' record: not a RINEX file?", 1
+        kind = sniff_bytes("\n".join(lines[:200]).encode("latin-1"))
+        what = {"text": "a text file, not RINEX", "rinex": "not a RINEX file fgnss reads"}.get(
+            kind, f"it is {DESCRIPTION[kind]}"
         )
+        raise RinexError(path, f"first line is not a 'RINEX VERSION / TYPE' record: {what}", 1)
     try:
         version = float(first[:9])
     except ValueError as err:

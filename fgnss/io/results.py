@@ -15,6 +15,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss import __version__
+from fgnss.errors import OutputError
 from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation
 
 SOLUTION_COLUMNS = (
@@ -35,13 +36,35 @@ SOLUTION_COLUMNS = (
 
 @contextmanager
 def atomic_write(path: Path) -> Iterator[IO[str]]:
-    """Write `path` through a temporary file renamed on success."""
+    """Write `path` through a temporary file renamed on success. A failed write (full
+    disk, file-size limit, no permission, a name too long) is an OutputError naming the
+    file, and leaves neither the temporary file nor a half-written one."""
     tmp = path.with_name(path.name + ".part")
-    with tmp.open("w", newline="\n") as f:
-        yield f
-        f.flush()
-        os.fsync(f.fileno())
-    tmp.replace(path)
+    note_written(path)
+    try:
+        with tmp.open("w", newline="\n") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        tmp.replace(path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise OutputError(path, f"cannot write: {err.strerror or err}") from err
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def save_figure(fig: Any, path: Path) -> None:
+    """matplotlib's savefig through a temporary file, noted in the run folder's manifest."""
+    tmp = path.with_name(path.stem + ".part" + path.suffix)
+    note_written(path)
+    try:
+        fig.savefig(tmp)
+        tmp.replace(path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise OutputError(path, f"cannot write: {err.strerror or err}") from err
 
 
 def _num(v: float, fmt: str) -> str:
@@ -116,23 +139,154 @@ def write_pos(
             )
 
 
-RUN_MARKER = ".fgnss-run"
+RUN_MARKER = ".fgnss-run"  # "fgnss <version> <state> <time>", then one line per file written
+RUN_LOCK = ".fgnss-lock"  # the pid of the run writing into the folder
+RUN_INCOMPLETE = "RUN_INCOMPLETE.txt"  # present until the run has finished
+_ACTIVE: list[RunFolder] = []  # the run folders being written, innermost last
 
 
-def prepare_out_dir(out: Path, force: bool = False) -> None:
-    """Create the output folder, refusing one that holds files fgnss did not write there
-    (an earlier fgnss run in it is overwritten; `force` allows any folder)."""
-    from fgnss.errors import FgnssError
+class RunFolder:
+    """An output folder holding exactly one run.
 
-    if out.exists() and not out.is_dir():
-        raise FgnssError(f"{out}: output path exists and is not a folder")
-    if out.is_dir() and not force and not (out / RUN_MARKER).exists() and any(out.iterdir()):
-        raise FgnssError(
-            f"{out}: output folder already exists and holds files fgnss did not write; "
-            "choose a new --out or pass --force to write into it"
-        )
-    out.mkdir(parents=True, exist_ok=True)
-    (out / RUN_MARKER).write_text(f"fgnss {__version__}\n")
+    `start()` refuses a folder of someone else's files (unless `force`) and a folder another
+    live run holds (lock), removes every file the previous run into it wrote (its manifest,
+    kept line by line, so also after a kill -9), and marks the run incomplete; every file
+    written through `atomic_write`/`save_figure` below it is noted in the manifest;
+    `finish()` marks it complete (or failed) and releases the lock.
+    """
+
+    def __init__(self, out: Path, force: bool = False) -> None:
+        self.out = out
+        self.force = force
+        self.started = False
+
+    def check(self) -> None:
+        """Whether the folder may be used (no side effect)."""
+        out = self.out
+        try:
+            if out.exists() and not out.is_dir():
+                raise OutputError(out, "output path exists and is not a folder")
+            if out.is_dir():
+                self._check_lock()
+                own = (out / RUN_MARKER).exists()
+                if not self.force and not own and any(out.iterdir()):
+                    raise OutputError(
+                        out,
+                        "output folder already exists and holds files fgnss did not write; "
+                        "choose a new --out or pass --force to write into it",
+                    )
+        except OSError as err:
+            raise OutputError(out, f"cannot use as output folder: {err.strerror or err}") from err
+
+    def _check_lock(self) -> None:
+        lock = self.out / RUN_LOCK
+        if not lock.exists():
+            return
+        try:
+            pid = int(lock.read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            return  # unreadable: stale
+        if pid != os.getpid() and _alive(pid):
+            raise OutputError(self.out, f"output folder is in use by another fgnss run (pid {pid})")
+
+    def start(self) -> RunFolder:
+        self.check()
+        out = self.out
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / RUN_LOCK).write_text(f"{os.getpid()}\n")
+            self._remove_previous()
+            (out / RUN_INCOMPLETE).write_text(
+                "This fgnss run has not finished (or was cut short): the files here are partial.\n"
+            )
+            (out / RUN_MARKER).write_text(f"fgnss {__version__} running {_now()}\n")
+        except OSError as err:
+            why = err.strerror or str(err)
+            raise OutputError(out, f"cannot create the output folder: {why}") from err
+        self.started = True
+        _ACTIVE.append(self)
+        return self
+
+    def _remove_previous(self) -> None:
+        marker = self.out / RUN_MARKER
+        if not marker.exists():
+            return
+        names = marker.read_text(errors="replace").splitlines()[1:]
+        root = self.out.resolve()
+        for name in names:
+            p = (self.out / name).resolve()
+            if root in p.parents and p.is_file():  # never outside the folder
+                p.unlink()
+        for d in sorted({(self.out / n).parent for n in names}, key=lambda x: -len(x.parts)):
+            if d != self.out and d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
+
+    def note(self, path: Path) -> None:
+        try:
+            rel = path.resolve().relative_to(self.out.resolve())
+        except ValueError:
+            return
+        with (self.out / RUN_MARKER).open("a") as f:
+            f.write(f"{rel.as_posix()}\n")
+            f.flush()
+
+    def __enter__(self) -> RunFolder:
+        return self
+
+    def __exit__(
+        self, kind: type[BaseException] | None, err: BaseException | None, tb: Any
+    ) -> None:
+        if kind is None:
+            self.finish(True)
+        else:
+            self.finish(False, "interrupted" if kind is KeyboardInterrupt else str(err))
+
+    def finish(self, ok: bool, why: str = "") -> None:
+        if not self.started:
+            return
+        self.started = False
+        if self in _ACTIVE:
+            _ACTIVE.remove(self)
+        try:
+            marker = self.out / RUN_MARKER
+            lines = marker.read_text().splitlines() if marker.exists() else [""]
+            state = "complete" if ok else f"failed: {why}"[:200]
+            lines[0] = f"fgnss {__version__} {state} {_now()}"
+            marker.write_text("\n".join(dict.fromkeys(lines)) + "\n")
+            if ok:
+                (self.out / RUN_INCOMPLETE).unlink(missing_ok=True)
+            (self.out / RUN_LOCK).unlink(missing_ok=True)
+        except OSError:
+            pass  # the run's own error is the one to report
+
+
+def note_written(path: Path) -> None:
+    """Record `path` in the manifest of the innermost run folder that contains it."""
+    for rf in reversed(_ACTIVE):
+        if rf.out.resolve() in path.resolve().parents:
+            rf.note(path)
+            return
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _now() -> str:
+    import datetime as dt
+
+    return dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def prepare_out_dir(out: Path, force: bool = False) -> RunFolder:
+    """Start a run in `out` (see RunFolder); call `.finish()` when the run ends."""
+    return RunFolder(out, force).start()
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:

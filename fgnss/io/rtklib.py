@@ -10,6 +10,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.errors import InputError
+from fgnss.gnss.files import require_text
 from fgnss.gnss.frames import geodetic_to_ecef
 from fgnss.gnss.time import from_week_tow
 
@@ -25,8 +26,9 @@ class RtklibPos:
 def read_rtklib_pos(path: str | Path) -> RtklibPos:
     """Read an RTKLIB .pos file in `week tow` time format (ECEF or lat/lon/height)."""
     p = Path(path)
+    require_text(p, "an RTKLIB .pos file")
     try:
-        lines = p.read_text().splitlines()
+        lines = p.read_text(errors="replace").splitlines()
     except OSError as err:
         raise InputError(p, f"cannot read: {err.strerror}") from err
     ecef = any("x-ecef" in ln for ln in lines if ln.startswith("%"))

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from fgnss.errors import TruthError
+from fgnss.errors import InputError, TruthError
+from fgnss.gnss.files import require_text
 from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.time import NS_PER_S, SECONDS_PER_WEEK, from_week_tow
 
@@ -120,6 +121,10 @@ def parse_triplet(text: str, what: str) -> tuple[float, ...]:
 def read_truth(path: str | Path) -> Truth:
     """Read a truth file in one of the accepted layouts (detected from its content)."""
     p = Path(path)
+    try:
+        require_text(p, "a truth file")
+    except InputError as err:
+        raise TruthError(p, err.message) from err
     try:
         text = p.read_text(errors="replace")
     except OSError as err:

@@ -21,7 +21,7 @@ from fgnss.gnss.ephemeris_types import KeplerEphemerides
 from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.rinex import read_navs
 from fgnss.gnss.time import datetime_to_ns, gpst_to_unix_ns, leap_seconds_at_gpst_ns, week_tow
-from fgnss.io.results import atomic_write
+from fgnss.io.results import atomic_write, note_written
 from fgnss.io.rinex_write import ObsRecord, write_nav, write_obs
 from fgnss.io.rosbag import BagWriter, imu_msg, pointcloud2_msg, rpy_to_quat
 from fgnss.sim.constellation import IONO_BDS, IONO_GPS, synthetic_constellation
@@ -113,6 +113,7 @@ def simulate(
         fh.writelines(labels_rows)
 
     # bag: scans and IMU interleaved in time
+    note_written(out / "drive.bag")
     bag_tmp = out / "drive.bag.part"
     bw = BagWriter(bag_tmp)
     yaw_street = scene.street_yaw_rad()

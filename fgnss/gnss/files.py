@@ -1,0 +1,115 @@
+"""What an input file is, by its first bytes (never by its name), and its RINEX text with any
+compression undone: gzip (.gz), Unix compress (.Z), bzip2, zip and Hatanaka (.crx, .##d),
+the last two through the `hatanaka` package."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fgnss.errors import InputError
+
+HEAD_BYTES = 65536
+COMPRESSED = {
+    b"\x1f\x8b": "gzip",
+    b"\x1f\x9d": "compress",  # Unix compress (.Z)
+    b"BZh": "bzip2",
+    b"PK\x03\x04": "zip",
+}
+DESCRIPTION = {
+    "missing": "no such file",
+    "folder": "a folder, not a file",
+    "empty": "file is empty",
+    "zeros": "all zero bytes (a file never written?)",
+    "gzip": "gzip-compressed",
+    "compress": "Unix-compress (.Z) compressed",
+    "bzip2": "bzip2-compressed",
+    "zip": "a zip archive",
+    "hatanaka": "Hatanaka-compressed RINEX (CRX)",
+    "rinex_obs": "RINEX observations",
+    "rinex_nav": "RINEX navigation data",
+    "rinex": "a RINEX file",
+    "ubx": "a u-blox UBX log",
+    "nmea": "an NMEA log (positions only, no raw measurements)",
+    "text": "a text file",
+    "binary": "a binary file",
+}
+
+
+def sniff(path: Path) -> str:
+    """The kind of the file at `path` (a key of DESCRIPTION)."""
+    if not path.exists():
+        return "missing"
+    if path.is_dir():
+        return "folder"
+    try:
+        with path.open("rb") as f:
+            head = f.read(HEAD_BYTES)
+    except OSError as err:
+        raise InputError(path, f"cannot read: {err.strerror}") from err
+    return sniff_bytes(head)
+
+
+def sniff_bytes(head: bytes) -> str:
+    """The kind of a file from its first bytes."""
+    if not head or not head.strip(b" \t\r\n"):
+        return "empty"
+    if not head.strip(b"\x00"):
+        return "zeros"
+    for magic, kind in COMPRESSED.items():
+        if head.startswith(magic):
+            return kind
+    first = head.split(b"\n", 1)[0]
+    if b"COMPACT RINEX" in first[:80] or b"CRINEX VERS" in first:
+        return "hatanaka"
+    if b"RINEX VERSION" in first[60:]:
+        t = first[20:21]
+        return "rinex_obs" if t == b"O" else "rinex_nav" if t in b"NGHBCELJ" else "rinex"
+    if b"\xb5\x62" in head:
+        return "ubx"
+    text = head.replace(b"\r", b"")
+    lines = [ln for ln in text.split(b"\n") if ln.strip()]
+    if lines and sum(ln.startswith(b"$") for ln in lines) >= 0.8 * len(lines):
+        return "nmea"
+    bad = sum(1 for b in head if b < 9 or 13 < b < 32)
+    return "binary" if bad > len(head) // 100 else "text"
+
+
+def describe(path: Path) -> str:
+    return DESCRIPTION[sniff(path)]
+
+
+def rinex_bytes(path: Path) -> bytes:
+    """The plain RINEX bytes of `path`, decompressed (gzip, .Z, bzip2, zip, Hatanaka) as
+    needed; a file that is none of these is returned as it is."""
+    kind = sniff(path)
+    if kind in ("missing", "folder", "empty", "zeros"):
+        raise InputError(path, DESCRIPTION[kind])
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise InputError(path, f"cannot read file: {err.strerror}") from err
+    if kind not in COMPRESSED.values() and kind != "hatanaka":
+        return data
+    import hatanaka
+
+    try:
+        out = hatanaka.decompress(data)
+    except Exception as err:  # the package raises ValueError, HatanakaException, OSError ...
+        raise InputError(path, f"{DESCRIPTION[kind]}, but it does not decompress: {err}") from err
+    inner = sniff_bytes(out[:HEAD_BYTES])
+    if inner == "hatanaka":  # e.g. a gzip of a CRX the first pass only unzipped
+        try:
+            out = hatanaka.decompress(out)
+        except Exception as err:
+            raise InputError(path, f"Hatanaka decompression failed: {err}") from err
+    return out
+
+
+def require_text(path: Path, what: str) -> None:
+    """Refuse, naming what the file is, anything but a text file (CSV, .pos, YAML)."""
+    kind = sniff(path)
+    if kind in ("text", "nmea"):
+        return
+    if kind == "missing":
+        raise InputError(path, f"{what} not found")
+    raise InputError(path, f"{DESCRIPTION[kind]}, not {what}")
