@@ -19,7 +19,14 @@ import numpy.typing as npt
 from fgnss.errors import InputError
 from fgnss.gnss.time import NS_PER_S, from_week_tow, unix_to_gpst_ns
 from fgnss.io.pcd import iter_pcd_folder, read_pcd
-from fgnss.io.rosbag import bag_topics, iter_messages, pointcloud2_to_array, quat_to_rpy
+from fgnss.io.rosbag import (
+    ATTITUDE_TYPES,
+    CLOUD_TYPES,
+    bag_topics,
+    iter_messages,
+    pointcloud2_to_array,
+    quat_to_rpy,
+)
 from fgnss.io.sources import YawSeries, interp_angle, read_yaw_csv
 from fgnss.io.truth import Truth, read_truth
 
@@ -100,10 +107,21 @@ class BagDrive:
         if not self.bag.exists():
             raise InputError(self.bag, "bag not found")
         have = bag_topics(self.bag)
-        for t in [self.lidar_topic] + ([self.imu_topic] if self.imu_topic else []):
+        listing = ", ".join(f"{k} ({v})" for k, v in sorted(have.items()))
+        want: list[tuple[str, tuple[str, ...], str]] = [
+            (self.lidar_topic, CLOUD_TYPES, "a LiDAR point cloud")
+        ]
+        if self.imu_topic:
+            want.append((self.imu_topic, ATTITUDE_TYPES, "an attitude (IMU or odometry)"))
+        for t, types, what in want:
             if t not in have:
-                listing = ", ".join(f"{k} ({v})" for k, v in sorted(have.items()))
                 raise InputError(self.bag, f"topic {t} not in the bag; it has: {listing}")
+            if have[t] not in types:
+                raise InputError(
+                    self.bag,
+                    f"topic {t} carries {have[t]}, not {what} ({' or '.join(types)}); "
+                    f"the bag has: {listing}",
+                )
 
     def _t(self, stamp_utc_ns: int) -> int:
         return unix_to_gpst_ns(stamp_utc_ns) + round(self.time_offset_s * NS_PER_S)
@@ -228,6 +246,8 @@ class PairingStats:
     scans_seen: int = 0
     max_dt_s: float = 0.0
     dts_s: list[float] = field(default_factory=list)
+    bad_scans: int = 0  # scans that could not be decoded (status bad_scan)
+    first_bad: str = ""
 
 
 def iter_frames(
@@ -265,10 +285,18 @@ def iter_frames(
             st.max_dt_s = max(st.max_dt_s, dt)
         if not np.isnan(yaw[e]):
             st.with_attitude += 1
+        scan = None
+        if best is not None and load:
+            try:
+                scan = best[1]()
+            except InputError as err:  # one bad scan never aborts a drive
+                st.bad_scans += 1
+                st.first_bad = st.first_bad or str(err)
+                status = ("bad_scan," + status).rstrip(",")
         yield Frame(
             e,
             t,
-            best[1]() if (best is not None and load) else None,
+            scan,
             None if best is None else best[0],
             float(roll[e]),
             float(pitch[e]),

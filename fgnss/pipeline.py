@@ -789,6 +789,12 @@ def write_frames_and_detections(
                 f"{week},{tow:.3f},{dt},{np.degrees(fr.roll_rad):.3f},{np.degrees(fr.pitch_rad):.3f},"
                 f"{np.degrees(fr.yaw_rad):.3f},{n_veh},{res.status}\n"
             )
+    if stats.bad_scans:
+        log.warning(
+            "%d LiDAR scan(s) could not be decoded (status bad_scan; first: %s)",
+            stats.bad_scans,
+            stats.first_bad,
+        )
     if best is not None:
         (out / "plots").mkdir(exist_ok=True)
         note_written(out / "plots" / "scan_topdown.png")

@@ -60,8 +60,13 @@ def read_pcd(path: str | Path, fields: tuple[str, ...] = CLOUD_FIELDS) -> npt.ND
         n = int(header.get("POINTS", [0])[0]) or int(header["WIDTH"][0]) * int(
             header.get("HEIGHT", ["1"])[0]
         )
+        dims = [int(header[k][0]) for k in ("WIDTH", "HEIGHT", "POINTS") if k in header]
     except (KeyError, ValueError, IndexError) as err:
         raise InputError(p, f"incomplete PCD header ({err})", line_no) from err
+    if any(d < 0 for d in dims) or n < 0 or any(c < 1 for c in counts) or any(z < 1 for z in sizes):
+        raise InputError(
+            p, "negative or zero WIDTH, HEIGHT, POINTS, SIZE or COUNT in the header", line_no
+        )
     if not (len(names) == len(sizes) == len(types) == len(counts)):
         raise InputError(p, "FIELDS, SIZE, TYPE and COUNT have different lengths", line_no)
     fmt = []

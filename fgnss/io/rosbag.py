@@ -7,6 +7,7 @@ over points.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,8 @@ from rosbags.typesys import Stores, get_typestore
 
 from fgnss.errors import InputError
 
+log = logging.getLogger(__name__)
+
 FloatArray = npt.NDArray[np.float64]
 
 # sensor_msgs/PointField datatypes -> numpy type characters
@@ -31,6 +34,8 @@ CLOUD_DTYPE = np.dtype(
 )
 
 TYPESTORE = get_typestore(Stores.ROS1_NOETIC)
+CLOUD_TYPES = ("sensor_msgs/msg/PointCloud2",)
+ATTITUDE_TYPES = ("sensor_msgs/msg/Imu", "nav_msgs/msg/Odometry")
 
 
 def _stamp(t_ns: int) -> Any:
@@ -75,10 +80,31 @@ def pointcloud2_to_array(msg: Any, fields: tuple[str, ...] = CLOUD_FIELDS) -> np
     """
     endian = ">" if msg.is_bigendian else "<"
     names, formats, offsets = [], [], []
+    have = [f.name for f in msg.fields]
+    if not {"x", "y", "z"} <= set(have):
+        raise InputError(None, f"PointCloud2 without x/y/z fields (it has: {', '.join(have)})")
+    n_bytes = len(msg.data)
+    row = msg.width * msg.point_step
+    if msg.height > 1 and msg.row_step < row:
+        raise InputError(None, f"PointCloud2 row_step {msg.row_step} < width x point_step {row}")
+    need = (msg.height - 1) * max(msg.row_step, row) + row if msg.height else 0
+    if need > n_bytes:
+        raise InputError(
+            None,
+            f"PointCloud2 of {msg.width} x {msg.height} points of {msg.point_step} bytes "
+            f"(row_step {msg.row_step}) needs {need} bytes; its data has {n_bytes}",
+        )
     for f in msg.fields:
         if f.datatype not in _PF_TYPES:
             raise InputError(
                 None, f"PointCloud2 field {f.name!r} has unknown datatype {f.datatype}"
+            )
+        size = np.dtype(_PF_TYPES[f.datatype]).itemsize * max(int(f.count), 1)
+        if f.offset + size > msg.point_step:
+            raise InputError(
+                None,
+                f"PointCloud2 field {f.name!r} at offset {f.offset} runs past the point "
+                f"step of {msg.point_step} bytes",
             )
         names.append(f.name)
         formats.append(
@@ -179,12 +205,66 @@ def iter_messages(path: str | Path, topics: list[str]) -> Iterator[BagMessage]:
             listing = ", ".join(f"{t} ({have[t].msgtype})" for t in sorted(have))
             raise InputError(p, f"topic {missing[0]} not in the bag; it has: {listing}")
         conns = [have[t] for t in topics]
-        for conn, _t, raw in reader.messages(connections=conns):
-            msg: Any = reader.deserialize(raw, conn.msgtype)
-            st = msg.header.stamp
-            yield BagMessage(conn.topic, int(st.sec) * 1_000_000_000 + int(st.nanosec), msg)
+        damaged, first = 0, ""
+        start: int | None = None
+        last_t: int | None = None
+        while True:
+            try:
+                for conn, t, raw in reader.messages(connections=conns, start=start):
+                    last_t = t
+                    try:
+                        msg: Any = reader.deserialize(raw, conn.msgtype)
+                        st = msg.header.stamp
+                    except Exception as err:  # a damaged message: counted, skipped
+                        damaged += 1
+                        first = first or f"{conn.topic} at {t} ns: {err}"
+                        continue
+                    yield BagMessage(conn.topic, int(st.sec) * 1_000_000_000 + int(st.nanosec), msg)
+                break
+            except InputError:
+                raise
+            except Exception as err:  # a damaged record or chunk: skip past it
+                nxt = _next_entry_time(reader, conns, last_t)
+                if nxt is None:
+                    if damaged == 0 and last_t is None:
+                        raise InputError(p, f"damaged bag, no message readable: {err}") from err
+                    break
+                n_skip = _entries_at(reader, conns, nxt)
+                damaged += max(n_skip, 1)
+                first = first or f"record at {nxt} ns: {err}"
+                start, last_t = nxt + 1, nxt
+        if damaged:
+            log.warning(
+                "%s: %d damaged message(s) of %s skipped (first: %s)",
+                p,
+                damaged,
+                ", ".join(topics),
+                first,
+            )
     finally:
         reader.close()
+
+
+def _index_times(reader: Any, conns: list[Any]) -> npt.NDArray[np.int64] | None:
+    """The index times of `conns`' messages (ROS1 bags), sorted; None when not known."""
+    if len(reader.readers) != 1 or not hasattr(reader.readers[0], "indexes"):
+        return None
+    idx = reader.readers[0].indexes
+    times = [e.time for c in conns for e in idx.get(c.id, [])]
+    return np.sort(np.array(times, dtype=np.int64))
+
+
+def _next_entry_time(reader: Any, conns: list[Any], after: int | None) -> int | None:
+    times = _index_times(reader, conns)
+    if times is None:
+        return None
+    later = times[times > after] if after is not None else times
+    return int(later[0]) if later.size else None
+
+
+def _entries_at(reader: Any, conns: list[Any], t: int) -> int:
+    times = _index_times(reader, conns)
+    return 0 if times is None else int(np.sum(times == t))
 
 
 def quat_to_rpy(
