@@ -10,10 +10,10 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from conftest import sim_solve_args
 from rosbags.highlevel import AnyReader
 from typer.testing import CliRunner
 
-from conftest import sim_solve_args
 from fgnss.cli import app
 from fgnss.errors import InputError
 from fgnss.io.pcd import read_pcd
