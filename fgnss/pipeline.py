@@ -41,6 +41,7 @@ from fgnss.graph.engine import (
 )
 from fgnss.graph.epoch import solve_epoch_graphs
 from fgnss.io.results import (
+    PosHeader,
     atomic_write,
     note_written,
     prepare_out_dir,
@@ -372,6 +373,7 @@ def write_method(
     inputs: list[str],
     exports: list[str] | None = None,
     origin_llh: npt.NDArray[np.float64] | None = None,
+    pos_header: PosHeader | None = None,
 ) -> None:
     """<method>.csv and .pos, and the configured exports (KML, GeoJSON, TUM about
     `origin_llh`)."""
@@ -398,6 +400,8 @@ def write_method(
         s.n_sats,
         name,
         inputs,
+        s.status,
+        pos_header,
     )
     exports = exports or []
     if "kml" in exports:
@@ -488,7 +492,9 @@ def run_solve(
             fixed = is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0])
             if origin is None and np.any(fixed):
                 origin = ecef_to_geodetic(r.sol.x_ecef_m[fixed][0])
-            write_method(out, batch, r, inputs, list(cfg.output.exports), origin)
+            write_method(
+                out, batch, r, inputs, list(cfg.output.exports), origin, pos_header(cfg, r.name)
+            )
 
         if drive is not None:
             timings["frames_with_scan"], obstacles = write_frames_and_detections(
@@ -556,6 +562,17 @@ def _span_text(t_ns: npt.NDArray[np.int64]) -> str:
 
     w, tow = week_tow(np.array([t_ns.min(), t_ns.max()]))
     return f"GPS week {int(w[0])} TOW {tow[0]:.0f} to week {int(w[1])} TOW {tow[1]:.0f}"
+
+
+def pos_header(cfg: Config, method: str) -> PosHeader:
+    """The RTKLIB .pos header of a method: its elevation mask and the model's options."""
+    mask = None if method == "ls" else cfg.gnss.elevation_mask_deg
+    return PosHeader(
+        elevation_mask_deg=mask,
+        iono="Broadcast" if cfg.gnss.iono == "klobuchar" else "OFF",
+        tropo="Saastamoinen" if cfg.gnss.tropo == "saastamoinen" else "OFF",
+        systems=tuple(cfg.gnss.systems),
+    )
 
 
 def run_record(batch: EpochBatch, nav: NavData, inputs: list[str | Path]) -> dict[str, Any]:

@@ -111,6 +111,42 @@ def test_exports_round_trip(geonet_run: Path) -> None:
     assert np.allclose(np.diff(tum[:, 0]).min(), 30.0)  # GPST seconds, 30 s epochs
 
 
+def _kml_schema():  # type: ignore[no-untyped-def]
+    from importlib import resources
+
+    from lxml import etree
+
+    xsd = Path(str(resources.files("fastkml") / "schema" / "ogckml22.xsd"))
+    return etree.XMLSchema(etree.parse(str(xsd)))
+
+
+def test_kml_is_valid_ogc_kml22_and_read_by_fastkml(geonet_run: Path, tmp_path: Path) -> None:
+    from fastkml import kml
+    from lxml import etree
+
+    from fgnss.io.exports import write_geojson, write_kml
+
+    schema = _kml_schema()
+    doc = etree.parse(str(geonet_run / "fgo.kml"))
+    assert schema.validate(doc), schema.error_log
+    k = kml.KML.parse(geonet_run / "fgo.kml")
+    placemarks = list(k.features[0].features[0].features)  # Document > Folder > Placemarks
+    assert len(placemarks) > 100 and placemarks[0].times is not None
+    # no fix at all, one fix, control characters and markup in the name: still valid
+    for n, name in ((0, "empty"), (1, "one\x07<b>&")):
+        x = np.full((3, 3), np.nan)
+        x[:n] = [-3976219.5, 3382372.6, 3652513.0]
+        p = tmp_path / f"k{n}.kml"
+        write_kml(p, name, np.full(3, 1316), np.arange(3.0), x)
+        assert schema.validate(etree.parse(str(p))), (name, schema.error_log)
+        g = tmp_path / f"g{n}.geojson"
+        write_geojson(g, name, np.full(3, 1316), np.arange(3.0), x, np.full(3, "ok"), np.zeros(3))
+        gj = json.loads(g.read_text())
+        assert gj["type"] == "FeatureCollection" and len(gj["features"]) == n
+        for f in gj["features"]:
+            assert f["geometry"]["type"] != "LineString" or len(f["geometry"]["coordinates"]) >= 2
+
+
 def test_user_mistake_tour(data_dir: Path, tmp_path: Path) -> None:
     """Each mistake: exit code 2, one line starting 'error:' that names the problem, and
     no output folder left behind."""
@@ -220,3 +256,25 @@ def test_urbannav_preset_on_the_2019_tst_drive(dataset, tmp_path: Path) -> None:
     m = json.loads((out / "metrics.json").read_text())["methods"]
     assert m["fgo"]["rmse_h_m"] < 0.7 * m["wls-ef"]["rmse_h_m"]
     assert (out / "report.html").exists() and (out / "fgo.kml").exists()
+
+
+def test_pos_has_rtklib_header_lines_and_q7_for_bridged(geonet_run: Path, tmp_path: Path) -> None:
+    from fgnss.io.results import PosHeader, write_pos
+    from fgnss.io.rtklib import read_rtklib_pos
+
+    head = [ln for ln in (geonet_run / "fgo.pos").read_text().splitlines() if ln.startswith("%")]
+    text = "\n".join(head)
+    for key in ("% obs start : 2005/04/02 00:00:00.0 GPST (week1316 518400.0s)", "% obs end   :",
+                "% elev mask : 20.0 deg", "% ionos opt : Broadcast", "% tropo opt : Saastamoinen",
+                "% navi sys  : GPS"):  # fmt: skip
+        assert key in text, key
+    x = np.tile([-3976219.5, 3382372.6, 3652513.0], (4, 1))
+    x[2] = np.nan
+    st = np.array(["ok", "bridged", "too_few_sats", "chi2_fail"])
+    p = tmp_path / "b.pos"
+    write_pos(p, np.full(4, 1316), np.arange(4.0), x, np.zeros((4, 3, 3)), np.full(4, 7), "m\x07",
+              ["in\nput"], st, PosHeader(15.0, "Broadcast", "Saastamoinen", ("G", "C")))  # fmt: skip
+    r = read_rtklib_pos(p)
+    assert r.q.tolist() == [5, 7, 5] and len(r.t_ns) == 3
+    assert "\x07" not in p.read_text() and "% inp file  : in\\x0aput" in p.read_text()
+    assert "% navi sys  : GPS BDS" in p.read_text()

@@ -12,7 +12,7 @@ import numpy.typing as npt
 
 from fgnss.gnss.frames import ecef_to_enu, ecef_to_geodetic
 from fgnss.gnss.time import from_week_tow, gpst_to_utc_ns, ns_to_datetime
-from fgnss.io.results import atomic_write
+from fgnss.io.results import atomic_write, printable
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -50,7 +50,7 @@ def write_kml(
     llh = _llh(x_ecef_m)
     wk, tw = np.asarray(week), np.asarray(tow_s)
     coords = " ".join(f"{p[1]:.9f},{p[0]:.9f},{p[2]:.3f}" for p in llh[good])
-    nm = escape(name)
+    nm = escape(printable(name))
     with atomic_write(path) as f:
         f.write('<?xml version="1.0" encoding="UTF-8"?>\n')
         f.write('<kml xmlns="http://www.opengis.net/kml/2.2"><Document>\n')
@@ -62,18 +62,21 @@ def write_kml(
             "http://maps.google.com/mapfiles/kml/shapes/shaded_dot.png</href></Icon></IconStyle>"
             "<LabelStyle><scale>0</scale></LabelStyle></Style>\n"
         )
-        f.write(
-            f"<Placemark><name>{nm} track</name><styleUrl>#track</styleUrl><LineString>"
-            f"<tessellate>1</tessellate><altitudeMode>clampToGround</altitudeMode>"
-            f"<coordinates>{coords}</coordinates></LineString></Placemark>\n"
-        )
+        if good.sum() >= 2:  # a LineString needs two positions
+            f.write(
+                f"<Placemark><name>{nm} track</name><styleUrl>#track</styleUrl><LineString>"
+                f"<tessellate>1</tessellate><altitudeMode>clampToGround</altitudeMode>"
+                f"<coordinates>{coords}</coordinates></LineString></Placemark>\n"
+            )
         f.write(f"<Folder><name>{nm} fixes</name>\n")
         for i in np.flatnonzero(good):
             p = llh[i]
             f.write(
-                f"<Placemark><name>{tw[i]:.1f}</name><styleUrl>#fix</styleUrl><TimeStamp><when>"
-                f"{_utc_iso(int(wk[i]), float(tw[i]))}</when></TimeStamp><Point><coordinates>"
-                f"{p[1]:.9f},{p[0]:.9f},{p[2]:.3f}</coordinates></Point></Placemark>\n"
+                # OGC KML 2.2 order: name, TimeStamp, styleUrl, geometry
+                f"<Placemark><name>{tw[i]:.1f}</name><TimeStamp><when>"
+                f"{_utc_iso(int(wk[i]), float(tw[i]))}</when></TimeStamp><styleUrl>#fix</styleUrl>"
+                f"<Point><coordinates>{p[1]:.9f},{p[0]:.9f},{p[2]:.3f}</coordinates></Point>"
+                "</Placemark>\n"
             )
         f.write("</Folder></Document></kml>\n")
 
@@ -93,18 +96,15 @@ def write_geojson(
     good = _good(x_ecef_m)
     llh = _llh(x_ecef_m)
     wk, tw, st, ns = (np.asarray(a) for a in (week, tow_s, status, n_sats))
-    feats: list[dict[str, object]] = [
-        {
-            "type": "Feature",
-            "properties": {"name": name, "kind": "track"},
-            "geometry": {
-                "type": "LineString",
-                "coordinates": [
-                    [round(p[1], 9), round(p[0], 9), round(p[2], 3)] for p in llh[good]
-                ],
-            },
-        }
-    ]
+    feats: list[dict[str, object]] = []
+    if good.sum() >= 2:  # RFC 7946: a LineString has two or more positions
+        feats.append(
+            {
+                "type": "Feature",
+                "properties": {"name": name, "kind": "track"},
+                "geometry": {"type": "LineString", "coordinates": [_lonlath(p) for p in llh[good]]},
+            }
+        )
     for i in np.flatnonzero(good):
         props: dict[str, object] = {
             "gps_week": int(wk[i]),

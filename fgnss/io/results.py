@@ -8,6 +8,7 @@ import json
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
@@ -17,6 +18,7 @@ import numpy.typing as npt
 from fgnss import __version__
 from fgnss.errors import OutputError
 from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation
+from fgnss.gnss.time import from_week_tow, ns_to_datetime
 
 SOLUTION_COLUMNS = (
     "gps_week",
@@ -32,6 +34,12 @@ SOLUTION_COLUMNS = (
     "hdop",
     "status",
 )
+
+
+def printable(text: str) -> str:
+    """`text` with control characters written as visible escapes (\\x07): safe in file
+    headers, XML and one-line messages."""
+    return "".join(c if c >= " " or c == "\t" else f"\\x{ord(c):02x}" for c in str(text))
 
 
 @contextmanager
@@ -96,6 +104,27 @@ def write_solution_csv(
             )
 
 
+@dataclass
+class PosHeader:
+    """What RTKLIB's .pos header says about the run (RTKPLOT and scripts read it)."""
+
+    elevation_mask_deg: float | None = None
+    iono: str = ""  # "Broadcast" | "OFF"
+    tropo: str = ""  # "Saastamoinen" | "OFF"
+    systems: tuple[str, ...] = ()  # RINEX letters
+
+
+_NAVSYS = {"G": "GPS", "R": "GLONASS", "E": "Galileo", "J": "QZSS", "C": "BDS"}
+
+
+def _rtk_time(week: int, tow_s: float) -> str:
+    t = int(from_week_tow(np.array([week]), np.array([tow_s]))[0])
+    d = ns_to_datetime(t)
+    return (
+        f"{d:%Y/%m/%d %H:%M:}{d.second + d.microsecond * 1e-6:04.1f} GPST (week{week} {tow_s:.1f}s)"
+    )
+
+
 def write_pos(
     path: Path,
     week: npt.ArrayLike,
@@ -105,26 +134,47 @@ def write_pos(
     n_sats: npt.ArrayLike,
     method: str,
     inputs: list[str],
+    status: npt.ArrayLike | None = None,
+    header: PosHeader | None = None,
 ) -> None:
-    """RTKLIB .pos (lat/lon/height, GPST week/TOW, Q=5 single) of the solved epochs."""
+    """RTKLIB .pos (lat/lon/height, GPST week/TOW) of the epochs with coordinates: Q = 5
+    (single) for fixes, 7 (dead reckoning) for epochs the motion model bridged; RTKLIB's
+    header lines (inputs, obs start/end, elevation mask, ionosphere/troposphere options,
+    navigation systems)."""
     good = np.all(np.isfinite(x_ecef_m), axis=1)
     llh = ecef_to_geodetic(np.where(good[:, None], x_ecef_m, 0.0))
     rot = enu_rotation(llh[:, 0], llh[:, 1])
     cov = np.where(np.isfinite(cov_ecef_m2), cov_ecef_m2, 0.0)
     q = np.einsum("nij,njk,nlk->nil", rot, cov, rot)  # ENU covariance
+    wk, tw, ns = np.asarray(week), np.asarray(tow_s), np.asarray(n_sats)
+    st = np.full(len(wk), "ok") if status is None else np.asarray(status)
+    quality = np.where(st == "bridged", 7, 5)
+    h = header or PosHeader()
     with atomic_write(path) as f:
-        f.write(f"% program   : fgnss {__version__} ({method})\n")
+        f.write(f"% program   : fgnss {__version__} ({printable(method)})\n")
         for p in inputs:
-            f.write(f"% inp file  : {p}\n")
+            f.write(f"% inp file  : {printable(p)}\n")
+        if len(wk):
+            f.write(f"% obs start : {_rtk_time(int(wk[0]), float(tw[0]))}\n")
+            f.write(f"% obs end   : {_rtk_time(int(wk[-1]), float(tw[-1]))}\n")
+        f.write("% pos mode  : Single\n")
+        if h.elevation_mask_deg is not None:
+            f.write(f"% elev mask : {h.elevation_mask_deg:.1f} deg\n")
+        if h.iono:
+            f.write(f"% ionos opt : {h.iono}\n")
+        if h.tropo:
+            f.write(f"% tropo opt : {h.tropo}\n")
+        f.write("% ephemeris : Broadcast\n")
+        if h.systems:
+            f.write(f"% navi sys  : {' '.join(_NAVSYS[s] for s in 'GRECJ' if s in h.systems)}\n")
         f.write(
-            "% pos mode  : Single\n% (lat/lon/height=WGS84/ellipsoidal,Q=1:fix,2:float,"
-            "3:sbas,4:dgps,5:single,6:ppp,ns=# of satellites)\n"
+            "%\n% (lat/lon/height=WGS84/ellipsoidal,Q=1:fix,2:float,3:sbas,4:dgps,5:single,"
+            "6:ppp,7:dr,ns=# of satellites)\n"
         )
         f.write(
             "%  GPST                  latitude(deg) longitude(deg)  height(m)   Q  ns   "
             "sdn(m)   sde(m)   sdu(m)  sdne(m)  sdeu(m)  sdun(m) age(s)  ratio\n"
         )
-        wk, tw, ns = np.asarray(week), np.asarray(tow_s), np.asarray(n_sats)
         for i in np.flatnonzero(good):
             qi = q[i]
             sd = np.sqrt(np.maximum(np.diag(qi), 0.0))
@@ -134,7 +184,8 @@ def write_pos(
 
             f.write(
                 f"{int(wk[i]):4d} {tw[i]:11.3f}   {llh[i, 0]:14.9f} {llh[i, 1]:14.9f} "
-                f"{llh[i, 2]:10.4f}   5 {int(ns[i]):3d} {sd[1]:8.4f} {sd[0]:8.4f} {sd[2]:8.4f} "
+                f"{llh[i, 2]:10.4f}   {quality[i]} {int(ns[i]):3d} "
+                f"{sd[1]:8.4f} {sd[0]:8.4f} {sd[2]:8.4f} "
                 f"{sgn(qi[1, 0]):8.4f} {sgn(qi[0, 2]):8.4f} {sgn(qi[2, 1]):8.4f}   0.00    0.0\n"
             )
 
