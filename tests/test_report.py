@@ -272,8 +272,9 @@ def test_pos_has_rtklib_header_lines_and_q7_for_bridged(geonet_run: Path, tmp_pa
     x[2] = np.nan
     st = np.array(["ok", "bridged", "too_few_sats", "chi2_fail"])
     p = tmp_path / "b.pos"
-    write_pos(p, np.full(4, 1316), np.arange(4.0), x, np.zeros((4, 3, 3)), np.full(4, 7), "m\x07",
-              ["in\nput"], st, PosHeader(15.0, "Broadcast", "Saastamoinen", ("G", "C")))  # fmt: skip
+    h = PosHeader(15.0, "Broadcast", "Saastamoinen", ("G", "C"))
+    wk, tow, cov = np.full(4, 1316), np.arange(4.0), np.zeros((4, 3, 3))
+    write_pos(p, wk, tow, x, cov, np.full(4, 7), "m\x07", ["in\nput"], st, h)
     r = read_rtklib_pos(p)
     assert r.q.tolist() == [5, 7, 5] and len(r.t_ns) == 3
     assert "\x07" not in p.read_text() and "% inp file  : in\\x0aput" in p.read_text()
