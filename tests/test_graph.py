@@ -315,7 +315,9 @@ def test_marginal_covariances_equal_the_dense_inverse(dataset) -> None:  # type:
     cfg, b = _geonet(dataset)
     opts = epoch_methods(cfg)[GRAPH_REF]
     ref = solve_epochs(b, cfg.gnss, cfg.solver, opts)
-    sol = solve_batch(b, cfg, ["fgo"])["fgo"].sol
+    res = solve_batch(b, cfg, ["fgo"])["fgo"]
+    assert res.graph is not None
+    sol = res.graph  # the graph's own marginals (the solution scales them, see below)
     # the same graph, by hand, and its dense information matrix
     inputs = drive_inputs(b, cfg, opts, ref)
     builder = DriveGraphBuilder(cfg, len(b.clock_systems))
@@ -340,3 +342,35 @@ def test_marginal_covariances_equal_the_dense_inverse(dataset) -> None:  # type:
         o = offs[keys.index(key_pose(k))] + 3  # the pose tangent's translation (no yaw: R = I)
         dense = r @ cov[o : o + 3, o : o + 3] @ r.T
         assert np.max(np.abs(dense - sol.cov_ecef_m2[k])) <= 1e-6 * np.max(np.abs(dense))
+    # the reported covariance: the marginal times the epoch's a-posteriori variance factor >= 1
+    f = res.sol.cov_ecef_m2[:, 0, 0] / sol.cov_ecef_m2[:, 0, 0]
+    assert np.all(f >= 1.0 - 1e-12)
+    assert np.allclose(res.sol.cov_ecef_m2, sol.cov_ecef_m2 * f[:, None, None])
+
+
+def _coverage_3sigma(batch: EpochBatch, sol, truth) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """Per ENU axis, the share of epochs with truth whose error lies within 3 sigma."""
+    from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation, geodetic_to_ecef
+
+    ref = truth.resolve_week(batch.t_ns).at(batch.t_ns, 1.5)
+    x, cov = sol.x_ecef_m, sol.cov_ecef_m2
+    ok = np.isfinite(ref[:, 0]) & np.isfinite(x[:, 0]) & np.isfinite(cov[:, 0, 0])
+    llh = ecef_to_geodetic(x[ok])
+    r = enu_rotation(llh[:, 0], llh[:, 1])
+    e = np.einsum("nij,nj->ni", r, x[ok] - geodetic_to_ecef(ref[ok]))
+    sd = np.sqrt(np.diagonal(np.einsum("nij,njk,nlk->nil", r, cov[ok], r), axis1=1, axis2=2))
+    assert np.all(sd > 0)
+    return np.mean(np.abs(e) <= 3 * sd, axis=0)
+
+
+@pytest.mark.slow
+def test_sigmas_mean_what_they_say_on_tst2019(dataset) -> None:  # type: ignore[no-untyped-def]
+    """The reported covariances, scaled by each epoch's a-posteriori variance factor, cover
+    the errors against the SPAN truth: WLS-EF like RTKLIB (93-97 %), the graphs' (batch and
+    causal iSAM2, which now reports its marginals) at least 70 % per axis."""
+    cfg, b, d = _tst(dataset, ["gnss.systems=[G,C]"])
+    truth = read_truth(d / "groundTruth_TST.csv")
+    res = solve_batch(b, cfg, ["wls-ef", "fgo", "isam2"])
+    cov = {m: _coverage_3sigma(b, r.sol, truth) for m, r in res.items()}
+    assert np.all(cov["wls-ef"] >= 0.93), cov
+    assert np.all(cov["fgo"] >= 0.70) and np.all(cov["isam2"] >= 0.70), cov

@@ -470,7 +470,12 @@ def finalize(
             gi = np.flatnonzero(good)[ok_c]
             cov[gi] = np.linalg.inv(n_mat[gi])[:, :3, :3]
     else:
-        cov = cov_ecef_m2
+        cov = cov_ecef_m2.copy()
+    if gnss.compat != "rtklib":  # RTKLIB reports the a-priori covariance; we scale it
+        cov = (
+            cov
+            * variance_factor(ev.residual_m, ev.var_m2, used, batch.clock_col, n_clk)[:, None, None]
+        )
     keep = good | (status == "bridged")
     x_out = np.where(keep[:, None], x, np.nan)
     return EpochSolutions(
@@ -491,6 +496,22 @@ def finalize(
         chi2_limit=limit,
         fde_excluded=np.zeros(batch.valid.shape, dtype=bool),
     )
+
+
+def variance_factor(
+    residual_m: FloatArray,
+    var_m2: FloatArray,
+    used: BoolArray,
+    clock_col: npt.NDArray[np.intp],
+    n_clk: int,
+) -> FloatArray:
+    """Per epoch, the a-posteriori variance of unit weight sum(v^2/var) / (n - p), at least 1
+    (1 where nothing is redundant): the a-priori covariance times it is what the residuals
+    say the errors are. Urban pseudoranges are far noisier than their weights claim: on
+    tst2019 it takes the 3-sigma coverage of the errors from 47-60 % to 93-98 % (WLS-EF)."""
+    stat, dof = fde.chi_square(np.nan_to_num(residual_m), var_m2, used, clock_col, n_clk)
+    f = np.where(dof >= 1, stat / np.maximum(dof, 1), 1.0)
+    return np.asarray(np.maximum(np.nan_to_num(f, nan=1.0), 1.0))
 
 
 def _cost(ev: Evaluation) -> float:

@@ -125,6 +125,7 @@ class Fix:
     clock_m: FloatArray
     status: str
     latency_s: float = 0.0
+    cov_ecef_m2: FloatArray | None = None  # 3x3 position covariance (online: causal)
 
 
 @dataclass
@@ -640,6 +641,15 @@ def optimize(
     return result
 
 
+def pose_cov_ecef(builder: DriveGraphBuilder, pose: gtsam.Pose3, cov6: npt.ArrayLike) -> FloatArray:
+    """ECEF covariance (3x3, m^2) of a pose's translation from its 6x6 tangent covariance
+    (GTSAM moves a Pose3's translation along its body axes)."""
+    rot = np.asarray(pose.rotation().matrix())
+    c_nav = rot @ np.asarray(cov6)[3:, 3:] @ rot.T
+    r = builder.frame.ecef_r_nav if builder.frame is not None else np.eye(3)
+    return np.asarray(r @ c_nav @ r.T)
+
+
 def solve_batch_graph(inputs: DriveInputs, cfg: Config, n_clk: int, gnc: bool = False) -> GraphRun:
     """`fgo`: all epochs in one graph, Levenberg-Marquardt, marginal covariances per epoch.
     `gnc`: Gaussian pseudoranges and GTSAM's graduated non-convexity (truncated least
@@ -695,11 +705,8 @@ def solve_batch_graph(inputs: DriveInputs, cfg: Config, n_clk: int, gnc: bool = 
             for k, e in rows.items():
                 try:
                     marg = tree.marginalFactor(key_pose(k), gtsam.EliminateQR)
-                    c_body = np.linalg.inv(marg.information())[3:, 3:]  # tangent translation
-                    rot = np.asarray(result.atPose3(key_pose(k)).rotation().matrix())
-                    c_nav = rot @ c_body @ rot.T
-                    r = builder.frame.ecef_r_nav if builder.frame is not None else np.eye(3)
-                    run.cov_ecef_m2[e] = r @ c_nav @ r.T
+                    cov6 = np.linalg.inv(marg.information())
+                    run.cov_ecef_m2[e] = pose_cov_ecef(builder, result.atPose3(key_pose(k)), cov6)
                 except RuntimeError:
                     failed += 1
         if failed:
@@ -754,7 +761,20 @@ class OnlineEngine:
                 self.lag.update()
             st = self.builder.read(self.lag.calculateEstimate(), k)
         self.builder.set_state(st)
-        return self.builder.fix(st, k, inp.t_s, up.status, time.perf_counter() - t0)
+        cov = None
+        try:  # the causal covariance of this epoch's position
+            if self.isam is not None:
+                pose = self.isam.calculateEstimatePose3(key_pose(k))
+                cov = pose_cov_ecef(self.builder, pose, self.isam.marginalCovariance(key_pose(k)))
+            else:
+                assert self.lag is not None
+                pose = self.lag.calculateEstimatePose3(key_pose(k))
+                cov = pose_cov_ecef(self.builder, pose, self.lag.marginalCovariance(key_pose(k)))
+        except RuntimeError:  # an indefinite marginal: no covariance for this epoch
+            cov = None
+        fix = self.builder.fix(st, k, inp.t_s, up.status, time.perf_counter() - t0)
+        fix.cov_ecef_m2 = cov
+        return fix
 
     def smoothed(self) -> gtsam.Values:
         """The smoothed estimate of all states kept. iSAM2 relinearises only variables that
@@ -788,6 +808,8 @@ def solve_online(inputs: DriveInputs, cfg: Config, n_clk: int, mode: str) -> Gra
         run.v_ecef_mps[e] = fix.v_ecef_mps
         run.status[e] = fix.status
         run.latency_s[e] = fix.latency_s
+        if fix.cov_ecef_m2 is not None:
+            run.cov_ecef_m2[e] = fix.cov_ecef_m2
     if mode == "isam2" and rows:
         est = eng.smoothed()
         run.smoothed_x_m = np.full_like(run.x_m, np.nan)
