@@ -824,6 +824,16 @@ def write_frames_and_detections(
     return stats.with_scan / max(stats.epochs, 1), per_epoch
 
 
+def spread_epochs(count: npt.NDArray[np.int64], n: int) -> npt.NDArray[np.intp]:
+    """`n` epochs with gated satellites spread over the drive: the most gated epoch of each
+    of `n` equal parts of the epochs that have any (not n neighbours of one stop)."""
+    idx = np.flatnonzero(count > 0)
+    if idx.size == 0:
+        return idx
+    parts = np.array_split(idx, min(n, idx.size))
+    return np.array([p[np.argmax(count[p])] for p in parts if p.size], dtype=np.intp)
+
+
 def plot_gated_skyplots(
     out: Path,
     batch: EpochBatch,
@@ -831,7 +841,7 @@ def plot_gated_skyplots(
     obstacles: list[EpochObstacles | None],
     n: int = 3,
 ) -> None:
-    """plots/skyplot_<tow>.png for the epochs where the gate excluded the most satellites."""
+    """plots/skyplot_<tow>.png at `n` gated epochs spread over the drive."""
     from fgnss.gating.plots import plot_skyplot
 
     gated = next((r for r in results.values() if r.gate is not None), None)
@@ -839,7 +849,7 @@ def plot_gated_skyplots(
         return
     count = (gated.gate.exclude | gated.gate.gated).sum(axis=1)
     (out / "plots").mkdir(exist_ok=True)
-    for e in np.argsort(-count, kind="stable")[:n].tolist():
+    for e in spread_epochs(count, n).tolist():
         ob = obstacles[e]
         if count[e] == 0 or ob is None:
             continue

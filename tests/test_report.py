@@ -222,7 +222,11 @@ def test_demo_reports_both_drives(tmp_path: Path) -> None:
         assert any(n.startswith("skyplot_") for n in names)
         for f in figs:
             _figure_ok(d / f)
-        assert "paper (m)" in md
+        assert "paper (m)" in md and "IEEE T-ITS 2019" in md
+        assert f"Accuracy against the truth ({m['fgo']['n_epochs']} epochs with truth)" in md
+        online = [ln for ln in md.splitlines() if ln.startswith("| isam2-ne |")]
+        assert online and "| - |" not in online[-1], online  # every number is there
+        assert len(names & {n for n in names if n.startswith("skyplot_")}) >= 2
         for ext in ("kml", "geojson", "tum", "pos", "csv"):
             assert (d / f"fgo-ne.{ext}").exists()
     assert "hk_drive_dynamic" in r.output and "isam2-ne" in r.output

@@ -104,7 +104,8 @@ def make_figures(r: ReportInputs, plot_dir: Path) -> list[tuple[str, Path]]:
     if err:
         p = plot_dir / "error_time.png"
         plots.plot_error_time(p, r.t_s, err, r.n_sats, r.n_vehicles, r.title)
-        figs.append(("3D error over time, tall vehicles detected, satellites used", p))
+        panels = "tall vehicles detected, " if r.n_vehicles is not None else ""
+        figs.append((f"3D error over time, {panels}satellites used", p))
         p = plot_dir / "error_cdf.png"
         plots.plot_error_cdf(p, err, r.title)
         figs.append(("Cumulative distribution of the 3D error", p))
@@ -140,7 +141,12 @@ def make_figures(r: ReportInputs, plot_dir: Path) -> list[tuple[str, Path]]:
     if dops:
         p = plot_dir / "dop.png"
         plots.plot_dop(p, r.t_s, dops, r.title)
-        figs.append(("DOP before (wls-ef) and after (wls-ef-ne) the NLOS exclusion", p))
+        cap = (
+            "DOP before (wls-ef) and after (wls-ef-ne) the NLOS exclusion"
+            if set(dops) == {"wls-ef", "wls-ef-ne"}
+            else f"DOP of {', '.join(dops)}"
+        )
+        figs.append((cap, p))
     return figs
 
 
@@ -151,7 +157,8 @@ def build_blocks(r: ReportInputs, figs: list[tuple[str, Path]], out: Path) -> li
         *[("p", n) for n in r.notes],
     ]
     if r.metrics:
-        blocks.append(("h2", "Accuracy against the truth"))
+        n_truth = max(int(m.get("n_epochs", 0)) for m in r.metrics.values())
+        blocks.append(("h2", f"Accuracy against the truth ({n_truth} epochs with truth)"))
         head, rows = metrics_rows(r.metrics)
         blocks.append(("table", (head, rows)))
         if r.paper_mae_m:
@@ -159,7 +166,7 @@ def build_blocks(r: ReportInputs, figs: list[tuple[str, Path]], out: Path) -> li
                 [m, _fmt(r.metrics.get(m, {}).get("mae_3d_m"), ".2f"), f"{v:.2f}"]
                 for m, v in r.paper_mae_m.items()
             ]
-            blocks.append(("p", "Next to the paper (Wen, Zhang, Hsu, T-ITS 2021), MAE 3D:"))
+            blocks.append(("p", "Next to the paper (Wen, Zhang, Hsu, IEEE T-ITS 2019), MAE 3D:"))
             blocks.append(("table", (["method", "fgnss (m)", "paper (m)"], cmp_rows)))
     else:
         blocks.append(("p", "No truth given: no error figures."))
@@ -183,9 +190,9 @@ def build_blocks(r: ReportInputs, figs: list[tuple[str, Path]], out: Path) -> li
                     m,
                     _fmt(lat.get("median"), ".2f"),
                     _fmt(lat.get("p99"), ".1f"),
-                    _fmt(cb.get("median"), ".3f"),
-                    _fmt(cb.get("p95"), ".3f"),
-                    _fmt(sb.get("max"), ".4f"),
+                    _fmt(cb.get("median_m"), ".3f"),
+                    _fmt(cb.get("p95_m"), ".3f"),
+                    _fmt(sb.get("max_m"), ".4f"),
                 ]
             )
         head = [

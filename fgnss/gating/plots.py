@@ -59,6 +59,19 @@ def plot_skyplot(
             continue
         ax.plot(np.radians(a), e, "o", color="tab:red" if x else "tab:green", ms=7)
         ax.annotate(nm, (np.radians(a), e), fontsize=7, xytext=(4, 4), textcoords="offset points")
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles = [
+        Line2D([], [], marker="o", ls="", color="tab:green", label="used"),
+        Line2D([], [], marker="o", ls="", color="tab:red", label="gated (NLOS)"),
+    ]
+    if boxes:
+        handles += [
+            Patch(color="tab:orange", alpha=0.25, label="vehicle (bus) outline"),
+            Line2D([], [], color="k", lw=2, label="top edge E-F"),
+        ]
+    ax.legend(handles=handles, loc="lower left", bbox_to_anchor=(-0.12, -0.12), fontsize=7)
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path)
