@@ -321,3 +321,23 @@ def test_beidou_d2_geo_pages_round_trip(dataset) -> None:  # type: ignore[no-unt
     p_dec, _ = kepler_orbit(dec, np.array([0]), tk)
     p_ref, _ = kepler_orbit(kep, np.array([i]), tk)
     assert np.linalg.norm(p_dec - p_ref) < 1e-3
+
+
+@pytest.mark.parametrize(
+    "name", ["f9p_rawx_sfrbx.ubx", "m8p_base_mixed_rtcm3.ubx", "pygpsdata-BADCK2.log"]
+)
+def test_reading_in_blocks_equals_reading_whole(dataset, monkeypatch, name: str) -> None:  # type: ignore[no-untyped-def]
+    """The file is read a block at a time (memory independent of its size): frames that cross
+    a block's end are found all the same, whatever the block size."""
+    import fgnss.io.ubx as ubx
+
+    p = dataset("ubx") / name
+    whole = read_ubx(p)
+    monkeypatch.setattr(ubx, "BLOCK_BYTES", 997)  # frames straddle most block ends
+    small = read_ubx(p)
+    assert small.stats.frames == whole.stats.frames and small.stats.by_type == whole.stats.by_type
+    assert small.stats.bad_checksum == whole.stats.bad_checksum
+    if whole.obs is not None:
+        assert small.obs is not None
+        assert np.array_equal(np.nan_to_num(small.obs.values), np.nan_to_num(whole.obs.values))
+    assert len(small.nav.kepler) == len(whole.nav.kepler)

@@ -481,7 +481,74 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def _child_peak_mb(code: str, *args: str) -> tuple[float, float]:
+    """Run `code` in a fresh interpreter; (its peak RSS in MB, wall seconds)."""
+    import subprocess
+
+    wrapped = (
+        "import resource, sys, time\n"
+        "t0 = time.perf_counter()\n"
+        f"{code}\n"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,"
+        " time.perf_counter() - t0)\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", wrapped, *args], capture_output=True, text=True, check=True
+    )
+    peak, secs = r.stdout.split()[-2:]
+    return float(peak), float(secs)
+
+
+def bench_big_files(data: Path, repeat: int) -> dict[str, Any]:
+    """Peak RSS reading a 100 MB UBX log (the F9 log repeated, and 100 MB of random bytes)
+    and a 200 MB RINEX 3 observation file (tst2019 repeated with shifted epochs), each in a
+    fresh process; the baseline is the file size."""
+    import datetime as dt
+    import tempfile
+
+    import numpy as np
+
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        t = Path(tmp)
+        log = (data / "ubx" / "f9p_rawx_sfrbx.ubx").read_bytes()
+        (t / "big.ubx").write_bytes(log * (100_000_000 // len(log) + 1))
+        rng = np.random.default_rng(1)
+        (t / "blob.ubx").write_bytes(rng.integers(0, 256, 100_000_000, dtype=np.uint8).tobytes())
+        src = (data / "tst2019" / "COM3_190428_124409.obs").read_text().splitlines()
+        end = next(i for i, ln in enumerate(src) if "END OF HEADER" in ln) + 1
+        body = src[end:]
+        with (t / "big.obs").open("w") as f:
+            f.write("\n".join(src[:end]) + "\n")
+            k = 0
+            while f.tell() < 200_000_000:
+                for ln in body:
+                    if ln.startswith(">"):
+                        ts = dt.datetime(*map(int, ln[2:21].split()[:5]), int(float(ln[19:29])))
+                        ts += dt.timedelta(seconds=1800 * k)
+                        ln = f"> {ts:%Y %m %d %H %M} {ts.second:2d}.0000000" + ln[29:]
+                    f.write(ln + "\n")
+                k += 1
+        for name, code in (
+            ("ubx_100mb", "from fgnss.io.ubx import read_ubx; read_ubx(sys.argv[1])"),
+            ("ubx_random_100mb", "from fgnss.io.ubx import read_ubx; read_ubx(sys.argv[1])"),
+            ("rinex_obs_200mb", "from fgnss.gnss.rinex import read_obs; read_obs(sys.argv[1])"),
+        ):
+            f = {
+                "ubx_100mb": "big.ubx",
+                "ubx_random_100mb": "blob.ubx",
+                "rinex_obs_200mb": "big.obs",
+            }[name]
+            peak, secs = _child_peak_mb(code, str(t / f))
+            out[f"{name}_file_mb"] = (t / f).stat().st_size / 1e6
+            out[f"{name}_peak_rss_mb"] = peak
+            out[f"{name}_s"] = secs
+    out["targets"] = {k: "<= 1000" for k in out if k.endswith("_peak_rss_mb")}
+    return out
+
+
 SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
+    "big_files": bench_big_files,
     "gating": bench_gating,
     "detection": bench_detection,
     "memory": bench_drive_memory,

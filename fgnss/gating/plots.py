@@ -62,7 +62,7 @@ def plot_skyplot(
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    handles = [
+    handles: list[Any] = [
         Line2D([], [], marker="o", ls="", color="tab:green", label="used"),
         Line2D([], [], marker="o", ls="", color="tab:red", label="gated (NLOS)"),
     ]

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import re
+from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -198,9 +199,11 @@ def _read_lines(path: Path) -> list[str]:
         data = rinex_bytes(path)
     except InputError as err:
         raise RinexError(path, err.message) from err
-    if not data.strip():
+    text = data.decode("latin-1")
+    del data  # a 200 MB file: the bytes go before the lines are made
+    if not text or text.isspace():
         raise RinexError(path, "file is empty")
-    return data.decode("latin-1").splitlines()
+    return text.splitlines()
 
 
 def _float(s: str) -> float:
@@ -308,11 +311,12 @@ class _ObsBuilder:
         self.epoch_flag: list[int] = []
         self.epoch_line: list[int] = []
         self.epoch_status: list[str] = []
-        self.sat_epoch: list[int] = []
+        # flat typed arrays (8 bytes a value), not lists of Python floats: a 200 MB file
+        self.sat_epoch = array("i")
         self.sat_sys: list[str] = []
-        self.sat_prn: list[int] = []
-        self.sat_line: list[int] = []
-        self.rows: list[list[float]] = []
+        self.sat_prn = array("h")
+        self.sat_line = array("i")
+        self.values = array("d")
         self.warnings: list[str] = []
 
     def add_epoch(self, t_ns: int, flag: int, line_no: int, status: str = "") -> int:
@@ -328,12 +332,12 @@ class _ObsBuilder:
             self.sat_sys.pop()
             self.sat_prn.pop()
             self.sat_line.pop()
-            self.rows.pop()
+            del self.values[len(self.values) - self.n_types :]
 
     def build(self, path: Path, hdr: ObsHeader) -> ObsData:
         values = (
-            np.array(self.rows, dtype=np.float64)
-            if self.rows
+            np.frombuffer(self.values, dtype=np.float64).reshape(-1, self.n_types)
+            if len(self.values)
             else np.zeros((0, self.n_types), dtype=np.float64)
         )
         return ObsData(
@@ -446,7 +450,7 @@ def _parse_obs3(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
             b.sat_sys.append(sys)
             b.sat_prn.append(prn)
             b.sat_line.append(j + 1)
-            b.rows.append(row)
+            b.values.extend(row)
         if bad:
             b.drop_rows_of(ep)
             b.epoch_status[ep] = f"corrupt_record: {path.name}:{i + 1}"
@@ -578,7 +582,7 @@ def _parse_obs2(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
             b.sat_sys.append(sys)
             b.sat_prn.append(prn)
             b.sat_line.append(j + 1)
-            b.rows.append(row)
+            b.values.extend(row)
             j += lines_per_sat
         if bad:
             b.drop_rows_of(ep)

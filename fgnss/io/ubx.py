@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -133,21 +133,31 @@ def _count_gap(gap: bytes, stats: UbxStats) -> None:
     stats.other_bytes += max(len(gap) - used, 0)
 
 
-def iter_frames(data: bytes, stats: UbxStats) -> Iterator[tuple[int, int, bytes, int]]:
-    """(class, id, payload, offset) of every UBX frame with a valid checksum."""
+BLOCK_BYTES = 1 << 20  # file reading: 1 MB at a time (checksum sums of one block only)
+
+
+def iter_frames(
+    data: bytes, stats: UbxStats, stop: int | None = None
+) -> Generator[tuple[int, int, bytes, int], None, int]:
+    """(class, id, payload, offset) of every UBX frame with a valid checksum. With `stop`,
+    only frames starting before it (the rest of a block that continues in the next one);
+    returns where the scan stopped."""
     n = len(data)
     i = 0
     gap_start = 0
     fletcher = _Fletcher(data)
     while True:
         j = data.find(SYNC, i)
+        if stop is not None and (j < 0 or j >= stop):
+            _count_gap(data[gap_start:stop], stats)
+            return stop
         if j < 0:
             _count_gap(data[gap_start:], stats)
-            return
+            return n
         if j + 8 > n:  # a frame header cut by the end of the file
             stats.truncated += 1
             _count_gap(data[gap_start:], stats)
-            return
+            return n
         length = data[j + 4] | (data[j + 5] << 8)
         end = j + 8 + length
         if length > MAX_PAYLOAD:
@@ -166,6 +176,39 @@ def iter_frames(data: bytes, stats: UbxStats) -> Iterator[tuple[int, int, bytes,
         stats.frames += 1
         yield data[j + 2], data[j + 3], data[j + 6 : j + 6 + length], j
         i = gap_start = end
+        if stop is not None and i >= stop:
+            return i
+
+
+def file_frames(path: Path, stats: UbxStats) -> Iterator[tuple[int, int, bytes, bytes]]:
+    """(class, id, payload, frame) of every valid UBX frame of a file, read a block at a
+    time: memory does not grow with the file (a frame that crosses a block's end is read
+    with the next block)."""
+    try:
+        f = path.open("rb")
+    except OSError as err:
+        raise InputError(path, f"cannot read: {err.strerror}") from err
+    with f:
+        buf = b""
+        while True:
+            try:
+                chunk = f.read(BLOCK_BYTES)
+            except OSError as err:
+                raise InputError(path, f"cannot read: {err.strerror}") from err
+            data = buf + chunk
+            last = not chunk
+            stop = None if last else max(len(data) - (MAX_PAYLOAD + 8), 0)
+            frames = iter_frames(data, stats, stop)
+            while True:
+                try:
+                    cls, mid, pl, off = next(frames)
+                except StopIteration as done:
+                    resume = int(done.value)
+                    break
+                yield cls, mid, pl, data[off : off + 8 + len(pl)]
+            if last:
+                return
+            buf = data[resume:]
 
 
 @dataclass
@@ -207,11 +250,10 @@ def read_ubx(path: str | Path) -> UbxLog:
     """Read a UBX log: observations (RAWX), ephemerides (SFRBX), NAV-SAT, NAV-PVT, MON-VER."""
     p = Path(path)
     try:
-        data = p.read_bytes()
+        if p.stat().st_size == 0:
+            raise InputError(p, "file is empty")
     except OSError as err:
         raise InputError(p, f"cannot read: {err.strerror}") from err
-    if not data:
-        raise InputError(p, "file is empty")
     stats = UbxStats()
     dec = NavDecoder()
     epochs: list[tuple[int, npt.NDArray[Any], int]] = []  # (t_ns, meas, recStat)
@@ -220,7 +262,7 @@ def read_ubx(path: str | Path) -> UbxLog:
     receiver: dict[str, Any] = {}
     week_hint = 0
     t_last = 0
-    for cls, mid, pl, off in iter_frames(data, stats):
+    for cls, mid, pl, frame in file_frames(p, stats):
         if cls == 0x02 and mid == 0x15 and len(pl) >= 16:  # RXM-RAWX
             ep = _rawx_epoch(pl, stats)
             if ep is not None:
@@ -243,7 +285,7 @@ def read_ubx(path: str | Path) -> UbxLog:
                 sat_rows.append((itow, b[0], b[1], b[2], el, az, prres, flags))
         elif cls == 0x01 and mid == 0x07:  # NAV-PVT (pyubx2)
             stats.by_type["NAV-PVT"] += 1
-            m = _parse_with_pyubx2(data[off : off + 8 + len(pl)], stats)
+            m = _parse_with_pyubx2(frame, stats)
             if m is not None:
                 pvt.append(
                     {
@@ -272,7 +314,7 @@ def read_ubx(path: str | Path) -> UbxLog:
                 )
         elif cls == 0x0A and mid == 0x04:  # MON-VER (pyubx2)
             stats.by_type["MON-VER"] += 1
-            m = _parse_with_pyubx2(data[off : off + 8 + len(pl)], stats)
+            m = _parse_with_pyubx2(frame, stats)
             if m is not None:
                 receiver = {
                     "swVersion": _text(getattr(m, "swVersion", b"")),
