@@ -524,7 +524,8 @@ def bench_big_files(data: Path, repeat: int) -> dict[str, Any]:
             while f.tell() < 200_000_000:
                 for ln in body:
                     if ln.startswith(">"):
-                        ts = dt.datetime(*map(int, ln[2:21].split()[:5]), int(float(ln[19:29])))
+                        y, mo, d, h, mi = (int(v) for v in ln[2:21].split()[:5])
+                        ts = dt.datetime(y, mo, d, h, mi, int(float(ln[19:29])))
                         ts += dt.timedelta(seconds=1800 * k)
                         ln = f"> {ts:%Y %m %d %H %M} {ts.second:2d}.0000000" + ln[29:]
                     f.write(ln + "\n")
