@@ -535,13 +535,9 @@ def bench_big_files(data: Path, repeat: int) -> dict[str, Any]:
             ("ubx_random_100mb", "from fgnss.io.ubx import read_ubx; read_ubx(sys.argv[1])"),
             ("rinex_obs_200mb", "from fgnss.gnss.rinex import read_obs; read_obs(sys.argv[1])"),
         ):
-            f = {
-                "ubx_100mb": "big.ubx",
-                "ubx_random_100mb": "blob.ubx",
-                "rinex_obs_200mb": "big.obs",
-            }[name]
-            peak, secs = _child_peak_mb(code, str(t / f))
-            out[f"{name}_file_mb"] = (t / f).stat().st_size / 1e6
+            fname = {"ubx_100mb": "big.ubx", "ubx_random_100mb": "blob.ubx"}.get(name, "big.obs")
+            peak, secs = _child_peak_mb(code, str(t / fname))
+            out[f"{name}_file_mb"] = (t / fname).stat().st_size / 1e6
             out[f"{name}_peak_rss_mb"] = peak
             out[f"{name}_s"] = secs
     out["targets"] = {k: "<= 1000" for k in out if k.endswith("_peak_rss_mb")}
