@@ -47,25 +47,33 @@ def _main(
     logging.basicConfig(
         level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(message)s"
     )
+    for h in logging.getLogger().handlers:
+        h.addFilter(_OnceFilter())
+
+
+class _OnceFilter(logging.Filter):
+    """Each distinct warning once per run (the same message from several methods or files)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: set[str] = set()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = record.getMessage()
+        if msg in self.seen:
+            return False
+        self.seen.add(msg)
+        return True
 
 
 def metrics_table(title: str, metrics: dict[str, dict[str, Any]]) -> Table:
-    """The paper's table (MAE, Std, RMSE, % < 5 m, % < 10 m, % > 15 m) plus availability."""
-    t = Table(title=title)
-    for col in (
-        "method",
-        "MAE (m)",
-        "Std (m)",
-        "RMSE (m)",
-        "RMS H (m)",
-        "RMS V (m)",
-        "< 5 m",
-        "< 10 m",
-        "> 15 m",
-        "avail.",
-        "excl.",
-    ):
-        t.add_column(col, justify="right")
+    """The paper's table (MAE, Std, RMSE, % < 5 m, % < 10 m, % > 15 m) plus availability;
+    compact headers so that it reads at 80 columns."""
+    t = Table(title=title, caption="m; % of epochs with truth; excl = mean satellites excluded",
+              padding=(0, 1), collapse_padding=True)  # fmt: skip
+    for col in ("method", "MAE", "Std", "RMSE", "RMS H", "RMS V", "<5m", "<10m", ">15m", "avail",
+                "excl"):  # fmt: skip
+        t.add_column(col, justify="right", no_wrap=True)
 
     def f(v: Any, spec: str = ".2f") -> str:
         return "-" if v is None else format(v, spec)
@@ -81,7 +89,7 @@ def metrics_table(title: str, metrics: dict[str, dict[str, Any]]) -> Table:
             f(d["pct_3d_lt_5m"], ".1f"),
             f(d["pct_3d_lt_10m"], ".1f"),
             f(d["pct_3d_gt_15m"], ".1f"),
-            f(d["availability"], ".1%"),
+            f(d["availability"] * 100 if d["availability"] is not None else None, ".1f"),
             f(d["mean_excluded"], ".2f"),
         )
     return t
@@ -188,6 +196,7 @@ def solve(
             drive,
             obstacles_path=obstacles,
             force=force,
+            progress=sys.stderr.isatty(),
         )
     except FgnssError as err:
         _fail(err)

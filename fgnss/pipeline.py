@@ -129,6 +129,7 @@ def solve_batch(
     methods: list[str],
     on_method: Callable[[MethodResult], None] | None = None,
     obstacles: list[EpochObstacles | None] | None = None,
+    progress: bool = False,
 ) -> dict[str, MethodResult]:
     """Run the methods on a prepared batch (no I/O). Gated methods (`-ne`) need the
     per-epoch `obstacles`; their ungated reference gives the satellites' az/el."""
@@ -172,8 +173,9 @@ def solve_batch(
             if gated and obstacles is not None:
                 no_scan = np.array([o is None or not o.available for o in obstacles])
             sol, run = solve_graph(
-                batch, cfg, opts[GRAPH_REF], ref_of(GRAPH_REF), mode, gate, yaw, no_scan
-            )
+                batch, cfg, opts[GRAPH_REF], ref_of(GRAPH_REF), mode, gate, yaw, no_scan,
+                progress, m,
+            )  # fmt: skip
             n_ex = n_excl if gate is None else n_excl + gate.exclude.sum(axis=1)
             res = MethodResult(m, sol, n_ex, time.perf_counter() - t0, gate, run)
         elif m in NE_METHODS:
@@ -202,6 +204,8 @@ def solve_graph(
     gate: GateResult | None = None,
     yaw_rad: npt.NDArray[np.float64] | None = None,
     no_scan: npt.NDArray[np.bool_] | None = None,
+    progress: bool = False,
+    name: str = "",
 ) -> tuple[EpochSolutions, GraphRun | None]:
     """One graph mode (`epoch`, `batch`, `isam2`, `fixed-lag`) on the batch, gated or not.
     Fixes at epochs the gate could not see (`no_scan`) or without a yaw get the statuses
@@ -214,10 +218,12 @@ def solve_graph(
     inputs = drive_inputs(batch, cfg, opts, ref, exclude, var_scale, gated, yaw_rad)
     n_clk = len(batch.clock_systems)
 
+    name = name or mode
+
     def run_mode(inp: DriveInputs) -> GraphRun:
         if mode in ("batch", "gnc"):
-            return solve_batch_graph(inp, cfg, n_clk, gnc=mode == "gnc")
-        return solve_online(inp, cfg, n_clk, mode)
+            return solve_batch_graph(inp, cfg, n_clk, mode == "gnc", progress, name)
+        return solve_online(inp, cfg, n_clk, mode, progress, name)
 
     run = run_mode(inputs)
     if yaw_rad is not None:
@@ -227,7 +233,7 @@ def solve_graph(
                 "%s: the INS yaw disagrees with the GNSS velocity (%s); solved again without "
                 "heading factors. Yaw must be ENU (counter-clockwise from East); heading from "
                 "north is 90 deg - yaw",
-                mode,
+                name,
                 verdict,
             )
             run = run_mode(drive_inputs(batch, cfg, opts, ref, exclude, var_scale, gated, None))
@@ -241,7 +247,9 @@ def solve_graph(
         )
     n_jump = int(np.sum(run.status == "clock_jump"))
     if n_jump:
-        log.warning("%d receiver clock jump(s) detected; the clock link was cut there", n_jump)
+        log.warning(
+            "%s: %d receiver clock jump(s) detected; the clock link was cut there", name, n_jump
+        )
     return to_solutions(run, batch, cfg, opts, exclude, var_scale), run
 
 
@@ -483,7 +491,10 @@ def run_solve(
 
         from tqdm import tqdm
 
-        bar = tqdm(total=len(methods), desc="methods", unit="method", disable=not progress)
+        drive_name = Path(obs_path).name
+        bar = tqdm(
+            total=len(methods), desc=f"{drive_name}: methods", unit="method", disable=not progress
+        )
 
         def on_method(r: MethodResult) -> None:
             nonlocal origin
@@ -501,7 +512,7 @@ def run_solve(
                 out, batch, drive, cfg, pairing_tolerance_s, progress
             )
         try:
-            results = solve_batch(batch, cfg, methods, on_method, obstacles)
+            results = solve_batch(batch, cfg, methods, on_method, obstacles, progress)
         finally:
             bar.close()
         if obstacles is not None:
@@ -787,7 +798,11 @@ def write_frames_and_detections(
         fd.write(",".join(DETECTION_COLUMNS) + "\n")
         frames = iter_frames(batch.t_ns, drive.scans(), drive.attitude(), tolerance_s, stats)
         for fr in tqdm(
-            frames, total=batch.n_epochs, desc="LiDAR scans", unit="epoch", disable=not progress
+            frames,
+            total=batch.n_epochs,
+            desc=f"{drive.name}: LiDAR scans",
+            unit="epoch",
+            disable=not progress,
         ):
             week, tow = int(batch.week[fr.epoch]), float(batch.tow_s[fr.epoch])
             res = stage.step(fr)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -650,7 +651,23 @@ def pose_cov_ecef(builder: DriveGraphBuilder, pose: gtsam.Pose3, cov6: npt.Array
     return np.asarray(r @ c_nav @ r.T)
 
 
-def solve_batch_graph(inputs: DriveInputs, cfg: Config, n_clk: int, gnc: bool = False) -> GraphRun:
+def _epochs(inputs: DriveInputs, label: str, progress: bool) -> Any:
+    """The drive's (input, robust mask) pairs, with a progress bar named `label`."""
+    from tqdm import tqdm
+
+    pairs = zip(inputs.epochs, inputs.robust_masks, strict=True)
+    return tqdm(pairs, total=len(inputs.epochs), desc=label, unit="epoch", disable=not progress,
+                leave=False)  # fmt: skip
+
+
+def solve_batch_graph(
+    inputs: DriveInputs,
+    cfg: Config,
+    n_clk: int,
+    gnc: bool = False,
+    progress: bool = False,
+    name: str = "fgo",
+) -> GraphRun:
     """`fgo`: all epochs in one graph, Levenberg-Marquardt, marginal covariances per epoch.
     `gnc`: Gaussian pseudoranges and GTSAM's graduated non-convexity (truncated least
     squares) instead of M-estimators; the motion and clock factors are known inliers."""
@@ -662,7 +679,7 @@ def solve_batch_graph(inputs: DriveInputs, cfg: Config, n_clk: int, gnc: bool = 
     rows: dict[int, int] = {}
     inliers: list[int] = []
     keys: list[int] = []
-    for e, (inp, mask) in enumerate(zip(inputs.epochs, inputs.robust_masks, strict=True)):
+    for e, (inp, mask) in enumerate(_epochs(inputs, f"{name}: building the graph", progress)):
         up = builder.add(inp, mask)
         if up is None:
             continue
@@ -675,6 +692,11 @@ def solve_batch_graph(inputs: DriveInputs, cfg: Config, n_clk: int, gnc: bool = 
         run.status[e] = up.status
     if not rows:
         return run
+    if progress:  # GTSAM's optimisers report nothing while they run: say what is going on
+        from tqdm import tqdm
+
+        how = "graduated non-convexity (TLS)" if gnc else "Gauss-Newton / Levenberg-Marquardt"
+        tqdm.write(f"{name}: optimising {len(rows)} epochs, {graph.size()} factors ({how})")
     if gnc:
         lm = gtsam.LevenbergMarquardtParams()
         lm.setLinearSolverType(LINEAR_SOLVER)
@@ -792,14 +814,21 @@ class OnlineEngine:
         return self.lag.calculateEstimate()
 
 
-def solve_online(inputs: DriveInputs, cfg: Config, n_clk: int, mode: str) -> GraphRun:
+def solve_online(
+    inputs: DriveInputs,
+    cfg: Config,
+    n_clk: int,
+    mode: str,
+    progress: bool = False,
+    name: str = "isam2",
+) -> GraphRun:
     """Replay a drive through the online engine; the causal fixes are the result, the
     smoothed end state (iSAM2) is kept for the batch-vs-online check."""
     n_ep = len(inputs.epochs)
     run = _empty(n_ep, n_clk)
     eng = OnlineEngine(cfg, n_clk, mode)
     rows: dict[int, int] = {}
-    for e, (inp, mask) in enumerate(zip(inputs.epochs, inputs.robust_masks, strict=True)):
+    for e, (inp, mask) in enumerate(_epochs(inputs, f"{name}: epoch by epoch", progress)):
         fix = eng.step(inp, mask)
         if fix is None:
             continue
