@@ -219,6 +219,7 @@ class OutputConfig(_Model):
     truth_max_gap_s: Pos = 1.5
     report: bool = True  # report.md, report.html and plots/
     exports: list[Literal["kml", "geojson", "tum"]] = Field(default_factory=lambda: list(EXPORTS))
+    tum_time: Literal["gpst", "unix"] = "gpst"  # TUM timestamps: GPST since 1980 or Unix UTC
 
 
 class Config(_Model):

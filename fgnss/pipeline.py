@@ -382,6 +382,7 @@ def write_method(
     exports: list[str] | None = None,
     origin_llh: npt.NDArray[np.float64] | None = None,
     pos_header: PosHeader | None = None,
+    tum_time: str = "gpst",
 ) -> None:
     """<method>.csv and .pos, and the configured exports (KML, GeoJSON, TUM about
     `origin_llh`)."""
@@ -426,7 +427,17 @@ def write_method(
             s.n_sats,
         )
     if "tum" in exports and origin_llh is not None:
-        write_tum(out_dir / f"{name}.tum", batch.week, batch.tow_s, s.x_ecef_m, origin_llh)
+        g = r.graph
+        write_tum(
+            out_dir / f"{name}.tum",
+            batch.week,
+            batch.tow_s,
+            s.x_ecef_m,
+            origin_llh,
+            None if g is None else g.quat_nav_body,
+            None if g is None else g.ecef_r_nav,
+            tum_time,
+        )
 
 
 def run_solve(
@@ -487,7 +498,14 @@ def run_solve(
             t = truth_llh.copy()
             t[~np.isfinite(t[:, 2]), 2] = origin[2]
             t[~np.isfinite(t[:, 0])] = np.nan
-            write_tum(out / "truth.tum", batch.week, batch.tow_s, geodetic_to_ecef(t), origin)
+            write_tum(
+                out / "truth.tum",
+                batch.week,
+                batch.tow_s,
+                geodetic_to_ecef(t),
+                origin,
+                time_scale=cfg.output.tum_time,
+            )
 
         from tqdm import tqdm
 

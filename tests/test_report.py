@@ -283,3 +283,30 @@ def test_pos_has_rtklib_header_lines_and_q7_for_bridged(geonet_run: Path, tmp_pa
     assert r.q.tolist() == [5, 7, 5] and len(r.t_ns) == 3
     assert "\x07" not in p.read_text() and "% inp file  : in\\x0aput" in p.read_text()
     assert "% navi sys  : GPS BDS" in p.read_text()
+
+
+def test_tum_carries_the_attitude_and_either_time_scale(tmp_path: Path) -> None:
+    import datetime as dt
+
+    from fgnss.gnss.frames import enu_rotation, geodetic_to_ecef, rot_rpy, rotation_to_quat_xyzw
+    from fgnss.io.exports import write_tum
+
+    origin = np.array([22.3, 114.18, 5.0])
+    x = geodetic_to_ecef(np.array([[22.3, 114.18, 5.0], [22.3001, 114.18, 5.0]]))
+    yaw = np.radians([30.0, -120.0])
+    q = np.array([rotation_to_quat_xyzw(rot_rpy(0.0, 0.0, y)) for y in yaw])
+    ecef_r_nav = enu_rotation(np.array([22.3]), np.array([114.18]))[0].T  # nav = ENU here
+    wk, tow = np.array([2051, 2051]), np.array([45874.0, 45875.0])
+    p = tmp_path / "a.tum"
+    write_tum(p, wk, tow, x, origin, q, ecef_r_nav, "unix")
+    rows = np.loadtxt(p)
+    for k in range(2):  # the attitude comes back: yaw about Up
+        qx, qy, qz, qw = rows[k, 4:]
+        assert abs(qx) < 1e-9 and abs(qy) < 1e-9
+        assert np.degrees(2 * np.arctan2(qz, qw)) == pytest.approx(np.degrees(yaw[k]), abs=1e-6)
+    gps = dt.datetime(1980, 1, 6) + dt.timedelta(weeks=2051, seconds=45874)
+    unix = (gps - dt.timedelta(seconds=18) - dt.datetime(1970, 1, 1)).total_seconds()
+    assert rows[0, 0] == pytest.approx(unix, abs=1e-3)  # UTC: GPST - 18 leap seconds
+    write_tum(p, wk, tow, x, origin)
+    assert np.loadtxt(p)[0, 0] == pytest.approx(2051 * 604800 + 45874.0)
+    assert np.allclose(np.loadtxt(p)[:, 4:], [0, 0, 0, 1])

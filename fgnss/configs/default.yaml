@@ -71,3 +71,4 @@ output:
   report: true               # report.md + report.html (figures embedded) + plots/
   exports: [kml, geojson, tum]  # per method, besides .csv and RTKLIB .pos: Google Earth,
                              # GeoJSON, TUM trajectory for evo (ENU about the first truth point)
+  tum_time: gpst             # TUM timestamps: gpst (s since 1980-01-06) | unix (UTC s since 1970)

@@ -35,7 +35,7 @@ from fgnss.gnss.epoch_solvers import (
     finalize,
     ref_fixes,
 )
-from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation, rot_rpy
+from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation, rot_rpy, rotation_to_quat_xyzw
 from fgnss.gnss.observables import EpochBatch
 from fgnss.gnss.velocity import DopplerVelocity, doppler_velocity
 from fgnss.graph.factors import (
@@ -127,6 +127,7 @@ class Fix:
     status: str
     latency_s: float = 0.0
     cov_ecef_m2: FloatArray | None = None  # 3x3 position covariance (online: causal)
+    quat_nav_body: FloatArray | None = None  # (x, y, z, w): body attitude in the nav frame
 
 
 @dataclass
@@ -138,6 +139,7 @@ class State:
     v_nav_mps: FloatArray
     clk_s: FloatArray
     drift: float
+    rot_nav_body: FloatArray | None = None  # 3x3 body attitude in the nav (ENU) frame
 
 
 class DriveGraphBuilder:
@@ -203,11 +205,15 @@ class DriveGraphBuilder:
             drift = values.atDouble(key_drift(k))
         assert self.frame is not None
         v_nav = self.frame.ecef_r_nav.T @ v
-        return State(np.asarray(pose.translation()), v_nav, np.array(clk), float(drift))
+        rot = np.asarray(pose.rotation().matrix())
+        return State(np.asarray(pose.translation()), v_nav, np.array(clk), float(drift), rot)
 
     def fix(self, st: State, k: int, t_s: float, status: str, latency_s: float = 0.0) -> Fix:
         """The ECEF fix of a state."""
         assert self.frame is not None
+        quat = None
+        if st.rot_nav_body is not None:
+            quat = rotation_to_quat_xyzw(st.rot_nav_body)
         return Fix(
             k,
             t_s,
@@ -216,6 +222,7 @@ class DriveGraphBuilder:
             st.clk_s * CLIGHT_MPS,
             status,
             latency_s,
+            quat_nav_body=quat,
         )
 
     def _clock_jump(self, t_s: float, clock0_m: FloatArray | None) -> bool:
@@ -566,6 +573,8 @@ class GraphRun:
     latency_s: FloatArray  # (E,) online modes: per-update time
     smoothed_x_m: FloatArray | None = None  # online modes: final smoothed estimates
     fixes: list[Fix] = field(default_factory=list)
+    quat_nav_body: FloatArray | None = None  # (E, 4) x, y, z, w: the estimated attitude
+    ecef_r_nav: FloatArray | None = None  # the nav (local ENU) frame's axes in ECEF
 
 
 def _empty(n_ep: int, n_clk: int) -> GraphRun:
@@ -580,6 +589,15 @@ def _empty(n_ep: int, n_clk: int) -> GraphRun:
 
 def _store(run: GraphRun, e: int, fix: Fix) -> None:
     run.x_m[e] = np.concatenate([fix.x_ecef_m, fix.clock_m])
+    _store_attitude(run, e, fix)
+
+
+def _store_attitude(run: GraphRun, e: int, fix: Fix) -> None:
+    if fix.quat_nav_body is None:
+        return
+    if run.quat_nav_body is None:
+        run.quat_nav_body = np.full((len(run.status), 4), np.nan)
+    run.quat_nav_body[e] = fix.quat_nav_body
     run.v_ecef_mps[e] = fix.v_ecef_mps
 
 
@@ -712,6 +730,7 @@ def solve_batch_graph(
         result = optimize(graph, values, cfg.graph.batch_rel_tol, chrono_ordering(keys))
     for k, e in rows.items():
         _store(run, e, builder.fix(builder.read(result, k), k, 0.0, ""))
+    run.ecef_r_nav = None if builder.frame is None else builder.frame.ecef_r_nav
     if cfg.graph.covariance:
         failed = 0
         # QR throughout: elimination in time order, then each epoch's marginal factor (the
@@ -837,8 +856,11 @@ def solve_online(
         run.v_ecef_mps[e] = fix.v_ecef_mps
         run.status[e] = fix.status
         run.latency_s[e] = fix.latency_s
+        _store_attitude(run, e, fix)
         if fix.cov_ecef_m2 is not None:
             run.cov_ecef_m2[e] = fix.cov_ecef_m2
+    if eng.builder.frame is not None:
+        run.ecef_r_nav = eng.builder.frame.ecef_r_nav
     if mode == "isam2" and rows:
         est = eng.smoothed()
         run.smoothed_x_m = np.full_like(run.x_m, np.nan)

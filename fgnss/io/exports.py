@@ -10,12 +10,19 @@ from xml.sax.saxutils import escape
 import numpy as np
 import numpy.typing as npt
 
-from fgnss.gnss.frames import ecef_to_enu, ecef_to_geodetic
+from fgnss.gnss.frames import (
+    ecef_to_enu,
+    ecef_to_geodetic,
+    enu_rotation,
+    quat_xyzw_to_rotation,
+    rotation_to_quat_xyzw,
+)
 from fgnss.gnss.time import from_week_tow, gpst_to_utc_ns, ns_to_datetime
 from fgnss.io.results import atomic_write, printable
 
 FloatArray = npt.NDArray[np.float64]
 
+UNIX_MINUS_GPS_EPOCH_NS = 315_964_800 * 10**9  # 1980-01-06 - 1970-01-01
 KML_COLOURS = ("ff0000ff", "ff00ff00", "ffff0000", "ff00ffff", "ffff00ff", "ffffff00")
 
 
@@ -136,15 +143,34 @@ def write_tum(
     tow_s: npt.ArrayLike,
     x_ecef_m: FloatArray,
     origin_llh: FloatArray,
+    quat_nav_body: FloatArray | None = None,
+    ecef_r_nav: FloatArray | None = None,
+    time_scale: str = "gpst",
 ) -> None:
-    """TUM trajectory (`timestamp tx ty tz qx qy qz qw`, one line per solved epoch): GPST
-    seconds since 1980-01-06 and ENU metres about `origin_llh` (the same origin for every
-    method and the truth, so `evo_ape tum truth.tum fgo-ne.tum` compares them directly);
-    orientation is the identity (positions only)."""
+    """TUM trajectory (`timestamp tx ty tz qx qy qz qw`, one line per solved epoch): ENU
+    metres about `origin_llh` (the same origin for every method and the truth, so `evo_ape tum
+    truth.tum fgo-ne.tum` compares them directly); the timestamp in GPST seconds since
+    1980-01-06 (`time_scale` "gpst") or Unix UTC seconds ("unix"); the orientation the
+    estimated body attitude (`quat_nav_body` in the nav frame whose axes in ECEF are
+    `ecef_r_nav`, turned into the ENU frame at the origin), else the identity."""
     good = _good(x_ecef_m)
     enu = ecef_to_enu(np.where(good[:, None], x_ecef_m, 0.0), origin_llh)
-    t_s = from_week_tow(np.asarray(week), np.asarray(tow_s)) * 1e-9
+    t_ns = from_week_tow(np.asarray(week), np.asarray(tow_s))
+    if time_scale == "unix":
+        t_ns = np.array([gpst_to_utc_ns(int(t)) for t in t_ns]) + UNIX_MINUS_GPS_EPOCH_NS
+    t_s = np.asarray(t_ns, dtype=np.float64) * 1e-9
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (len(good), 1))
+    if quat_nav_body is not None and ecef_r_nav is not None:
+        r_enu_ecef = enu_rotation(np.array([origin_llh[0]]), np.array([origin_llh[1]]))[0]
+        r_enu_nav = r_enu_ecef @ np.asarray(ecef_r_nav)
+        have = np.all(np.isfinite(quat_nav_body), axis=1)
+        for i in np.flatnonzero(have & good):
+            quat[i] = rotation_to_quat_xyzw(r_enu_nav @ quat_xyzw_to_rotation(quat_nav_body[i]))
     with atomic_write(path) as f:
         for i in np.flatnonzero(good):
             e = enu[i]
-            f.write(f"{t_s[i]:.3f} {e[0]:.4f} {e[1]:.4f} {e[2]:.4f} 0 0 0 1\n")
+            q = quat[i]
+            f.write(
+                f"{t_s[i]:.3f} {e[0]:.4f} {e[1]:.4f} {e[2]:.4f} "
+                f"{q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n"
+            )
