@@ -1,10 +1,38 @@
-"""fgnss: factor-graph GNSS positioning for urban canyons with LiDAR-based NLOS gating."""
+"""fgnss: factor-graph GNSS positioning for urban canyons with LiDAR-based NLOS gating.
 
+The public API (docs/api.md): `solve()` a drive into per-method results (`.to_pandas()`),
+`Positioner` for one epoch at a time, the readers `read_obs`, `read_navs`, `read_ubx`,
+`read_truth`, and `load_config`. Names are imported on first use, so `import fgnss` is light.
+"""
+
+from importlib import import_module
 from importlib.metadata import PackageNotFoundError, version
+from typing import Any
 
 try:
     __version__ = version("fgnss")
 except PackageNotFoundError:  # running from a source tree without installation
     __version__ = "0.0.0+src"
 
-__all__ = ["__version__"]
+_LAZY = {
+    "solve": "fgnss.api",
+    "Positioner": "fgnss.api",
+    "Results": "fgnss.api",
+    "MethodSolution": "fgnss.api",
+    "read_obs": "fgnss.gnss.rinex",
+    "read_nav": "fgnss.gnss.rinex",
+    "read_navs": "fgnss.gnss.rinex",
+    "read_ubx": "fgnss.io.ubx",
+    "read_truth": "fgnss.io.truth",
+    "load_config": "fgnss.config",
+    "Config": "fgnss.config",
+    "FgnssError": "fgnss.errors",
+}
+
+__all__ = ["__version__", *_LAZY]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'fgnss' has no attribute {name!r}")

@@ -224,3 +224,28 @@ def test_demo_runs_on_the_embedded_drives(tmp_path: Path) -> None:
 def test_version() -> None:
     res = runner.invoke(app, ["--version"])
     assert res.exit_code == 0 and res.output.startswith("fgnss ")
+
+
+def test_the_readme_api_example_runs(monkeypatch: pytest.MonkeyPatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    """The README's Python example, as written, from the repository root."""
+    text = (REPO / "README.md").read_text()
+    block = text.split("<!-- api-example -->", 1)[1].split("```python", 1)[1].split("```", 1)[0]
+    monkeypatch.chdir(REPO)
+    exec(compile(block, "README.md", "exec"), {})
+    printed = capsys.readouterr().out
+    assert "gps_week" in printed and "status" in printed
+    rmse = float(printed.split()[-1])
+    assert 0.0 < rmse < 2.0  # geonet fgo horizontal RMS against the marker
+
+
+def test_api_results_equal_the_cli_files(tmp_path: Path) -> None:
+    import fgnss
+
+    out = tmp_path / "o"
+    res = fgnss.solve(G / "07590920.05o", nav=G / "07590920.05n", methods=["wls-ef"],
+                      sets=["gnss.systems=[G]"], out=out)  # fmt: skip
+    df = res["wls-ef"].to_pandas()
+    rows = list(csv.DictReader((out / "wls-ef.csv").open()))
+    assert list(df.columns) == list(SOLUTION_COLUMNS) and len(df) == len(rows) == 120
+    assert abs(float(rows[5]["x_ecef_m"]) - df.x_ecef_m[5]) < 1e-3
+    assert [r["status"] for r in rows] == df.status.tolist()
