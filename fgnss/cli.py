@@ -231,7 +231,7 @@ def _print_solved(res: SolveResult) -> bool:
 
     import numpy as np
 
-    from fgnss.pipeline import is_fix
+    from fgnss.methods import is_fix
 
     n = res.batch.n_epochs
     any_fix = False

@@ -53,12 +53,12 @@ class LivePositioner:
     """Online positioning, one epoch per `step()`; `mode` is `isam2` or `fixed-lag`."""
 
     def __init__(self, cfg: Config, mode: str = "isam2") -> None:
-        from fgnss.pipeline import GRAPH_REF, epoch_methods
+        from fgnss.methods import REFERENCE, epoch_options
 
         if mode not in ONLINE_MODES:
             raise ConfigError(f"unknown online mode {mode!r}: {' | '.join(ONLINE_MODES)}")
         self.cfg, self.mode = cfg, ONLINE_MODES[mode]
-        self.opts = epoch_methods(cfg)[GRAPH_REF]
+        self.opts = epoch_options(REFERENCE, cfg)
         self.engine: OnlineEngine | None = None
         self.t0_ns: int | None = None
         self.slow_since_ns: int | None = None

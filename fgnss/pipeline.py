@@ -52,56 +52,9 @@ from fgnss.io.results import (
 )
 from fgnss.io.truth import Truth
 from fgnss.io.ubx import UbxLog, is_ubx, read_ubx
+from fgnss.methods import METHODS, REFERENCE, check_methods, epoch_options, is_fix
 
 log = logging.getLogger(__name__)
-
-NE_METHODS = {"wls-ef-ne": "wls-ef"}  # gated epoch method -> its ungated reference
-# graph methods: (mode, gated); all start from and are labelled with the `wls-ef` solution
-GRAPH_METHODS = {
-    "fgo-epoch": ("epoch", False),
-    "fgo": ("batch", False),
-    "fgo-ne": ("batch", True),
-    "fgo-gnc": ("gnc", False),  # LiDAR-free: graduated non-convexity instead of the gate
-    "isam2": ("isam2", False),
-    "isam2-ne": ("isam2", True),
-    "fixed-lag-ne": ("fixed-lag", True),
-}
-GRAPH_REF = "wls-ef"
-
-
-def epoch_methods(cfg: Config) -> dict[str, EpochSolverOptions]:
-    """The paper's single-epoch baselines as solver options."""
-    mask = cfg.gnss.elevation_mask_deg
-    return {
-        "ls": EpochSolverOptions(None, "unit"),
-        "ls-ef": EpochSolverOptions(mask, "unit"),
-        "wls-ef": EpochSolverOptions(mask, cfg.gnss.weighting),
-        "wls-ef-ne": EpochSolverOptions(mask, cfg.gnss.weighting),
-    }
-
-
-def check_methods(methods: list[str], cfg: Config, have_obstacles: bool | None = None) -> None:
-    """Known method names, and a gated method only with a detector that gates and (when
-    `have_obstacles` is known) something to gate with."""
-    known = list(epoch_methods(cfg)) + list(GRAPH_METHODS)
-    gated = [m for m in methods if m in NE_METHODS or GRAPH_METHODS.get(m, ("", False))[1]]
-    if gated and cfg.gating.detector == "none":
-        raise ConfigError(
-            f"method(s) {', '.join(gated)} gate NLOS satellites but gating.detector is none: "
-            "set --set gating.detector=bus-ray (or bus, panorama) or leave them out"
-        )
-    if gated and have_obstacles is False:
-        raise ConfigError(
-            f"method '{gated[0]}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) or "
-            "--obstacles"
-        )
-    for m in methods:
-        if m not in known:
-            import difflib
-
-            close = difflib.get_close_matches(m, known, n=1)
-            hint = f"did you mean '{close[0]}'? " if close else ""
-            raise ConfigError(f"unknown method '{m}'; {hint}available: {', '.join(known)}")
 
 
 @dataclass
@@ -133,7 +86,7 @@ def solve_batch(
 ) -> dict[str, MethodResult]:
     """Run the methods on a prepared batch (no I/O). Gated methods (`-ne`) need the
     per-epoch `obstacles`; their ungated reference gives the satellites' az/el."""
-    opts = epoch_methods(cfg)
+    opts = {m: epoch_options(m, cfg) for m in METHODS}
     n_excl = np.sum(batch.reason == "user_excluded", axis=1).astype(np.int64)
     out: dict[str, MethodResult] = {}
     refs: dict[str, EpochSolutions] = {}
@@ -159,13 +112,13 @@ def solve_batch(
             gates[ref_name] = apply_policy(batch, label, reason, ref, cfg)
         return gates[ref_name]
 
-    gated_names = set(NE_METHODS) | {m for m, (_, g) in GRAPH_METHODS.items() if g}
-    order = [m for m in methods if m not in gated_names] + [m for m in methods if m in gated_names]
+    order = [m for m in methods if not METHODS[m].gated] + [m for m in methods if METHODS[m].gated]
     for m in order:
         t0 = time.perf_counter()
-        if m in GRAPH_METHODS:
-            mode, gated = GRAPH_METHODS[m]
-            gate = gate_of(m, GRAPH_REF) if gated else None
+        spec = METHODS[m]
+        if spec.family == "graph":
+            mode, gated = str(spec.graph_mode), spec.gated
+            gate = gate_of(m, REFERENCE) if gated else None
             yaw = None
             if obstacles is not None and cfg.graph.heading_factor:
                 yaw = np.array([np.nan if o is None else o.yaw_rad for o in obstacles])
@@ -173,13 +126,13 @@ def solve_batch(
             if gated and obstacles is not None:
                 no_scan = np.array([o is None or not o.available for o in obstacles])
             sol, run = solve_graph(
-                batch, cfg, opts[GRAPH_REF], ref_of(GRAPH_REF), mode, gate, yaw, no_scan,
+                batch, cfg, opts[REFERENCE], ref_of(REFERENCE), mode, gate, yaw, no_scan,
                 progress, m,
             )  # fmt: skip
             n_ex = n_excl if gate is None else n_excl + gate.exclude.sum(axis=1)
             res = MethodResult(m, sol, n_ex, time.perf_counter() - t0, gate, run)
-        elif m in NE_METHODS:
-            gate = gate_of(m, NE_METHODS[m])
+        elif spec.gated:
+            gate = gate_of(m, spec.reference or REFERENCE)
             sol = solve_gated(batch, cfg, opts[m], gate)
             res = MethodResult(
                 m, sol, n_excl + gate.exclude.sum(axis=1), time.perf_counter() - t0, gate
@@ -273,17 +226,6 @@ def solve_gated(
         scale = np.where(gate.gated, 1.0 / w, scale)
         sol = solve_epochs(batch, cfg.gnss, cfg.solver, opts, exclude=gate.exclude, var_scale=scale)
     return sol
-
-
-def is_fix(status: npt.NDArray[np.str_]) -> npt.NDArray[np.bool_]:
-    """Epochs with a GNSS fix: `ok` and its graph variants (`ok_yaw_rejected`, `ok_no_scan`,
-    `ok_no_yaw`, `clock_jump`, `gap_restart`) and `chi2_fail` fixes kept outside compat
-    (their coordinates are NaN under `gnss.compat: rtklib`); not `bridged` (motion model
-    only) nor failures."""
-    return np.asarray(
-        np.char.startswith(status, "ok")
-        | np.isin(status, ["clock_jump", "gap_restart", "chi2_fail"])
-    )
 
 
 def evaluate_methods(

@@ -15,9 +15,8 @@ from fgnss.gnss.observables import EpochBatch, prepare_epochs
 from fgnss.gnss.rinex import read_navs, read_obs
 from fgnss.graph.engine import OnlineEngine, drive_inputs
 from fgnss.io.truth import read_truth, static_truth_ecef
+from fgnss.methods import REFERENCE, epoch_options
 from fgnss.pipeline import (
-    GRAPH_REF,
-    epoch_methods,
     evaluate_methods,
     online_consistency,
     solve_batch,
@@ -129,7 +128,7 @@ def test_clock_jump_and_outage_are_bridged(dataset) -> None:  # type: ignore[no-
 
 def test_online_engine_one_epoch_at_a_time(dataset) -> None:  # type: ignore[no-untyped-def]
     cfg, b = _geonet(dataset)
-    opts = epoch_methods(cfg)[GRAPH_REF]
+    opts = epoch_options(REFERENCE, cfg)
     ref = solve_epochs(b, cfg.gnss, cfg.solver, opts)
     inputs = drive_inputs(b, cfg, opts, ref)
     truth = np.array(GEONET_XYZ)
@@ -151,9 +150,9 @@ def test_graph_modes_need_obstacles_when_gated(dataset) -> None:  # type: ignore
     cfg, b = _geonet(dataset)
     with pytest.raises(ConfigError, match="needs obstacles"):
         solve_batch(b, cfg, ["fgo-ne"])
-    ref = solve_epochs(b, cfg.gnss, cfg.solver, epoch_methods(cfg)[GRAPH_REF])
+    ref = solve_epochs(b, cfg.gnss, cfg.solver, epoch_options(REFERENCE, cfg))
     with pytest.raises(ValueError):
-        solve_graph(b, cfg, epoch_methods(cfg)[GRAPH_REF], ref, "kalman")
+        solve_graph(b, cfg, epoch_options(REFERENCE, cfg), ref, "kalman")
 
 
 @pytest.mark.slow
@@ -236,7 +235,7 @@ def test_heading_factor_and_wrong_yaw_convention_tst2019(dataset) -> None:  # ty
     mid = np.nanmedian(llh, axis=0)
     v = np.gradient(xyz, axis=0) @ enu_rotation(np.array([mid[0]]), np.array([mid[1]]))[0].T
     yaw = np.where(np.hypot(v[:, 0], v[:, 1]) > 1.0, np.arctan2(v[:, 1], v[:, 0]), np.nan)
-    opts = epoch_methods(cfg)[GRAPH_REF]
+    opts = epoch_options(REFERENCE, cfg)
     ref = solve_epochs(b, cfg.gnss, cfg.solver, opts)
     res = {}
     for name, y in [("none", None), ("yaw", yaw), ("heading", np.pi / 2 - yaw)]:
@@ -313,7 +312,7 @@ def test_marginal_covariances_equal_the_dense_inverse(dataset) -> None:  # type:
     from fgnss.graph.factors import key_dim, key_pose
 
     cfg, b = _geonet(dataset)
-    opts = epoch_methods(cfg)[GRAPH_REF]
+    opts = epoch_options(REFERENCE, cfg)
     ref = solve_epochs(b, cfg.gnss, cfg.solver, opts)
     res = solve_batch(b, cfg, ["fgo"])["fgo"]
     assert res.graph is not None

@@ -18,7 +18,7 @@ from fgnss.graph.engine import drive_inputs, solve_online
 from fgnss.io.live import iter_epochs
 from fgnss.io.ubx import UbxStream, read_ubx
 from fgnss.live import LivePositioner, run_live
-from fgnss.pipeline import GRAPH_REF, epoch_methods
+from fgnss.methods import REFERENCE, epoch_options
 
 
 def test_live_positioner_equals_the_online_replay_tst2019(dataset) -> None:  # type: ignore[no-untyped-def]
@@ -32,7 +32,7 @@ def test_live_positioner_equals_the_online_replay_tst2019(dataset) -> None:  # t
     pos = LivePositioner(cfg, "isam2")
     fixes = [pos.step(obs.epoch(e), nav) for e in range(n)]
     b = prepare_epochs(obs, nav, cfg.gnss).take(np.arange(n))
-    opts = epoch_methods(cfg)[GRAPH_REF]
+    opts = epoch_options(REFERENCE, cfg)
     ref = solve_epochs(b, cfg.gnss, cfg.solver, opts)
     run = solve_online(drive_inputs(b, cfg, opts, ref), cfg, len(b.clock_systems), "isam2")
     x = np.array([f.x_ecef_m for f in fixes])
@@ -163,7 +163,7 @@ def test_lever_arm_moves_the_estimate_by_the_rotated_arm(dataset) -> None:  # ty
     sols = []
     for sets in (base, [*base, f"graph.lever_arm_m=[{lever[0]},{lever[1]},{lever[2]}]"]):
         cfg = load_config(None, sets)
-        opts = epoch_methods(cfg)[GRAPH_REF]
+        opts = epoch_options(REFERENCE, cfg)
         ref = solve_epochs(b, cfg.gnss, cfg.solver, opts)
         sols.append(solve_graph(b, cfg, opts, ref, "batch", None, yaw)[0])
     ok = sols[0].status == "ok"
@@ -186,7 +186,7 @@ def test_stop_detection_on_the_simulated_drive() -> None:
     d = ensure_dataset("hk_drive_dynamic")
     cfg = load_config(None, [])
     b = prepare_epochs(read_obs(d / "rover.obs"), read_navs([d / "rover.nav"]), cfg.gnss)
-    ref = solve_epochs(b, cfg.gnss, cfg.solver, epoch_methods(cfg)[GRAPH_REF])
+    ref = solve_epochs(b, cfg.gnss, cfg.solver, epoch_options(REFERENCE, cfg))
     st = stationary_epochs(b, ref, cfg)
     xt = geodetic_to_ecef(read_truth(d / "truth.csv").at(b.t_ns))
     speed = np.linalg.norm(np.gradient(xt, b.t_ns * 1e-9, axis=0), axis=1)

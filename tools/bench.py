@@ -306,7 +306,8 @@ def bench_graph(data: Path, repeat: int) -> dict[str, Any]:
     from fgnss.gnss.epoch_solvers import solve_epochs
     from fgnss.gnss.observables import prepare_epochs
     from fgnss.gnss.rinex import read_navs, read_obs
-    from fgnss.pipeline import GRAPH_REF, epoch_methods, solve_graph
+    from fgnss.methods import REFERENCE, epoch_options
+    from fgnss.pipeline import solve_graph
 
     d = data / "tst2019"
     obs_path = d / "COM3_190428_124409.obs"
@@ -316,7 +317,7 @@ def bench_graph(data: Path, repeat: int) -> dict[str, Any]:
     batch = prepare_epochs(
         read_obs(obs_path), read_navs([d / "hksc1180.19n", d / "hksc1180.19b"]), cfg.gnss
     )
-    opts = epoch_methods(cfg)[GRAPH_REF]
+    opts = epoch_options(REFERENCE, cfg)
     t_wls, ref = _median_time(lambda: solve_epochs(batch, cfg.gnss, cfg.solver, opts), repeat)
     rep = max(1, min(repeat, 3))
     t_fgo, _ = _median_time(lambda: solve_graph(batch, cfg, opts, ref, "batch"), rep)
@@ -414,7 +415,7 @@ def bench_live(data: Path, repeat: int) -> dict[str, Any]:
     from fgnss.gnss.observables import prepare_epochs
     from fgnss.gnss.rinex import read_navs, read_obs
     from fgnss.live import LivePositioner
-    from fgnss.pipeline import GRAPH_REF, epoch_methods
+    from fgnss.methods import REFERENCE, epoch_options
 
     d = data / "tst2019"
     obs_path = d / "COM3_190428_124409.obs"
@@ -426,7 +427,7 @@ def bench_live(data: Path, repeat: int) -> dict[str, Any]:
     n = min(obs.n_epochs, 1000)
     pos = LivePositioner(cfg, "isam2")
     lat = np.array([pos.step(obs.epoch(e), nav).latency_s for e in range(n)]) * 1e3
-    opts = epoch_methods(cfg)[GRAPH_REF]
+    opts = epoch_options(REFERENCE, cfg)
     wls = []
     for e in range(0, n, 5):
         t0 = time.perf_counter()

@@ -1,0 +1,150 @@
+"""The method registry: every positioning method as one record (what it solves with, whether
+it gates, what it starts from), the status vocabulary and which statuses are fixes. The
+pipeline, the live engine, the CLI and the tools read these; nothing reaches into the
+pipeline for them."""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from fgnss.config import Config
+from fgnss.errors import ConfigError
+from fgnss.gnss.epoch_solvers import EpochSolverOptions
+
+
+@dataclass(frozen=True)
+class Method:
+    """One method. `family` "epoch" (numpy single-epoch solvers) or "graph" (GTSAM);
+    `graph_mode` the smoother (`epoch`, `batch`, `gnc`, `isam2`, `fixed-lag`); `gated` whether
+    the NLOS gate applies; `reference` the ungated method whose fixes give the az/el for the
+    gate and the graph's starting points; `mask`/`weighted` the epoch solver's options."""
+
+    name: str
+    family: Literal["epoch", "graph"]
+    gated: bool = False
+    graph_mode: str | None = None
+    reference: str | None = None
+    mask: bool = True
+    weighted: bool = True
+    description: str = ""
+
+
+REFERENCE = "wls-ef"  # the ungated WLS every gated and graph method starts from
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("ls", "epoch", mask=False, weighted=False, description="least squares, no mask"),
+        Method("ls-ef", "epoch", weighted=False, description="LS with the elevation filter"),
+        Method("wls-ef", "epoch", description="WLS (gnss.weighting) with the elevation filter"),
+        Method("wls-ef-ne", "epoch", gated=True, reference=REFERENCE,
+               description="WLS-EF with the NLOS gate (the paper's WLS-EF-NE)"),
+        Method("fgo-epoch", "graph", graph_mode="epoch", reference=REFERENCE,
+               description="the WLS as one GTSAM graph per epoch"),
+        Method("fgo", "graph", graph_mode="batch", reference=REFERENCE,
+               description="batch smoother over the drive"),
+        Method("fgo-ne", "graph", gated=True, graph_mode="batch", reference=REFERENCE,
+               description="batch smoother with the NLOS gate"),
+        Method("fgo-gnc", "graph", graph_mode="gnc", reference=REFERENCE,
+               description="batch smoother, graduated non-convexity instead of the gate"),
+        Method("isam2", "graph", graph_mode="isam2", reference=REFERENCE,
+               description="online iSAM2 (causal fixes)"),
+        Method("isam2-ne", "graph", gated=True, graph_mode="isam2", reference=REFERENCE,
+               description="online iSAM2 with the NLOS gate"),
+        Method("fixed-lag-ne", "graph", gated=True, graph_mode="fixed-lag", reference=REFERENCE,
+               description="online fixed-lag smoother with the NLOS gate"),
+    )
+}  # fmt: skip
+
+
+def epoch_options(method: str | Method, cfg: Config) -> EpochSolverOptions:
+    """The epoch solver's options of a method (graph methods: their reference's)."""
+    m = METHODS[method] if isinstance(method, str) else method
+    if m.family == "graph":
+        m = METHODS[m.reference or REFERENCE]
+    mask = cfg.gnss.elevation_mask_deg if m.mask else None
+    return EpochSolverOptions(mask, cfg.gnss.weighting if m.weighted else "unit")
+
+
+def check_methods(methods: list[str], cfg: Config, have_obstacles: bool | None = None) -> None:
+    """Known method names, and a gated method only with a detector that gates and (when
+    `have_obstacles` is known) something to gate with."""
+    known = list(METHODS)
+    for name in methods:
+        if name not in METHODS:
+            close = difflib.get_close_matches(name, known, n=1)
+            hint = f"did you mean '{close[0]}'? " if close else ""
+            raise ConfigError(f"unknown method '{name}'; {hint}available: {', '.join(known)}")
+    gated = [m for m in methods if METHODS[m].gated]
+    if gated and cfg.gating.detector == "none":
+        raise ConfigError(
+            f"method(s) {', '.join(gated)} gate NLOS satellites but gating.detector is none: "
+            "set --set gating.detector=bus-ray (or bus, panorama) or leave them out"
+        )
+    if gated and have_obstacles is False:
+        raise ConfigError(
+            f"method '{gated[0]}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) or "
+            "--obstacles"
+        )
+
+
+class Status(StrEnum):
+    """Every value of the `status` column (docs/outputs.md)."""
+
+    OK = "ok"
+    CHI2_FAIL = "chi2_fail"
+    CLOCK_JUMP = "clock_jump"
+    GAP_RESTART = "gap_restart"
+    OK_YAW_REJECTED = "ok_yaw_rejected"
+    OK_NO_SCAN = "ok_no_scan"
+    OK_NO_YAW = "ok_no_yaw"
+    BRIDGED = "bridged"
+    TOO_FEW_SATS = "too_few_sats"
+    SINGULAR_GEOMETRY = "singular_geometry"
+    NO_CONVERGENCE = "no_convergence"
+    HIGH_GDOP = "high_gdop"
+    NO_VALID_OBS = "no_valid_obs"
+    CORRUPT_RECORD = "corrupt_record"
+    BAD_TIME = "bad_time"
+    NO_FIX_YET = "no_fix_yet"
+    NO_EPHEMERIS = "no_ephemeris"
+    GRAPH_RESTARTED = "graph_restarted"
+    OUT_OF_ORDER = "out_of_order"
+
+
+# a GNSS fix (coordinates from the measurements); `bridged` has coordinates but is no fix
+FIX_STATUSES = frozenset(
+    {
+        Status.OK,
+        Status.CHI2_FAIL,
+        Status.CLOCK_JUMP,
+        Status.GAP_RESTART,
+        Status.OK_YAW_REJECTED,
+        Status.OK_NO_SCAN,
+        Status.OK_NO_YAW,
+    }
+)
+
+
+def is_fix(status: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+    """Epochs with a GNSS fix (FIX_STATUSES; a `chi2_fail` under `gnss.compat: rtklib` has
+    NaN coordinates: check them where that matters)."""
+    return np.isin(np.asarray(status).astype(str), [str(s) for s in FIX_STATUSES])
+
+
+__all__ = [
+    "FIX_STATUSES",
+    "METHODS",
+    "REFERENCE",
+    "Method",
+    "Status",
+    "check_methods",
+    "epoch_options",
+    "is_fix",
+]
