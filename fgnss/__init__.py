@@ -6,13 +6,9 @@ The public API (docs/api.md): `solve()` a drive into per-method results (`.to_pa
 """
 
 from importlib import import_module
-from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
-try:
-    __version__ = version("fgnss")
-except PackageNotFoundError:  # running from a source tree without installation
-    __version__ = "0.0.0+src"
+__version__ = "0.1.0"  # the package's version (pyproject reads it from here)
 
 _LAZY = {
     "solve": "fgnss.api",
