@@ -13,33 +13,21 @@ import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
 from fgnss import __version__
 from fgnss.config import Config, dump_config
-from fgnss.drive import DriveSource, PairingStats, iter_frames
 from fgnss.errors import ConfigError, FgnssError, InputError, OutputError
 from fgnss.eval.metrics import compute_metrics, enu_errors
-from fgnss.gating.gate import EpochObstacles, GateResult, apply_policy, label_epochs
 from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, solve_epochs
 from fgnss.gnss.files import DESCRIPTION, require_text, sniff
 from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.observables import EpochBatch, prepare_epochs
 from fgnss.gnss.rinex import ObsData, read_nav, read_navs, read_obs
-from fgnss.graph.engine import (
-    DriveInputs,
-    GraphRun,
-    check_yaw_convention,
-    drive_inputs,
-    solve_batch_graph,
-    solve_online,
-    to_solutions,
-)
-from fgnss.graph.epoch import solve_epoch_graphs
 from fgnss.io.results import (
     PosHeader,
     atomic_write,
@@ -53,6 +41,11 @@ from fgnss.io.results import (
 from fgnss.io.truth import Truth
 from fgnss.io.ubx import UbxLog, is_ubx, read_ubx
 from fgnss.methods import METHODS, REFERENCE, check_methods, epoch_options, is_fix
+
+if TYPE_CHECKING:  # imported where used: gtsam, rosbags and scipy.ndimage cost 0.3 s a run
+    from fgnss.drive import DriveSource
+    from fgnss.gating.gate import EpochObstacles, GateResult
+    from fgnss.graph.engine import DriveInputs, GraphRun
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +95,8 @@ def solve_batch(
         return refs[name]
 
     def gate_of(m: str, ref_name: str) -> GateResult:
+        from fgnss.gating.gate import apply_policy, label_epochs
+
         if obstacles is None:
             raise ConfigError(
                 f"method '{m}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) or --obstacles"
@@ -163,6 +158,15 @@ def solve_graph(
     """One graph mode (`epoch`, `batch`, `isam2`, `fixed-lag`) on the batch, gated or not.
     Fixes at epochs the gate could not see (`no_scan`) or without a yaw get the statuses
     `ok_no_scan` / `ok_no_yaw`: their pseudoranges went in ungated / without heading."""
+    from fgnss.graph.engine import (
+        check_yaw_convention,
+        drive_inputs,
+        solve_batch_graph,
+        solve_online,
+        to_solutions,
+    )
+    from fgnss.graph.epoch import solve_epoch_graphs
+
     exclude = None if gate is None else gate.exclude
     var_scale = None if gate is None else gate.var_scale
     if mode == "epoch":
@@ -746,6 +750,7 @@ def write_frames_and_detections(
     the antenna, and the panorama image when `gating.detector: panorama`)."""
     from tqdm import tqdm
 
+    from fgnss.drive import PairingStats, iter_frames
     from fgnss.gating.frames import FrameObstacles
     from fgnss.lidar.plots import plot_scan
 
@@ -859,6 +864,7 @@ def read_obstacles_file(path: Path, n_epochs: int) -> list[EpochObstacles | None
     """Static boxes for every epoch: CSV `e_m,n_m,u_m,length_m,width_m,height_m,yaw_deg` (base
     centre in ENU relative to the antenna, yaw of the long axis counter-clockwise from east)."""
     from fgnss.gating.criteria import BoxENU
+    from fgnss.gating.gate import EpochObstacles
 
     require_text(path, "an obstacles CSV")
     try:

@@ -104,3 +104,18 @@ def test_ionosphere_scaling_per_signal_and_model(dataset) -> None:  # type: igno
             s = (k.FREQ_L1_HZ / k.FREQ_B1I_HZ) ** 2
             np.testing.assert_allclose(b.iono_scale[c], s)
             np.testing.assert_allclose(b.iono_var_scale[c], s)
+
+
+def test_chi_square_quantiles_equal_scipys() -> None:
+    import numpy as np
+    from scipy.stats import chi2
+
+    from fgnss.gnss.fde import RTKLIB_CHISQR, chi2_quantile
+
+    for alpha in (0.001, 0.01, 0.05):
+        d = np.arange(1, 121)
+        ours = np.array([chi2_quantile(alpha, int(k)) for k in d])
+        np.testing.assert_allclose(ours, chi2.isf(alpha, d), rtol=1e-9)
+    # RTKLIB's table is these quantiles rounded (0.1 up to 60 dof, then 1)
+    q = np.array([chi2_quantile(0.001, k) for k in range(1, 101)])
+    assert np.max(np.abs(RTKLIB_CHISQR - q)) < 0.6

@@ -22,11 +22,12 @@ others' residuals and the largest is often not the biased one.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
+from functools import lru_cache
 
 import numpy as np
 import numpy.typing as npt
-from scipy.stats import chi2 as chi2_dist
 
 from fgnss.config import GnssConfig
 
@@ -51,18 +52,58 @@ RTKLIB_CHISQR = np.array(
 )  # fmt: skip
 
 
+def chi2_sf(x: float, dof: int) -> float:
+    """P(X > x) for X ~ chi-square with `dof` (integer) degrees of freedom, in closed form
+    (the regularised upper incomplete gamma of integer and half-integer shape)."""
+    if x <= 0:
+        return 1.0
+    h = x / 2.0
+    if dof % 2 == 0:
+        term, total = 1.0, 1.0
+        for i in range(1, dof // 2):
+            term *= h / i
+            total += term
+        return math.exp(-h) * total
+    total = math.erfc(math.sqrt(h))
+    term = math.sqrt(h) / math.gamma(1.5)
+    for i in range(1, (dof - 1) // 2 + 1):
+        if i > 1:
+            term *= h / (i - 0.5)
+        total += math.exp(-h) * term
+    return total
+
+
+@lru_cache(maxsize=4096)
+def chi2_quantile(alpha: float, dof: int) -> float:
+    """The x with P(X > x) = alpha (bisection on the log-scale sf; scipy-free: importing
+    scipy.stats cost 0.35 s per run)."""
+    lo, hi = 0.0, max(2.0 * dof, 10.0)
+    while chi2_sf(hi, dof) > alpha:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if chi2_sf(mid, dof) > alpha:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-10 * hi:
+            break
+    return 0.5 * (lo + hi)
+
+
 def chi2_limit(dof: IntArray, gnss: GnssConfig) -> FloatArray:
     """Test threshold per epoch (inf where dof < 1: nothing to test)."""
     d = np.asarray(dof, dtype=np.int64)
     out = np.full(d.shape, np.inf)
     ok = d >= 1
-    if gnss.compat == "rtklib":
-        table = ok & (d <= len(RTKLIB_CHISQR))
-        out[table] = RTKLIB_CHISQR[d[table] - 1]
-        rest = ok & ~table
-        out[rest] = chi2_dist.isf(0.001, d[rest])
-    else:
-        out[ok] = chi2_dist.isf(gnss.chi2_alpha, d[ok])
+    alpha = 0.001 if gnss.compat == "rtklib" else gnss.chi2_alpha
+    table = ok & (d <= len(RTKLIB_CHISQR)) & (gnss.compat == "rtklib")
+    out[table] = RTKLIB_CHISQR[d[table] - 1]
+    rest = ok & ~table
+    if np.any(rest):
+        uniq = np.unique(d[rest])
+        lut = {int(v): chi2_quantile(alpha, int(v)) for v in uniq}
+        out[rest] = [lut[int(v)] for v in d[rest]]
     return out
 
 
