@@ -116,7 +116,7 @@ def test_chi_square_quantiles_equal_scipys() -> None:
         d = np.arange(1, 121)
         ours = np.array([chi2_quantile(alpha, int(k)) for k in d])
         np.testing.assert_allclose(ours, chi2.isf(alpha, d), rtol=1e-9)
-    # RTKLIB's table: these quantiles to 0.1 up to 50 dof, coarser (within 1.5) above
+    # RTKLIB's table: these quantiles to 0.1 up to 30 dof, coarser (within 1.5) above
     q = np.array([chi2_quantile(0.001, k) for k in range(1, 101)])
-    assert np.max(np.abs(RTKLIB_CHISQR[:50] - q[:50])) < 0.06  # its 51-60 drift by 0.4
+    assert np.max(np.abs(RTKLIB_CHISQR[:30] - q[:30])) < 0.06  # then it drifts by up to 0.4
     assert np.max(np.abs(RTKLIB_CHISQR - q)) < 1.5
