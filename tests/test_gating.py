@@ -17,7 +17,8 @@ from fgnss.gating.criteria import (
     paper_criterion,
     ray_criterion,
 )
-from fgnss.gating.skyplot import Extrinsics, azel_to_enu, enu_azel_deg, to_enu
+from fgnss.gating.skyplot import Extrinsics, azel_to_enu, to_enu
+from fgnss.gnss.frames import enu_to_azel
 
 
 def _bus_east(dist: float = 3.0) -> BoxENU:
@@ -30,7 +31,7 @@ def _bus_east(dist: float = 3.0) -> BoxENU:
 
 def test_paper_criterion_fig4_like_decisions() -> None:
     bus = _bus_east()
-    ea, ee = enu_azel_deg(bus.top_edge)  # E at az ~153 deg, F at ~27 deg, both ~16 deg high
+    ea, ee = enu_to_azel(bus.top_edge)  # E at az ~153 deg, F at ~27 deg, both ~16 deg high
     # satellites: beyond E-F (east, low), inside E-O-F (east, high), within theta_thres of the
     # F beam and low, on the boundary, on the far (west) side, beyond E-F but strong
     az = np.array([90.0, 90.0, ea[1] - 3.0, 90.0, 270.0, 90.0])
@@ -76,7 +77,7 @@ def test_lidar_to_enu_projection_uses_yaw_and_extrinsics() -> None:
     r, t = ex.lidar_to_antenna_enu(0.0, 0.0, np.pi / 2)  # vehicle heading north (ENU yaw 90)
     p = to_enu(np.array([[10.0, 0.0, 0.0]]), r, t)[0]  # 10 m ahead of the LiDAR
     np.testing.assert_allclose(p, [0.0, 11.0, 0.5], atol=1e-12)
-    az, el = enu_azel_deg(azel_to_enu(123.0, 34.0))
+    az, el = enu_to_azel(azel_to_enu(123.0, 34.0))
     assert abs(float(az) - 123.0) < 1e-9 and abs(float(el) - 34.0) < 1e-9
 
 

@@ -8,7 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from fgnss.gating.skyplot import azel_to_enu, enu_azel_deg, skyplot_xy
+from fgnss.gating.skyplot import azel_to_enu, skyplot_xy
+from fgnss.gnss.frames import enu_to_azel
 from fgnss.lidar.detect import Obstacle
 
 FloatArray = npt.NDArray[np.float64]
@@ -87,7 +88,7 @@ def paper_criterion(
     s = skyplot_xy(az_deg, el_deg)
     o = np.zeros(2)
     for b in boxes:
-        ea, ee = enu_azel_deg(b.top_edge)
+        ea, ee = enu_to_azel(b.top_edge)
         e, f = skyplot_xy(ea[0], ee[0]), skyplot_xy(ea[1], ee[1])
         span = (ea[1] - ea[0] + 540.0) % 360.0 - 180.0  # signed azimuth span E -> F
         rel = (az_deg - ea[0] + 540.0) % 360.0 - 180.0  # satellite azimuth from E
@@ -174,7 +175,7 @@ def panorama_image(
     img = np.zeros((n_el, n_az), dtype=bool)
     if points_enu.size:
         r = np.linalg.norm(points_enu, axis=1)
-        a, e = enu_azel_deg(points_enu)
+        a, e = enu_to_azel(points_enu)
         ok = (e > 0) & (r < max_range_m)
         ia = np.floor(a[ok] / cell_deg).astype(int) % n_az
         ie = np.clip(np.floor(e[ok] / cell_deg).astype(int), 0, n_el - 1)

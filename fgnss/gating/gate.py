@@ -10,7 +10,8 @@ import numpy.typing as npt
 
 from fgnss.config import Config
 from fgnss.gating.criteria import BoxENU, panorama_criterion, paper_criterion, ray_criterion
-from fgnss.gnss.epoch_solvers import EpochSolutions
+from fgnss.gating.skyplot import azel_to_enu
+from fgnss.gnss.epoch_solvers import EpochSolutions, dops
 from fgnss.gnss.observables import EpochBatch
 
 FloatArray = npt.NDArray[np.float64]
@@ -107,13 +108,7 @@ def apply_policy(
 
 
 def _pdop(ref: EpochSolutions, e: int, keep: npt.NDArray[np.bool_], batch: EpochBatch) -> float:
-    el, az = np.radians(ref.el_deg[e, keep]), np.radians(ref.az_deg[e, keep])
-    g = np.column_stack([np.cos(el) * np.sin(az), np.cos(el) * np.cos(az), np.sin(el)])
-    systems = sorted({str(s) for s in batch.sys[e][keep]})
-    clk = np.array([[1.0 if str(s) == c else 0.0 for c in systems] for s in batch.sys[e][keep]])
-    h = np.column_stack([-g, clk])
-    try:
-        q = np.linalg.inv(h.T @ h)
-    except np.linalg.LinAlgError:
-        return np.inf
-    return float(np.sqrt(np.trace(q[:3, :3])))
+    """PDOP of epoch `e` with the `keep` satellites (one clock per system, as the solvers)."""
+    los = azel_to_enu(ref.az_deg[e], ref.el_deg[e])[None]
+    d = dops(np.nan_to_num(los), keep[None], batch.clock_col[e][None], len(batch.clock_systems))
+    return float(d[0, 1]) if np.isfinite(d[0, 1]) else np.inf

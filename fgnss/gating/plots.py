@@ -11,7 +11,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.gating.criteria import BoxENU
-from fgnss.gating.skyplot import enu_azel_deg
+from fgnss.gnss.frames import enu_to_azel
 
 
 def _box_outline_azel(
@@ -26,7 +26,7 @@ def _box_outline_azel(
         for t in np.linspace(0, 1, n):
             x, y = x0 + t * (x1 - x0), y0 + t * (y1 - y0)
             pts.append([b.center[0] + c * x - s * y, b.center[1] + s * x + c * y, b.z_top_m])
-    return enu_azel_deg(np.array(pts))
+    return enu_to_azel(np.array(pts))
 
 
 def plot_skyplot(
@@ -52,7 +52,7 @@ def plot_skyplot(
         a, e = _box_outline_azel(b)
         ax.fill(np.radians(a), e, color="tab:orange", alpha=0.25)
         t = np.linspace(0.0, 1.0, 40)[:, None]
-        ea, ee = enu_azel_deg(b.top_edge[0] + t * (b.top_edge[1] - b.top_edge[0]))  # the true curve
+        ea, ee = enu_to_azel(b.top_edge[0] + t * (b.top_edge[1] - b.top_edge[0]))  # the true curve
         ax.plot(np.radians(ea), ee, color="k", lw=2)
     for nm, a, e, x in zip(names, az_deg, el_deg, excluded, strict=True):
         if not np.isfinite(e):

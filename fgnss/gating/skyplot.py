@@ -39,13 +39,6 @@ def to_enu(points_lidar: FloatArray, r: FloatArray, t: FloatArray) -> FloatArray
     return np.asarray(points_lidar, dtype=np.float64) @ r.T + t
 
 
-def enu_azel_deg(v: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Azimuth (clockwise from north, [0, 360)) and elevation (deg) of ENU vectors (..., 3)."""
-    az = np.degrees(np.arctan2(v[..., 0], v[..., 1])) % 360.0
-    el = np.degrees(np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1])))
-    return az, el
-
-
 def azel_to_enu(az_deg: npt.ArrayLike, el_deg: npt.ArrayLike) -> FloatArray:
     az, el = (
         np.radians(np.asarray(az_deg, dtype=np.float64)),
