@@ -15,7 +15,7 @@ from fgnss import __version__
 from fgnss.errors import FgnssError
 
 if TYPE_CHECKING:
-    from fgnss.pipeline import SolveResult
+    from fgnss.methods import SolveResult
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
 console = Console(stderr=True)

@@ -6,16 +6,21 @@ pipeline for them."""
 from __future__ import annotations
 
 import difflib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import Config
 from fgnss.errors import ConfigError
-from fgnss.gnss.epoch_solvers import EpochSolverOptions
+from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions
+
+if TYPE_CHECKING:
+    from fgnss.gating.gate import GateResult
+    from fgnss.gnss.observables import EpochBatch
+    from fgnss.graph.engine import GraphRun
 
 
 @dataclass(frozen=True)
@@ -138,11 +143,32 @@ def is_fix(status: npt.ArrayLike) -> npt.NDArray[np.bool_]:
     return np.isin(np.asarray(status).astype(str), [str(s) for s in FIX_STATUSES])
 
 
+@dataclass
+class MethodResult:
+    name: str
+    sol: EpochSolutions
+    n_excluded: npt.NDArray[np.int64]
+    seconds: float
+    gate: GateResult | None = None
+    graph: GraphRun | None = None  # graph modes: velocities, latencies, smoothed states
+
+
+@dataclass
+class SolveResult:
+    batch: EpochBatch
+    methods: dict[str, MethodResult]
+    metrics: dict[str, dict[str, Any]] = field(default_factory=dict)
+    metrics_rtklib_subset: dict[str, dict[str, Any]] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
 __all__ = [
     "FIX_STATUSES",
     "METHODS",
     "REFERENCE",
     "Method",
+    "MethodResult",
+    "SolveResult",
     "Status",
     "check_methods",
     "epoch_options",

@@ -9,9 +9,11 @@ from fgnss.config import load_config
 from fgnss.gnss.epoch_solvers import EpochSolverOptions, solve_epochs
 from fgnss.gnss.observables import prepare_epochs
 from fgnss.gnss.rinex import read_navs, read_obs
+from fgnss.inputs import rtklib_epochs
 from fgnss.io.rtklib import read_rtklib_pos, read_rtklib_stat
 from fgnss.io.truth import read_truth, static_truth_ecef
-from fgnss.pipeline import evaluate_methods, rtklib_epochs, solve_batch
+from fgnss.outputs import evaluate_methods
+from fgnss.pipeline import solve_batch
 
 REPO = Path(__file__).resolve().parent.parent
 GEONET_XYZ = (-3976219.5082, 3382372.5671, 3652512.9849)

@@ -16,12 +16,8 @@ from fgnss.gnss.rinex import read_navs, read_obs
 from fgnss.graph.engine import OnlineEngine, drive_inputs
 from fgnss.io.truth import read_truth, static_truth_ecef
 from fgnss.methods import REFERENCE, epoch_options
-from fgnss.pipeline import (
-    evaluate_methods,
-    online_consistency,
-    solve_batch,
-    solve_graph,
-)
+from fgnss.outputs import evaluate_methods, online_consistency
+from fgnss.pipeline import solve_batch, solve_graph
 
 GEONET_XYZ = (-3976219.5082, 3382372.5671, 3652512.9849)
 
@@ -223,7 +219,7 @@ def test_heading_factor_and_wrong_yaw_convention_tst2019(dataset) -> None:  # ty
     from scipy.interpolate import interp1d
 
     from fgnss.gnss.frames import enu_rotation, geodetic_to_ecef
-    from fgnss.pipeline import MethodResult
+    from fgnss.methods import MethodResult
 
     cfg, b, d = _tst(dataset)
     truth = read_truth(d / "groundTruth_TST.csv")

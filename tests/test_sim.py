@@ -19,7 +19,8 @@ from fgnss.gnss.rinex import read_nav, read_obs
 from fgnss.gnss.time import NS_PER_S, gpst_to_unix_ns
 from fgnss.io.rosbag import iter_messages, pointcloud2_to_array, quat_to_rpy
 from fgnss.io.truth import read_truth
-from fgnss.pipeline import evaluate_methods, solve_batch
+from fgnss.outputs import evaluate_methods
+from fgnss.pipeline import solve_batch
 from fgnss.sim.constellation import synthetic_constellation
 from fgnss.sim.gnss import GnssSimulator
 from fgnss.sim.lidar import LidarSimulator

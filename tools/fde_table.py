@@ -14,7 +14,8 @@ from fgnss.config import load_config
 from fgnss.gnss.observables import prepare_epochs
 from fgnss.gnss.rinex import read_navs, read_obs
 from fgnss.io.truth import read_truth
-from fgnss.pipeline import evaluate_methods, solve_batch
+from fgnss.outputs import evaluate_methods
+from fgnss.pipeline import solve_batch
 
 
 def main() -> None:

@@ -1,0 +1,475 @@
+"""The run's outputs: per-method files, satellites.csv, the LiDAR frames and detections,
+run.json, the metrics, the online consistency check and the report (the writers the
+pipeline calls; each writes as it goes)."""
+
+from __future__ import annotations
+
+import logging
+import zlib
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+from fgnss import __version__
+from fgnss.config import Config
+from fgnss.eval.metrics import compute_metrics, enu_errors
+from fgnss.gnss.ephemeris_types import NavData
+from fgnss.gnss.frames import ecef_to_geodetic
+from fgnss.gnss.observables import EpochBatch
+from fgnss.io.results import (
+    PosHeader,
+    atomic_write,
+    note_written,
+    write_json,
+    write_pos,
+    write_solution_csv,
+)
+from fgnss.io.truth import Truth
+from fgnss.io.ubx import UbxLog
+from fgnss.methods import (
+    MethodResult,
+    SolveResult,
+    is_fix,
+)
+
+if TYPE_CHECKING:  # imported where used: gtsam, rosbags and scipy.ndimage cost 0.3 s a run
+    from fgnss.drive import DriveSource
+    from fgnss.gating.gate import EpochObstacles
+
+
+log = logging.getLogger(__name__)
+
+
+def evaluate_methods(
+    batch: EpochBatch,
+    results: dict[str, MethodResult],
+    truth: Truth,
+    max_gap_s: float,
+    subset: npt.NDArray[np.bool_] | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Metrics per method over the epochs with truth (optionally only `subset` epochs)."""
+    t = truth.resolve_week(batch.t_ns)
+    ref = t.at(batch.t_ns, max_gap_s)
+    has_truth = np.all(np.isfinite(ref[:, :2]), axis=1)
+    if subset is not None:
+        has_truth &= subset
+    out = {}
+    for m, r in results.items():
+        solved = is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0])
+        err = np.full((batch.n_epochs, 3), np.nan)
+        rows = has_truth & solved
+        if np.any(rows):
+            err[rows] = enu_errors(r.sol.x_ecef_m[rows], ref[rows])
+        out[m] = compute_metrics(
+            err[has_truth], has_truth[has_truth], solved[has_truth], r.n_excluded[has_truth]
+        )
+    return out
+
+
+def write_satellites_csv(path: Path, batch: EpochBatch, results: dict[str, MethodResult]) -> None:
+    """Per epoch and satellite: geometry, C/N0, residuals, label, reason, use per method."""
+    names = list(results)
+    ref = results["wls-ef"] if "wls-ef" in results else results[names[0]]
+    e_idx, s_idx = np.nonzero(batch.obs_row >= 0)
+    head = [
+        "gps_week",
+        "tow_s",
+        "sys",
+        "prn",
+        "az_deg",
+        "el_deg",
+        "cn0_dbhz",
+        "code",
+        "pr_m",
+        "residual_m",
+        "label",
+        "reason",
+    ]
+    head += [f"used_{m}" for m in names] + [f"residual_{m}_m" for m in names]
+    with atomic_write(path) as f:
+        f.write(",".join(head) + "\n")
+        az, el = ref.sol.az_deg, ref.sol.el_deg
+        gate = next((r.gate for r in results.values() if r.gate is not None), None)
+        fde_any = np.zeros(batch.valid.shape, dtype=bool)
+        for r in results.values():
+            if r.sol.fde_excluded is not None:
+                fde_any |= r.sol.fde_excluded
+        for e, s in zip(e_idx.tolist(), s_idx.tolist(), strict=True):
+            reason = batch.reason[e, s] or ("fde" if fde_any[e, s] else "ok")
+            label = "unknown"
+            if gate is not None and gate.label[e, s] != "unknown":
+                label = str(gate.label[e, s])
+                if gate.reason[e, s]:
+                    reason = (
+                        str(gate.reason[e, s])
+                        if reason == "ok"
+                        else f"{reason};{gate.reason[e, s]}"
+                    )
+            cols = [
+                str(int(batch.week[e])),
+                f"{batch.tow_s[e]:.3f}",
+                str(batch.sys[e, s]),
+                str(int(batch.prn[e, s])),
+                _fmt(az[e, s], ".2f"),
+                _fmt(el[e, s], ".2f"),
+                _fmt(batch.cn0_dbhz[e, s], ".1f"),
+                str(batch.code[e, s]),
+                _fmt(batch.pr_m[e, s], ".3f"),
+                _fmt(ref.sol.residual_m[e, s], ".3f"),
+                label,
+                reason,
+            ]
+            cols += ["1" if results[m].sol.used[e, s] else "0" for m in names]
+            cols += [_fmt(results[m].sol.residual_m[e, s], ".3f") for m in names]
+            f.write(",".join(cols) + "\n")
+
+
+def _fmt(v: float, spec: str) -> str:
+    return "nan" if not np.isfinite(v) else format(float(v), spec)
+
+
+def write_method(
+    out_dir: Path,
+    batch: EpochBatch,
+    r: MethodResult,
+    inputs: list[str],
+    exports: list[str] | None = None,
+    origin_llh: npt.NDArray[np.float64] | None = None,
+    pos_header: PosHeader | None = None,
+    tum_time: str = "gpst",
+) -> None:
+    """<method>.csv and .pos, and the configured exports (KML, GeoJSON, TUM about
+    `origin_llh`)."""
+    from fgnss.io.exports import KML_COLOURS, write_geojson, write_kml, write_tum
+
+    s = r.sol
+    name = r.name
+    write_solution_csv(
+        out_dir / f"{name}.csv",
+        batch.week,
+        batch.tow_s,
+        s.x_ecef_m,
+        s.n_sats,
+        r.n_excluded,
+        s.dop[:, 2],
+        s.status,
+    )
+    write_pos(
+        out_dir / f"{name}.pos",
+        batch.week,
+        batch.tow_s,
+        s.x_ecef_m,
+        s.cov_ecef_m2,
+        s.n_sats,
+        name,
+        inputs,
+        s.status,
+        pos_header,
+    )
+    exports = exports or []
+    if "kml" in exports:
+        colour = KML_COLOURS[zlib.crc32(name.encode()) % len(KML_COLOURS)]
+        write_kml(out_dir / f"{name}.kml", name, batch.week, batch.tow_s, s.x_ecef_m, colour)
+    if "geojson" in exports:
+        write_geojson(
+            out_dir / f"{name}.geojson",
+            name,
+            batch.week,
+            batch.tow_s,
+            s.x_ecef_m,
+            s.status,
+            s.n_sats,
+        )
+    if "tum" in exports and origin_llh is not None:
+        g = r.graph
+        write_tum(
+            out_dir / f"{name}.tum",
+            batch.week,
+            batch.tow_s,
+            s.x_ecef_m,
+            origin_llh,
+            None if g is None else g.quat_nav_body,
+            None if g is None else g.ecef_r_nav,
+            tum_time,
+        )
+
+
+def pos_header(cfg: Config, method: str) -> PosHeader:
+    """The RTKLIB .pos header of a method: its elevation mask and the model's options."""
+    mask = None if method == "ls" else cfg.gnss.elevation_mask_deg
+    return PosHeader(
+        elevation_mask_deg=mask,
+        iono="Broadcast" if cfg.gnss.iono == "klobuchar" else "OFF",
+        tropo="Saastamoinen" if cfg.gnss.tropo == "saastamoinen" else "OFF",
+        systems=tuple(cfg.gnss.systems),
+    )
+
+
+def run_record(batch: EpochBatch, nav: NavData, inputs: list[str | Path]) -> dict[str, Any]:
+    """run.json: the inputs, the ionosphere each system used and where its coefficients came
+    from, the ephemerides per system, the epochs and the warnings of the measurement model."""
+    eph = {str(s): int(np.sum(nav.kepler.sys == s)) for s in np.unique(nav.kepler.sys)}
+    if len(nav.glonass):
+        eph["R"] = len(nav.glonass)
+    return {
+        "fgnss_version": __version__,
+        "inputs": [str(p) for p in inputs],
+        "epochs": batch.n_epochs,
+        "ionosphere": batch.iono_info,
+        "ephemerides": eph,
+        "warnings": list(batch.warnings),
+    }
+
+
+def iono_notes(batch: EpochBatch) -> list[str]:
+    """One report line per ionosphere source."""
+    by: dict[str, list[str]] = {}
+    for s, v in batch.iono_info.items():
+        by.setdefault(f"{v['model']} from {v['source']}", []).append(s)
+    return [f"Ionosphere for {', '.join(v)}: {k}." for k, v in by.items()]
+
+
+def _export_origin(
+    batch: EpochBatch, truth_llh: npt.NDArray[np.float64] | None
+) -> npt.NDArray[np.float64] | None:
+    """The ENU origin of the TUM exports: the first truth point, else the header's
+    approximate position (None: the first fix, decided when it comes)."""
+    if truth_llh is not None:
+        have = np.flatnonzero(np.isfinite(truth_llh[:, 0]))
+        if have.size:
+            o = truth_llh[have[0]].copy()
+            o[2] = 0.0 if not np.isfinite(o[2]) else o[2]
+            return o
+    a = batch.approx_xyz_m
+    if a is not None and np.all(np.isfinite(a)) and np.linalg.norm(a) > 6e6:
+        return ecef_to_geodetic(np.asarray(a, dtype=float))
+    return None
+
+
+def write_run_report(
+    out: Path,
+    res: SolveResult,
+    truth_llh: npt.NDArray[np.float64] | None,
+    obstacles: list[EpochObstacles | None] | None,
+    inputs: list[str],
+    online: dict[str, Any],
+    title: str | None = None,
+    paper_mae_m: dict[str, float] | None = None,
+    origin_llh: npt.NDArray[np.float64] | None = None,
+) -> list[Path]:
+    """report.md, report.html and plots/ for a solved drive (maps about `origin_llh`)."""
+    from fgnss.eval.report import ReportInputs, write_report
+
+    b = res.batch
+    n_veh = None
+    if obstacles is not None:
+        n_veh = np.array([0 if o is None else len(o.boxes) for o in obstacles], dtype=np.int64)
+    ms = res.methods
+    r = ReportInputs(
+        title=title or Path(inputs[0]).name,
+        t_s=(b.t_ns - b.t_ns[0]) * 1e-9,
+        x_ecef_m={
+            m: np.where(is_fix(v.sol.status)[:, None], v.sol.x_ecef_m, np.nan)
+            for m, v in ms.items()
+        },
+        status={m: v.sol.status for m, v in ms.items()},
+        n_sats={m: v.sol.n_sats for m, v in ms.items()},
+        n_excluded={m: v.n_excluded for m, v in ms.items()},
+        dop={m: v.sol.dop for m, v in ms.items()},
+        seconds={m: v.seconds for m, v in ms.items()},
+        metrics=res.metrics,
+        truth_llh=truth_llh,
+        n_vehicles=n_veh,
+        inputs=inputs,
+        online=online,
+        paper_mae_m=paper_mae_m or {},
+        origin_llh=origin_llh,
+        notes=iono_notes(b),
+    )
+    return write_report(out, r)
+
+
+def _dist_stats(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> dict[str, float]:
+    d = np.linalg.norm(a[:, :3] - b[:, :3], axis=1)
+    d = d[np.isfinite(d)]
+    if d.size == 0:
+        return {"n": 0}
+    return {
+        "n": int(d.size),
+        "median_m": float(np.median(d)),
+        "p95_m": float(np.percentile(d, 95)),
+        "max_m": float(d.max()),
+    }
+
+
+def online_consistency(results: dict[str, MethodResult]) -> dict[str, Any]:
+    """Batch-vs-online check: per online method, its causal fixes against its own smoothed
+    end state and against the batch method on the same factors (`fgo` / `fgo-ne`), plus
+    the per-epoch update latency."""
+    out: dict[str, Any] = {}
+    for m, r in results.items():
+        if r.graph is None or not np.any(np.isfinite(r.graph.latency_s)):
+            continue
+        lat = r.graph.latency_s[np.isfinite(r.graph.latency_s)] * 1e3
+        doc: dict[str, Any] = {
+            "latency_ms": {
+                "median": float(np.median(lat)),
+                "p99": float(np.percentile(lat, 99)),
+                "max": float(lat.max()),
+            },
+        }
+        batch_name = "fgo-ne" if m.endswith("-ne") else "fgo"
+        if r.graph.smoothed_x_m is not None:
+            doc["causal_vs_smoothed"] = _dist_stats(r.graph.x_m, r.graph.smoothed_x_m)
+        b = results.get(batch_name)
+        if b is not None and b.graph is not None:
+            doc[f"causal_vs_{batch_name}"] = _dist_stats(r.graph.x_m, b.graph.x_m)
+            if r.graph.smoothed_x_m is not None:
+                doc[f"smoothed_vs_{batch_name}"] = _dist_stats(r.graph.smoothed_x_m, b.graph.x_m)
+        out[m] = doc
+    return out
+
+
+def write_receiver_outputs(out: Path, ubx: UbxLog) -> None:
+    """receiver.csv (the receiver's own NAV-PVT fixes) and receiver.json (MON-VER, log stats)."""
+    if ubx.pvt:
+        keys = list(ubx.pvt[0])
+        with atomic_write(out / "receiver.csv") as f:
+            f.write(",".join(keys) + "\n")
+            for row in ubx.pvt:
+                f.write(",".join(str(row.get(k, "")) for k in keys) + "\n")
+    write_json(
+        out / "receiver.json",
+        {"receiver": ubx.receiver, "ubx": ubx.stats.as_dict(), "clock_resets": ubx.clock_resets},
+    )
+
+
+DETECTION_COLUMNS = (
+    "gps_week",
+    "tow_s",
+    "x_m",
+    "y_m",
+    "z_m",
+    "yaw_deg",
+    "length_m",
+    "width_m",
+    "height_m",
+    "class",
+    "score",
+    "track_id",
+)
+
+
+def write_frames_and_detections(
+    out: Path,
+    batch: EpochBatch,
+    drive: DriveSource,
+    cfg: Config,
+    tolerance_s: float,
+    progress: bool = False,
+) -> tuple[float, list[EpochObstacles | None]]:
+    """One pass over the drive: frames.csv (pairing) and detections.csv (tall vehicles per
+    paired scan, tracked); a top-down plot of the scan with the most vehicles. Written as it
+    goes; returns the fraction of epochs with a scan and the per-epoch obstacles (ENU boxes at
+    the antenna, and the panorama image when `gating.detector: panorama`)."""
+    from tqdm import tqdm
+
+    from fgnss.drive import PairingStats, iter_frames
+    from fgnss.gating.frames import FrameObstacles
+    from fgnss.lidar.plots import plot_scan
+
+    per_epoch: list[EpochObstacles | None] = [None] * batch.n_epochs
+    stats = PairingStats()
+    stage = FrameObstacles(cfg)
+    best: tuple[int, Any, Any, str] | None = None
+    with atomic_write(out / "frames.csv") as ff, atomic_write(out / "detections.csv") as fd:
+        ff.write("gps_week,tow_s,scan_dt_ms,roll_deg,pitch_deg,yaw_deg,n_vehicles,status\n")
+        fd.write(",".join(DETECTION_COLUMNS) + "\n")
+        frames = iter_frames(batch.t_ns, drive.scans(), drive.attitude(), tolerance_s, stats)
+        for fr in tqdm(
+            frames,
+            total=batch.n_epochs,
+            desc=f"{drive.name}: LiDAR scans",
+            unit="epoch",
+            disable=not progress,
+        ):
+            week, tow = int(batch.week[fr.epoch]), float(batch.tow_s[fr.epoch])
+            res = stage.step(fr)
+            per_epoch[fr.epoch] = res.obstacles
+            n_veh = len(res.tracked)
+            for o in res.tracked:
+                fd.write(
+                    f"{week},{tow:.3f},{o.center_m[0]:.3f},{o.center_m[1]:.3f},{o.center_m[2]:.3f},"
+                    f"{np.degrees(o.yaw_rad):.2f},{o.length_m:.3f},{o.width_m:.3f},{o.height_m:.3f},"
+                    f"{o.cls}{'*' if o.predicted else ''},{o.score:.3f},{o.track_id}\n"
+                )
+            if fr.scan is not None and (best is None or n_veh > best[0]):
+                best = (n_veh, fr.scan, res.detection, f"{week} {tow:.1f}")
+            dt = "nan" if fr.scan_t_ns is None else f"{(fr.scan_t_ns - fr.t_ns) / 1e6:.3f}"
+            ff.write(
+                f"{week},{tow:.3f},{dt},{np.degrees(fr.roll_rad):.3f},{np.degrees(fr.pitch_rad):.3f},"
+                f"{np.degrees(fr.yaw_rad):.3f},{n_veh},{res.status}\n"
+            )
+    if stats.bad_scans:
+        log.warning(
+            "%d LiDAR scan(s) could not be decoded (status bad_scan; first: %s)",
+            stats.bad_scans,
+            stats.first_bad,
+        )
+    if best is not None:
+        (out / "plots").mkdir(exist_ok=True)
+        note_written(out / "plots" / "scan_topdown.png")
+        plot_scan(
+            best[1],
+            best[2],
+            out / "plots" / "scan_topdown.png",
+            f"scan at GPS {best[3]}: {best[0]} vehicles",
+        )
+    return stats.with_scan / max(stats.epochs, 1), per_epoch
+
+
+def spread_epochs(count: npt.NDArray[np.int64], n: int) -> npt.NDArray[np.intp]:
+    """`n` epochs with gated satellites spread over the drive: the most gated epoch of each
+    of `n` equal parts of the epochs that have any (not n neighbours of one stop)."""
+    idx = np.flatnonzero(count > 0)
+    if idx.size == 0:
+        return idx
+    parts = np.array_split(idx, min(n, idx.size))
+    return np.array([p[np.argmax(count[p])] for p in parts if p.size], dtype=np.intp)
+
+
+def plot_gated_skyplots(
+    out: Path,
+    batch: EpochBatch,
+    results: dict[str, MethodResult],
+    obstacles: list[EpochObstacles | None],
+    n: int = 3,
+) -> None:
+    """plots/skyplot_<tow>.png at `n` gated epochs spread over the drive."""
+    from fgnss.gating.plots import plot_skyplot
+
+    gated = next((r for r in results.values() if r.gate is not None), None)
+    if gated is None or gated.gate is None:
+        return
+    count = (gated.gate.exclude | gated.gate.gated).sum(axis=1)
+    (out / "plots").mkdir(exist_ok=True)
+    for e in spread_epochs(count, n).tolist():
+        ob = obstacles[e]
+        if count[e] == 0 or ob is None:
+            continue
+        m = batch.valid[e]
+        names = [f"{s}{int(p):02d}" for s, p in zip(batch.sys[e][m], batch.prn[e][m], strict=True)]
+        tow = float(batch.tow_s[e])
+        note_written(out / "plots" / f"skyplot_{tow:.0f}.png")
+        plot_skyplot(
+            out / "plots" / f"skyplot_{tow:.0f}.png",
+            f"GPS week {int(batch.week[e])} TOW {tow:.1f}: "
+            f"{int(gated.gate.gated[e].sum())} gated ({gated.name})",
+            names,
+            gated.sol.az_deg[e][m],
+            gated.sol.el_deg[e][m],
+            gated.gate.gated[e][m],
+            ob.boxes,
+        )
