@@ -16,7 +16,7 @@ from fgnss.gnss.files import DESCRIPTION, require_text, sniff
 from fgnss.gnss.rinex import ObsData, read_nav, read_navs, read_obs
 from fgnss.io.ubx import UbxLog, is_ubx, read_ubx
 
-if TYPE_CHECKING:  # imported where used: gtsam, rosbags and scipy.ndimage cost 0.3 s a run
+if TYPE_CHECKING:  # the gate is imported where used (scipy.ndimage via the LiDAR stage)
     from fgnss.gating.gate import EpochObstacles
 
 

@@ -231,7 +231,7 @@ def iono_notes(batch: EpochBatch) -> list[str]:
     return [f"Ionosphere for {', '.join(v)}: {k}." for k, v in by.items()]
 
 
-def _export_origin(
+def export_origin(
     batch: EpochBatch, truth_llh: npt.NDArray[np.float64] | None
 ) -> npt.NDArray[np.float64] | None:
     """The ENU origin of the TUM exports: the first truth point, else the header's

@@ -1,8 +1,10 @@
 """The solve pipeline: read -> measurement model -> per-method solvers -> results.
 
-Stages (`fgnss.gnss.*`) do no I/O; this module wires them from the configuration and writes
-each method's files as soon as that method is done, so an interrupted run keeps what it
-finished.
+Stages (`fgnss.gnss.*`, `fgnss.gating`, `fgnss.graph`) do no I/O; this module wires them from
+the configuration and the method registry (`fgnss.methods`): `solve_batch` runs methods on a
+prepared drive, `run_solve` reads the inputs (`fgnss.inputs`), validates them, and writes each
+method's files as soon as that method is done (`fgnss.outputs`), so an interrupted run keeps
+what it finished.
 """
 
 from __future__ import annotations
@@ -39,8 +41,8 @@ from fgnss.methods import (
     is_fix,
 )
 from fgnss.outputs import (
-    _export_origin,
     evaluate_methods,
+    export_origin,
     online_consistency,
     plot_gated_skyplots,
     pos_header,
@@ -273,7 +275,7 @@ def run_solve(
                     batch.n_epochs,
                     _span_text(batch.t_ns),
                 )
-        origin = _export_origin(batch, truth_llh)
+        origin = export_origin(batch, truth_llh)
         if truth_llh is not None and origin is not None and "tum" in cfg.output.exports:
             from fgnss.gnss.frames import geodetic_to_ecef
             from fgnss.io.exports import write_tum
