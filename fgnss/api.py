@@ -153,11 +153,11 @@ def solve(
     meths = list(methods) if methods is not None else list(cfg.output.methods)
     drive: Any = None
     if bag is not None:
-        from fgnss.drive import BagDrive
+        from fgnss.sources.drive import BagDrive
 
         drive = BagDrive(Path(obs), [Path(p) for p in navs], Path(bag), lidar_topic, imu_topic)
     elif pcd_dir is not None or yaw_csv is not None:
-        from fgnss.drive import FilesDrive
+        from fgnss.sources.drive import FilesDrive
 
         drive = FilesDrive(
             Path(obs),
@@ -211,7 +211,7 @@ class Positioner:
 
     def run(self, obs: PathLike, nav: PathLike | Sequence[PathLike]) -> list[Any]:
         """Every epoch of a RINEX or UBX file through `step`, as fast as it goes."""
-        from fgnss.io.live import iter_epochs
+        from fgnss.sources.stream import iter_epochs
 
         navs = [Path(nav)] if isinstance(nav, str | Path) else [Path(p) for p in nav]
         return [self.step(o, n) for o, n, _ in iter_epochs(str(obs), navs, pace=0.0)]

@@ -165,8 +165,8 @@ def solve(
 ) -> None:
     """Position every epoch of a drive with the chosen methods and write the results."""
     from fgnss.config import load_config
-    from fgnss.drive import DriveSource
     from fgnss.pipeline import run_solve
+    from fgnss.sources.drive import DriveSource
 
     try:
         sets = list(set_ or [])
@@ -178,11 +178,11 @@ def solve(
         tr = _truth(truth, truth_ecef, truth_llh)
         drive: DriveSource | None = None
         if bag is not None:
-            from fgnss.drive import BagDrive
+            from fgnss.sources.drive import BagDrive
 
             drive = BagDrive(obs, list(nav or []), bag, lidar_topic, imu_topic)
         elif pcd_dir is not None or yaw_csv is not None:
-            from fgnss.drive import FilesDrive
+            from fgnss.sources.drive import FilesDrive
 
             drive = FilesDrive(obs, list(nav or []), pcd_dir, yaw_csv)
         res = run_solve(
@@ -275,11 +275,11 @@ def _demo_drives(out: Path, index: list[str]) -> None:
     """Solve each embedded drive into out/<drive> and write the index report."""
     from fgnss.config import load_config
     from fgnss.datasets import DATASETS, ensure_dataset
-    from fgnss.drive import sim_drive
     from fgnss.eval.report import PAPER_MAE_M
     from fgnss.io.results import write_text
     from fgnss.io.truth import read_truth
     from fgnss.pipeline import run_solve
+    from fgnss.sources.drive import sim_drive
 
     for name, spec in DATASETS.items():
         cfg = load_config(None, ["gating.detector=bus-ray", *spec.solve_sets])
@@ -367,8 +367,8 @@ def live(
     TCP or a file replayed at real-time pace (with --bag: LiDAR detection and the NLOS gate
     per epoch too, i.e. isam2-ne / fixed-lag-ne); one line per fix with its latency."""
     from fgnss.config import load_config
-    from fgnss.io.live import iter_epochs
     from fgnss.live import LivePositioner, run_live
+    from fgnss.sources.stream import iter_epochs
 
     try:
         if max_epochs is not None and max_epochs < 1:
@@ -377,8 +377,8 @@ def live(
         pos = LivePositioner(cfg, mode)
         drive = None
         if bag is not None:
-            from fgnss.drive import BagDrive
-            from fgnss.io.live import check_bag_source
+            from fgnss.sources.drive import BagDrive
+            from fgnss.sources.stream import check_bag_source
 
             check_bag_source(obs)
             drive = BagDrive(Path(obs), list(nav or []), bag, lidar_topic, imu_topic)

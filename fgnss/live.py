@@ -20,7 +20,6 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import Config
-from fgnss.drive import Frame
 from fgnss.errors import ConfigError, FgnssError
 from fgnss.gating.gate import EpochObstacles, apply_policy, label_epochs
 from fgnss.gnss.ephemeris_types import NavData
@@ -30,6 +29,7 @@ from fgnss.gnss.observables import prepare_epochs
 from fgnss.gnss.rinex import ObsData
 from fgnss.gnss.time import week_tow
 from fgnss.graph.engine import OnlineEngine, drive_inputs
+from fgnss.sources.drive import Frame
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -145,7 +145,7 @@ def run_live(
     one: detection, tracking and the gate then run per epoch too). Each fix is written (and
     flushed) to `out/live-<name>.csv` at once, so an interrupted run keeps every fix so far;
     the latency summary goes to `out/live-<name>.json` at the end (also on Ctrl-C)."""
-    from fgnss.gating.frames import FrameObstacles
+    from fgnss.sources.obstacles import FrameObstacles
 
     name = name or pos.mode
     lat: list[float] = []

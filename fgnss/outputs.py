@@ -35,8 +35,8 @@ from fgnss.methods import (
 )
 
 if TYPE_CHECKING:  # imported where used: gtsam, rosbags and scipy.ndimage cost 0.3 s a run
-    from fgnss.drive import DriveSource
     from fgnss.gating.gate import EpochObstacles
+    from fgnss.sources.drive import DriveSource
 
 
 log = logging.getLogger(__name__)
@@ -376,9 +376,9 @@ def write_frames_and_detections(
     the antenna, and the panorama image when `gating.detector: panorama`)."""
     from tqdm import tqdm
 
-    from fgnss.drive import PairingStats, iter_frames
-    from fgnss.gating.frames import FrameObstacles
     from fgnss.lidar.plots import plot_scan
+    from fgnss.sources.drive import PairingStats, iter_frames
+    from fgnss.sources.obstacles import FrameObstacles
 
     per_epoch: list[EpochObstacles | None] = [None] * batch.n_epochs
     stats = PairingStats()

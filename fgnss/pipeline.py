@@ -55,9 +55,9 @@ from fgnss.outputs import (
 )
 
 if TYPE_CHECKING:  # imported where used: gtsam, rosbags and scipy.ndimage cost 0.3 s a run
-    from fgnss.drive import DriveSource
     from fgnss.gating.gate import EpochObstacles, GateResult
     from fgnss.graph.engine import DriveInputs, GraphRun
+    from fgnss.sources.drive import DriveSource
 
 log = logging.getLogger(__name__)
 

@@ -11,7 +11,6 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 from rosbags.typesys import Stores, get_typestore
 
-from fgnss.drive import Attitude, iter_frames
 from fgnss.errors import InputError
 from fgnss.gnss.time import NS_PER_S, from_week_tow, unix_to_gpst_ns
 from fgnss.io.pcd import pcd_stamp_ns, read_pcd
@@ -26,7 +25,9 @@ from fgnss.io.rosbag import (
     register_msgdefs,
     rpy_to_quat,
 )
-from fgnss.io.sources import dms_to_deg, read_span_truth, read_yaw_csv
+from fgnss.io.sources import read_yaw_csv
+from fgnss.io.truth import dms_to_deg, read_span_truth
+from fgnss.sources.drive import Attitude, iter_frames
 
 T0 = 1_556_426_674_000_000_000  # 2019-04-28 04:44:34 UTC
 
@@ -335,7 +336,7 @@ def test_drive_pairing_nearest_within_tolerance_and_offset() -> None:
 
 
 def test_truth_from_bag_navsatfix_and_inspvax(tmp_path: Path) -> None:
-    from fgnss.drive import truth_from_bag
+    from fgnss.sources.drive import truth_from_bag
 
     test_navsatfix_and_novatel_inspvax_from_text(tmp_path)
     fix = truth_from_bag(tmp_path / "gt.bag", "/fix")

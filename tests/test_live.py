@@ -15,10 +15,10 @@ from fgnss.gnss.epoch_solvers import solve_epochs
 from fgnss.gnss.observables import prepare_epochs
 from fgnss.gnss.rinex import read_navs, read_obs
 from fgnss.graph.engine import drive_inputs, solve_online
-from fgnss.io.live import iter_epochs
 from fgnss.io.ubx import UbxStream, read_ubx
 from fgnss.live import LivePositioner, run_live
 from fgnss.methods import REFERENCE, epoch_options
+from fgnss.sources.stream import iter_epochs
 
 
 def test_live_positioner_equals_the_online_replay_tst2019(dataset) -> None:  # type: ignore[no-untyped-def]
@@ -201,8 +201,8 @@ def test_live_replay_with_the_bag_equals_the_batch_pipeline(tmp_path: Path) -> N
     """The simulated drive replayed epoch by epoch with its bag (detection, tracking, gate
     and iSAM2 per epoch) gives the batch pipeline's isam2-ne fixes: one set of stages."""
     from fgnss.datasets import ensure_dataset
-    from fgnss.drive import sim_drive
     from fgnss.pipeline import run_solve
+    from fgnss.sources.drive import sim_drive
 
     d = ensure_dataset("hk_drive_dynamic")
     sets = ["gating.detector=bus-ray", "graph.stationary_detection=false", "output.report=false"]

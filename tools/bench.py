@@ -168,9 +168,9 @@ def bench_drive_memory(data: Path, repeat: int) -> dict[str, Any]:
 
     import numpy as np
 
-    from fgnss.drive import BagDrive, PairingStats, iter_frames
     from fgnss.gnss.time import NS_PER_S, unix_to_gpst_ns
     from fgnss.io.rosbag import BagWriter, imu_msg, pointcloud2_msg
+    from fgnss.sources.drive import BagDrive, PairingStats, iter_frames
 
     n_scans, n_pts = int(os.environ.get("FGNSS_BENCH_SCANS", "36000")), 2000
     t0 = 1_556_426_674_000_000_000

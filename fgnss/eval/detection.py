@@ -11,11 +11,11 @@ from typing import Any
 import numpy as np
 
 from fgnss.config import LidarConfig
-from fgnss.drive import sim_drive
 from fgnss.gnss.time import NS_PER_S, unix_to_gpst_ns, week_tow
 from fgnss.io.rosbag import iter_messages
 from fgnss.lidar.detect import Obstacle, detect
 from fgnss.lidar.tracking import Tracker
+from fgnss.sources.drive import sim_drive
 
 BUS_CLASSES = {"double_decker", "single_deck_bus", "truck", "tram"}
 DIST_BINS = ((0, 5), (5, 10), (10, 15), (15, 20))

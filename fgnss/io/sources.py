@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
-from fgnss.errors import InputError, TruthError
+from fgnss.errors import InputError
 from fgnss.gnss.time import NS_PER_S, from_week_tow, unix_to_gpst_ns
-from fgnss.io.truth import Truth
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -77,67 +75,3 @@ def read_yaw_csv(path: str | Path, convention: str = "enu") -> YawSeries:
         yaw = 90.0 - yaw
     order = np.argsort(t)
     return YawSeries(t[order], np.angle(np.exp(1j * np.radians(yaw[order]))))
-
-
-_DMS = re.compile(r"^\s*(-?\d+)\s+(\d+)\s+(\d+(?:\.\d*)?)\s*$")
-
-
-def dms_to_deg(text: str) -> float:
-    """'22 18 4.3406' (deg min sec, sign on degrees) to decimal degrees."""
-    m = _DMS.match(text)
-    if m is None:
-        return float(text)
-    d, mi, s = float(m.group(1)), float(m.group(2)), float(m.group(3))
-    sign = -1.0 if m.group(1).startswith("-") else 1.0
-    return sign * (abs(d) + mi / 60.0 + s / 3600.0)
-
-
-def read_span_truth(path: str | Path) -> Truth:
-    """NovAtel SPAN / Inertial Explorer text export as UrbanNav ships it: rows with GPS week,
-    GPS seconds, latitude and longitude in 'deg min sec' and ellipsoidal height; columns found
-    from the header line (names containing week, gps time/seconds, lat, lon/long, h-ell/height)."""
-    p = Path(path)
-    try:
-        lines = p.read_text(errors="replace").splitlines()
-    except OSError as err:
-        raise TruthError(p, f"cannot read: {err.strerror}") from err
-    hdr_i = next(
-        (
-            i
-            for i, ln in enumerate(lines)
-            if re.search(r"lat", ln, re.I) and re.search(r"lon", ln, re.I)
-        ),
-        None,
-    )
-    if hdr_i is None:
-        raise TruthError(p, "no header line naming latitude and longitude columns")
-    sep = "," if "," in lines[hdr_i] else None
-    names = [
-        h.strip().lower()
-        for h in (lines[hdr_i].split(sep) if sep else re.split(r"\s{2,}", lines[hdr_i].strip()))
-    ]
-
-    def col(*keys: str) -> int:
-        for k in keys:
-            for i, n in enumerate(names):
-                if k in n:
-                    return i
-        raise TruthError(p, f"no column named like {keys[0]!r} in the header", hdr_i + 1)
-
-    c_week, c_sow = col("week"), col("gpstime", "gps time", "seconds", "sow")
-    c_lat, c_lon, c_h = col("lat"), col("lon"), col("h-ell", "height", "hgt", "alt")
-    t, llh = [], []
-    for i, ln in enumerate(lines[hdr_i + 1 :], start=hdr_i + 2):
-        if not ln.strip() or ln.lstrip().startswith(("#", "(")):
-            continue
-        parts = [x.strip() for x in (ln.split(sep) if sep else re.split(r"\s{2,}|\t", ln.strip()))]
-        if len(parts) < len(names):
-            continue
-        try:
-            t.append(int(from_week_tow(int(float(parts[c_week])), float(parts[c_sow]))))
-            llh.append([dms_to_deg(parts[c_lat]), dms_to_deg(parts[c_lon]), float(parts[c_h])])
-        except ValueError as err:
-            raise TruthError(p, f"unreadable row {ln[:60]!r}", i) from err
-    if not t:
-        raise TruthError(p, "no data rows after the header", hdr_i + 1)
-    return Truth(np.array(t, dtype=np.int64), np.array(llh), str(p))

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -137,8 +138,6 @@ def read_truth(path: str | Path) -> Truth:
     if not head_text[0].startswith("gps_week") and any(
         "lat" in h and "lon" in h for h in head_text
     ):
-        from fgnss.io.sources import read_span_truth
-
         return read_span_truth(p)  # NovAtel SPAN / UrbanNav text export (DMS latitude/longitude)
     header: list[str] | None = None
     if any(c.isalpha() for c in lines[0][1].replace("e-", "").replace("E-", "")):
@@ -194,3 +193,67 @@ def _checked(p: Path, t: Truth) -> Truth:
         order = np.argsort(t.t_ns, kind="stable")
         return Truth(t.t_ns[order], t.llh[order], t.source, t.week_from_drive)
     return t
+
+
+_DMS = re.compile(r"^\s*(-?\d+)\s+(\d+)\s+(\d+(?:\.\d*)?)\s*$")
+
+
+def dms_to_deg(text: str) -> float:
+    """'22 18 4.3406' (deg min sec, sign on degrees) to decimal degrees."""
+    m = _DMS.match(text)
+    if m is None:
+        return float(text)
+    d, mi, s = float(m.group(1)), float(m.group(2)), float(m.group(3))
+    sign = -1.0 if m.group(1).startswith("-") else 1.0
+    return sign * (abs(d) + mi / 60.0 + s / 3600.0)
+
+
+def read_span_truth(path: str | Path) -> Truth:
+    """NovAtel SPAN / Inertial Explorer text export as UrbanNav ships it: rows with GPS week,
+    GPS seconds, latitude and longitude in 'deg min sec' and ellipsoidal height; columns found
+    from the header line (names containing week, gps time/seconds, lat, lon/long, h-ell/height)."""
+    p = Path(path)
+    try:
+        lines = p.read_text(errors="replace").splitlines()
+    except OSError as err:
+        raise TruthError(p, f"cannot read: {err.strerror}") from err
+    hdr_i = next(
+        (
+            i
+            for i, ln in enumerate(lines)
+            if re.search(r"lat", ln, re.I) and re.search(r"lon", ln, re.I)
+        ),
+        None,
+    )
+    if hdr_i is None:
+        raise TruthError(p, "no header line naming latitude and longitude columns")
+    sep = "," if "," in lines[hdr_i] else None
+    names = [
+        h.strip().lower()
+        for h in (lines[hdr_i].split(sep) if sep else re.split(r"\s{2,}", lines[hdr_i].strip()))
+    ]
+
+    def col(*keys: str) -> int:
+        for k in keys:
+            for i, n in enumerate(names):
+                if k in n:
+                    return i
+        raise TruthError(p, f"no column named like {keys[0]!r} in the header", hdr_i + 1)
+
+    c_week, c_sow = col("week"), col("gpstime", "gps time", "seconds", "sow")
+    c_lat, c_lon, c_h = col("lat"), col("lon"), col("h-ell", "height", "hgt", "alt")
+    t, llh = [], []
+    for i, ln in enumerate(lines[hdr_i + 1 :], start=hdr_i + 2):
+        if not ln.strip() or ln.lstrip().startswith(("#", "(")):
+            continue
+        parts = [x.strip() for x in (ln.split(sep) if sep else re.split(r"\s{2,}|\t", ln.strip()))]
+        if len(parts) < len(names):
+            continue
+        try:
+            t.append(int(from_week_tow(int(float(parts[c_week])), float(parts[c_sow]))))
+            llh.append([dms_to_deg(parts[c_lat]), dms_to_deg(parts[c_lon]), float(parts[c_h])])
+        except ValueError as err:
+            raise TruthError(p, f"unreadable row {ln[:60]!r}", i) from err
+    if not t:
+        raise TruthError(p, "no data rows after the header", hdr_i + 1)
+    return Truth(np.array(t, dtype=np.int64), np.array(llh), str(p))

@@ -10,11 +10,11 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from fgnss.drive import DriveSource, Frame, iter_frames
 from fgnss.errors import FgnssError, InputError
 from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.rinex import ObsData, order_epochs, read_navs, read_obs
 from fgnss.io.ubx import UbxStream, is_ubx
+from fgnss.sources.drive import DriveSource, Frame, iter_frames
 
 log = logging.getLogger(__name__)
 

@@ -9,12 +9,12 @@ from typing import Any
 import numpy as np
 
 from fgnss.config import Config
-from fgnss.drive import Frame
 from fgnss.gating.criteria import obstacles_to_enu, panorama_image
 from fgnss.gating.gate import EpochObstacles
 from fgnss.gating.skyplot import Extrinsics, to_enu
 from fgnss.lidar.detect import Obstacle, detect
 from fgnss.lidar.tracking import Tracker
+from fgnss.sources.drive import Frame
 
 
 @dataclass

@@ -1,0 +1,104 @@
+"""The layer order of docs/architecture.md, checked on fgnss's own imports (module level and
+inside functions, TYPE_CHECKING included): no module imports from a higher layer, and the
+module import graph has no cycles."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PKG = Path(__file__).resolve().parent.parent / "fgnss"
+
+# top to bottom; a module may import from its own layer or below
+LAYERS: list[tuple[str, ...]] = [
+    ("fgnss.cli",),
+    ("fgnss.api", "fgnss.live", "fgnss.datasets"),
+    ("fgnss.pipeline",),
+    ("fgnss.outputs", "fgnss.inputs"),
+    ("fgnss.methods",),
+    ("fgnss.sources", "fgnss.eval", "fgnss.sim"),
+    ("fgnss.gating", "fgnss.graph"),
+    ("fgnss.io",),
+    ("fgnss.lidar", "fgnss.gnss"),
+    ("fgnss.config", "fgnss.errors"),
+]
+
+
+def layer_of(module: str) -> int:
+    best, depth = -1, -1
+    for i, prefixes in enumerate(LAYERS):
+        for p in prefixes:
+            if (module == p or module.startswith(p + ".")) and len(p) > depth:
+                best, depth = i, len(p)
+    return best
+
+
+def modules() -> dict[str, Path]:
+    out = {}
+    for f in PKG.rglob("*.py"):
+        rel = f.relative_to(PKG.parent).with_suffix("")
+        name = ".".join(rel.parts)
+        out[name.removesuffix(".__init__")] = f
+    return out
+
+
+def imports_of(path: Path, name: str) -> set[str]:
+    tree = ast.parse(path.read_text())
+    found: set[str] = set()
+    pkg = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names if a.name.startswith("fgnss")}
+        elif isinstance(node, ast.ImportFrom):
+            mod = node.module or ""
+            if node.level:
+                base = pkg.split(".")[: len(pkg.split(".")) - node.level + 1]
+                mod = ".".join([*base, mod]) if mod else ".".join(base)
+            if mod.startswith("fgnss"):
+                found.add(mod)
+                found |= {f"{mod}.{a.name}" for a in node.names}
+    return found
+
+
+def test_every_module_has_a_layer() -> None:
+    missing = [m for m in modules() if m != "fgnss" and layer_of(m) < 0]
+    assert not missing, missing
+
+
+def test_no_upward_imports_and_no_cycles() -> None:
+    mods = modules()
+    graph: dict[str, set[str]] = {}
+    upward = []
+    for name, path in mods.items():
+        deps = {d for d in imports_of(path, name) if d in mods and d != name}
+        graph[name] = deps
+        if name == "fgnss":
+            continue
+        for d in deps:
+            if d != "fgnss" and layer_of(d) < layer_of(name):
+                upward.append(f"{name} (layer {layer_of(name)}) imports {d} (layer {layer_of(d)})")
+    assert not upward, "\n".join(sorted(upward))
+    # no cycles (Tarjan would name them; a DFS with a stack is enough here)
+    state: dict[str, int] = {}
+
+    def visit(n: str, stack: list[str]) -> None:
+        state[n] = 1
+        for d in sorted(graph.get(n, ())):
+            if state.get(d) == 1:
+                raise AssertionError("import cycle: " + " -> ".join([*stack, n, d]))
+            if state.get(d) is None:
+                visit(d, [*stack, n])
+        state[n] = 2
+
+    for n in sorted(graph):
+        if state.get(n) is None:
+            visit(n, [])
+
+
+def test_module_sizes() -> None:
+    """pipeline.py reads like a table of contents; no module grows past ~900 lines except
+    the table-driven decoders and the models."""
+    sizes = {m: len(p.read_text().splitlines()) for m, p in modules().items()}
+    assert sizes["fgnss.pipeline"] <= 400, sizes["fgnss.pipeline"]
+    big = {m: n for m, n in sizes.items() if n > 950}
+    assert not big, big
