@@ -14,6 +14,7 @@ import numpy.typing as npt
 
 from fgnss import __version__
 from fgnss.config import Config
+from fgnss.errors import OutputError
 from fgnss.eval.metrics import compute_metrics, enu_errors
 from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.frames import ecef_to_geodetic
@@ -473,3 +474,78 @@ def plot_gated_skyplots(
             gated.gate.gated[e][m],
             ob.boxes,
         )
+
+
+def truth_at_epochs(
+    truth: Truth | None, batch: EpochBatch, cfg: Config
+) -> npt.NDArray[np.float64] | None:
+    """The truth (lat, lon, h) at every epoch (NaN where none); warned when it covers none."""
+    if truth is None:
+        return None
+    llh = truth.resolve_week(batch.t_ns).at(batch.t_ns, cfg.output.truth_max_gap_s)
+    if not np.any(np.isfinite(llh[:, 0])):
+        log.warning(
+            "the truth (%s) covers none of the %d epochs (%s): nothing will be scored",
+            truth.source,
+            batch.n_epochs,
+            _span_text(batch.t_ns),
+        )
+    return llh
+
+
+def _span_text(t_ns: npt.NDArray[np.int64]) -> str:
+    from fgnss.gnss.time import week_tow
+
+    w, tow = week_tow(np.array([t_ns.min(), t_ns.max()]))
+    return f"GPS week {int(w[0])} TOW {tow[0]:.0f} to week {int(w[1])} TOW {tow[1]:.0f}"
+
+
+def write_truth_tum(
+    out: Path,
+    batch: EpochBatch,
+    truth_llh: npt.NDArray[np.float64] | None,
+    origin: npt.NDArray[np.float64] | None,
+    cfg: Config,
+) -> None:
+    """truth.tum about the exports' origin (when TUM is exported and there is truth)."""
+    if truth_llh is None or origin is None or "tum" not in cfg.output.exports:
+        return
+    from fgnss.gnss.frames import geodetic_to_ecef
+    from fgnss.io.exports import write_tum
+
+    t = truth_llh.copy()
+    t[~np.isfinite(t[:, 2]), 2] = origin[2]
+    t[~np.isfinite(t[:, 0])] = np.nan
+    write_tum(out / "truth.tum", batch.week, batch.tow_s, geodetic_to_ecef(t), origin,
+              time_scale=cfg.output.tum_time)  # fmt: skip
+
+
+def write_metrics(
+    out: Path,
+    batch: EpochBatch,
+    results: dict[str, MethodResult],
+    truth: Truth,
+    cfg: Config,
+    rtk_subset: npt.NDArray[np.bool_] | None,
+) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
+    """metrics.json: per method over the epochs with truth (and on RTKLIB's epochs)."""
+    gap = cfg.output.truth_max_gap_s
+    metrics = evaluate_methods(batch, results, truth, gap)
+    doc: dict[str, Any] = {"fgnss_version": __version__, "truth": truth.source, "methods": metrics}
+    subset: dict[str, dict[str, Any]] = {}
+    if rtk_subset is not None:
+        subset = evaluate_methods(batch, results, truth, gap, rtk_subset)
+        doc["methods_on_rtklib_epochs"] = subset
+    write_json(out / "metrics.json", doc)
+    return metrics, subset
+
+
+def report(out: Path, res: SolveResult, *args: Any) -> None:
+    """write_run_report, where a failing figure is a warning (the results are written) but
+    a failed write is fatal."""
+    try:
+        write_run_report(out, res, *args)
+    except OutputError:
+        raise
+    except Exception as err:  # a figure must not lose the results
+        log.warning("report not written: %s: %s", type(err).__name__, err)

@@ -13,14 +13,13 @@ import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
-from fgnss import __version__
 from fgnss.config import Config, dump_config
-from fgnss.errors import ConfigError, FgnssError, OutputError
+from fgnss.errors import ConfigError, FgnssError
 from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, solve_epochs
 from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.observables import EpochBatch, prepare_epochs
@@ -41,17 +40,19 @@ from fgnss.methods import (
     is_fix,
 )
 from fgnss.outputs import (
-    evaluate_methods,
     export_origin,
     online_consistency,
     plot_gated_skyplots,
     pos_header,
+    report,
     run_record,
+    truth_at_epochs,
     write_frames_and_detections,
     write_method,
+    write_metrics,
     write_receiver_outputs,
-    write_run_report,
     write_satellites_csv,
+    write_truth_tum,
 )
 
 if TYPE_CHECKING:  # imported where used: gtsam, rosbags and scipy.ndimage cost 0.3 s a run
@@ -265,32 +266,9 @@ def run_solve(
         if ubx is not None:
             write_receiver_outputs(out, ubx)
         inputs = [str(obs_path)] + [str(p) for p in nav_paths]
-        truth_llh = None
-        if truth is not None:
-            truth_llh = truth.resolve_week(batch.t_ns).at(batch.t_ns, cfg.output.truth_max_gap_s)
-            if not np.any(np.isfinite(truth_llh[:, 0])):
-                log.warning(
-                    "the truth (%s) covers none of the %d epochs (%s): nothing will be scored",
-                    truth.source,
-                    batch.n_epochs,
-                    _span_text(batch.t_ns),
-                )
+        truth_llh = truth_at_epochs(truth, batch, cfg)
         origin = export_origin(batch, truth_llh)
-        if truth_llh is not None and origin is not None and "tum" in cfg.output.exports:
-            from fgnss.gnss.frames import geodetic_to_ecef
-            from fgnss.io.exports import write_tum
-
-            t = truth_llh.copy()
-            t[~np.isfinite(t[:, 2]), 2] = origin[2]
-            t[~np.isfinite(t[:, 0])] = np.nan
-            write_tum(
-                out / "truth.tum",
-                batch.week,
-                batch.tow_s,
-                geodetic_to_ecef(t),
-                origin,
-                time_scale=cfg.output.tum_time,
-            )
+        write_truth_tum(out, batch, truth_llh, origin, cfg)
 
         from tqdm import tqdm
 
@@ -306,9 +284,8 @@ def run_solve(
             fixed = is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0])
             if origin is None and np.any(fixed):
                 origin = ecef_to_geodetic(r.sol.x_ecef_m[fixed][0])
-            write_method(
-                out, batch, r, inputs, list(cfg.output.exports), origin, pos_header(cfg, r.name)
-            )
+            write_method(out, batch, r, inputs, list(cfg.output.exports), origin,
+                         pos_header(cfg, r.name), cfg.output.tum_time)  # fmt: skip
 
         if drive is not None:
             timings["frames_with_scan"], obstacles = write_frames_and_detections(
@@ -328,18 +305,9 @@ def run_solve(
             write_json(out / "online_consistency.json", consistency)
         res = SolveResult(batch, results, timings_s=timings)
         if truth is not None:
-            res.metrics = evaluate_methods(batch, results, truth, cfg.output.truth_max_gap_s)
-            doc: dict[str, Any] = {
-                "fgnss_version": __version__,
-                "truth": truth.source,
-                "methods": res.metrics,
-            }
-            if rtk_subset is not None:
-                res.metrics_rtklib_subset = evaluate_methods(
-                    batch, results, truth, cfg.output.truth_max_gap_s, rtk_subset
-                )
-                doc["methods_on_rtklib_epochs"] = res.metrics_rtklib_subset
-            write_json(out / "metrics.json", doc)
+            res.metrics, res.metrics_rtklib_subset = write_metrics(
+                out, batch, results, truth, cfg, rtk_subset
+            )
         solved = any(np.any(is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0]))
                      for r in results.values())  # fmt: skip
         # (a run that solved nothing is the caller's to report: it knows why)
@@ -347,32 +315,11 @@ def run_solve(
             not solved or truth is None or any(m.get("n_solved", 0) for m in res.metrics.values())
         )
         if cfg.output.report:
-            try:
-                write_run_report(
-                    out,
-                    res,
-                    truth_llh,
-                    obstacles,
-                    inputs,
-                    consistency,
-                    report_title,
-                    paper_mae_m,
-                    origin,
-                )
-            except OutputError:  # a write that failed (disk full, limits) is fatal
-                raise
-            except Exception as err:  # the results are written; a figure must not lose them
-                log.warning("report not written: %s: %s", type(err).__name__, err)
+            report(out, res, truth_llh, obstacles, inputs, consistency, report_title,
+                   paper_mae_m, origin)  # fmt: skip
     if not scored:
         src = truth.source if truth else ""
         raise FgnssError(
             f"nothing was scored: no fix at an epoch with truth ({src}); results in {out}"
         )
     return res
-
-
-def _span_text(t_ns: npt.NDArray[np.int64]) -> str:
-    from fgnss.gnss.time import week_tow
-
-    w, tow = week_tow(np.array([t_ns.min(), t_ns.max()]))
-    return f"GPS week {int(w[0])} TOW {tow[0]:.0f} to week {int(w[1])} TOW {tow[1]:.0f}"

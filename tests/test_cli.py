@@ -249,3 +249,15 @@ def test_api_results_equal_the_cli_files(tmp_path: Path) -> None:
     assert list(df.columns) == list(SOLUTION_COLUMNS) and len(df) == len(rows) == 120
     assert abs(float(rows[5]["x_ecef_m"]) - df.x_ecef_m[5]) < 1e-3
     assert [r["status"] for r in rows] == df.status.tolist()
+
+
+def test_tum_time_scale_reaches_every_tum(tmp_path: Path) -> None:
+    import datetime as dt
+
+    out = tmp_path / "o"
+    _solve(out, "--methods", "wls-ef,fgo", "--set", "output.tum_time=unix")
+    gps = dt.datetime(1980, 1, 6) + dt.timedelta(weeks=1316, seconds=518400)
+    unix = (gps - dt.timedelta(seconds=13) - dt.datetime(1970, 1, 1)).total_seconds()  # 2005
+    for name in ("wls-ef.tum", "fgo.tum", "truth.tum"):
+        first = float((out / name).read_text().split()[0])
+        assert abs(first - unix) < 1e-3, name
