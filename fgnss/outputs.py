@@ -35,7 +35,7 @@ from fgnss.methods import (
     is_fix,
 )
 
-if TYPE_CHECKING:  # imported where used: gtsam, rosbags and scipy.ndimage cost 0.3 s a run
+if TYPE_CHECKING:  # annotations only (the gate and the drives are imported where used)
     from fgnss.gating.gate import EpochObstacles
     from fgnss.sources.drive import DriveSource
 
