@@ -28,7 +28,7 @@ from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.observables import prepare_epochs
 from fgnss.gnss.rinex import ObsData
 from fgnss.gnss.time import week_tow
-from fgnss.graph.engine import OnlineEngine, drive_inputs
+from fgnss.graph.engine import OnlineEngine, StopDetector, drive_inputs
 from fgnss.sources.drive import Frame
 
 FloatArray = npt.NDArray[np.float64]
@@ -61,22 +61,22 @@ class LivePositioner:
         self.opts = epoch_options(REFERENCE, cfg)
         self.engine: OnlineEngine | None = None
         self.t0_ns: int | None = None
-        self.slow_since_ns: int | None = None
+        g = cfg.graph
+        self.stops = StopDetector(g.stationary_speed_mps, g.stationary_min_s)
+        self.n_seen = 0
         self.last_fix_m: FloatArray | None = None  # the last WLS fix: x, y, z, clocks (m)
         self.last_t_ns: int | None = None  # the last epoch taken (later ones only)
 
     def _stationary(self, t_ns: int, speed_mps: float) -> bool:
-        """Causal stop detection: Doppler speed below `graph.stationary_speed_mps` for at
-        least `graph.stationary_min_s` (the batch modes also mark a stop's first seconds)."""
+        """Causal stop detection (the batch modes' `StopDetector`, without their backfill of
+        a stop's first seconds)."""
         g = self.cfg.graph
         if g.motion == "static":
             return True
-        if not (g.stationary_detection and speed_mps < g.stationary_speed_mps):
-            self.slow_since_ns = None
+        if not g.stationary_detection:
             return False
-        if self.slow_since_ns is None:
-            self.slow_since_ns = t_ns
-        return (t_ns - self.slow_since_ns) * 1e-9 >= g.stationary_min_s
+        self.n_seen += 1
+        return self.stops.update(self.n_seen, t_ns * 1e-9, speed_mps)
 
     def step(self, obs: ObsData, nav: NavData, obstacles: EpochObstacles | None = None) -> LiveFix:
         """The causal fix of the one epoch in `obs` (an epoch that cannot be used becomes a

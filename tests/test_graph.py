@@ -369,3 +369,21 @@ def test_sigmas_mean_what_they_say_on_tst2019(dataset) -> None:  # type: ignore[
     cov = {m: _coverage_3sigma(b, r.sol, truth) for m, r in res.items()}
     assert np.all(cov["wls-ef"] >= 0.93), cov
     assert np.all(cov["fgo"] >= 0.70) and np.all(cov["isam2"] >= 0.70), cov
+
+
+def test_one_stop_detector_causal_and_backfilled() -> None:
+    """The live engine's causal stops are the batch stops without their first seconds."""
+    from fgnss.graph.engine import StopDetector
+
+    t = np.arange(20.0)
+    speed = np.array([5, 5, 0.1, 0.1, 0.1, 0.1, 0.1, 5, 0.1, 0.1, np.nan, 0.1, 0.1, 0.1, 0.1,
+                      0.1, 2, 2, 2, 2])  # fmt: skip
+    det = StopDetector(0.2, 3.0)
+    causal = np.array([det.update(k, t[k], speed[k]) for k in range(20)])
+    assert np.flatnonzero(causal).tolist() == [5, 6, 14, 15]
+    det = StopDetector(0.2, 3.0)
+    batch = np.zeros(20, bool)
+    for k in range(20):
+        if det.update(k, t[k], speed[k]) and det.run_start is not None:
+            batch[det.run_start : k + 1] = True
+    assert np.flatnonzero(batch).tolist() == [2, 3, 4, 5, 6, 11, 12, 13, 14, 15]

@@ -520,12 +520,32 @@ def check_yaw_convention(run: GraphRun, yaw_rad: FloatArray) -> str:
     return f"median {err:.0f} deg off the course"
 
 
+class StopDetector:
+    """Stop detection, one epoch at a time: a stop is declared once the Doppler speed has
+    stayed below `graph.stationary_speed_mps` for `graph.stationary_min_s` (NaN speed: no
+    evidence, the run ends). Causal (`update`); the batch modes also mark the run's first
+    seconds (`stationary_epochs` backfills from `run_start`)."""
+
+    def __init__(self, speed_mps: float, min_s: float) -> None:
+        self.speed_mps, self.min_s = speed_mps, min_s
+        self.run_start: int | None = None  # the index (or time) the current slow run began
+        self.run_start_s = 0.0
+
+    def update(self, k: int, t_s: float, speed_mps: float) -> bool:
+        if not (np.isfinite(speed_mps) and speed_mps < self.speed_mps):
+            self.run_start = None
+            return False
+        if self.run_start is None:
+            self.run_start, self.run_start_s = k, t_s
+        return t_s - self.run_start_s >= self.min_s
+
+
 def stationary_epochs(
     batch: EpochBatch, ref: EpochSolutions, cfg: Config, vel: DopplerVelocity | None = None
 ) -> BoolArray:
     """Per epoch, whether the receiver stands still: every epoch of a static drive
-    (`is_static`), else epochs whose Doppler speed stays below `graph.stationary_speed_mps`
-    for at least `graph.stationary_min_s` (a car at a light or a stop)."""
+    (`is_static`), else the epochs of every slow run `StopDetector` declares a stop, from the
+    run's start (a car at a light or a stop)."""
     n = batch.n_epochs
     if is_static(ref, cfg):
         return np.ones(n, bool)
@@ -533,21 +553,13 @@ def stationary_epochs(
         return np.zeros(n, bool)
     if vel is None:
         vel = doppler_velocity(batch, ref.x_ecef_m, ref_fixes(ref))
-    slow = np.linalg.norm(vel.v_ecef_mps, axis=1) < cfg.graph.stationary_speed_mps
-    slow &= vel.n_used >= 5
+    speed = np.where(vel.n_used >= 5, np.linalg.norm(vel.v_ecef_mps, axis=1), np.nan)
     t_s = (batch.t_ns - batch.t_ns[0]) * 1e-9
+    det = StopDetector(cfg.graph.stationary_speed_mps, cfg.graph.stationary_min_s)
     out = np.zeros(n, bool)
-    e = 0
-    while e < n:  # runs of slow epochs long enough
-        if not slow[e]:
-            e += 1
-            continue
-        f = e
-        while f + 1 < n and slow[f + 1]:
-            f += 1
-        if t_s[f] - t_s[e] >= cfg.graph.stationary_min_s:
-            out[e : f + 1] = True
-        e = f + 1
+    for e in range(n):
+        if det.update(e, float(t_s[e]), float(speed[e])) and det.run_start is not None:
+            out[det.run_start : e + 1] = True
     return out
 
 
