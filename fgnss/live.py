@@ -28,7 +28,7 @@ from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.observables import prepare_epochs
 from fgnss.gnss.rinex import ObsData
 from fgnss.gnss.time import week_tow
-from fgnss.graph.engine import OnlineEngine, StopDetector, drive_inputs
+from fgnss.graph.engine import OnlineEngine, StopDetector, YawGuard, drive_inputs
 from fgnss.sources.drive import Frame
 
 FloatArray = npt.NDArray[np.float64]
@@ -64,6 +64,8 @@ class LivePositioner:
         g = cfg.graph
         self.stops = StopDetector(g.stationary_speed_mps, g.stationary_min_s)
         self.n_seen = 0
+        self.yaw_guard = YawGuard()  # the yaw convention, judged on the first fast epochs
+        self.yaw_rejected = False
         self.last_fix_m: FloatArray | None = None  # the last WLS fix: x, y, z, clocks (m)
         self.last_t_ns: int | None = None  # the last epoch taken (later ones only)
 
@@ -99,7 +101,7 @@ class LivePositioner:
             gate = apply_policy(batch, label, reason, ref, self.cfg)
             exclude, var_scale = gate.exclude, gate.var_scale
             gated = gate.gated if self.cfg.gating.policy == "robust" else None
-            if self.cfg.graph.heading_factor:
+            if self.cfg.graph.heading_factor and not self.yaw_rejected:
                 yaw = np.array([obstacles.yaw_rad])
         inputs = drive_inputs(
             batch, self.cfg, self.opts, ref, exclude, var_scale, gated, yaw, self.last_fix_m
@@ -124,6 +126,18 @@ class LivePositioner:
         if fix is None:
             return LiveFix(t_ns, nan3, nan3, str(ref.status[0]), n_sat, 0.0)
         status = fix.status
+        if obstacles is not None and yaw is not None:
+            verdict = self.yaw_guard.update(fix.x_ecef_m, fix.v_ecef_mps, obstacles.yaw_rad)
+            if verdict not in (None, "ok") and not self.yaw_rejected:
+                log.warning(
+                    "live: the INS yaw disagrees with the GNSS velocity (%s); heading factors "
+                    "are left out from now on. Yaw must be ENU (counter-clockwise from East); "
+                    "heading from north is 90 deg - yaw",
+                    verdict,
+                )
+                self.yaw_rejected = True
+        if self.yaw_rejected and status == "ok":
+            status = "ok_yaw_rejected"  # as the batch pipeline flags it: without heading
         if obstacles is not None and not obstacles.available and status == "ok":
             status = "ok_no_scan"  # as the batch pipeline flags it: ungated here
         llh = ecef_to_geodetic(fix.x_ecef_m[None])[0]

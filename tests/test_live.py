@@ -242,3 +242,26 @@ def test_a_failing_graph_update_restarts_and_the_run_goes_on(dataset, monkeypatc
     fixes = [pos.step(obs.epoch(e), nav) for e in range(40)]
     assert fixes[19].status == "graph_restarted"
     assert all(np.all(np.isfinite(f.x_ecef_m)) for f in fixes[20:])
+
+
+def test_live_yaw_guard_rejects_a_heading_from_north() -> None:
+    """Fed fixes moving north-east at 10 m/s with their ENU yaw the guard says ok; with the
+    same yaws given as headings from north it rejects them, after 30 fast epochs."""
+    from fgnss.gnss.frames import enu_rotation, geodetic_to_ecef
+    from fgnss.graph.engine import YawGuard
+
+    x0 = geodetic_to_ecef(np.array([[22.3, 114.18, 5.0]]))[0]
+    r = enu_rotation(np.array([22.3]), np.array([114.18]))[0]
+    course = np.radians(30.0)
+    v = r.T @ np.array([10 * np.cos(course), 10 * np.sin(course), 0.0])
+    good, bad = YawGuard(), YawGuard()
+    for k in range(40):
+        x = x0 + v * k
+        g, b = good.update(x, v, course), bad.update(x, v, np.pi / 2 - course)
+        if k < 29:
+            assert g is None and b is None
+    assert good.verdict == "ok" and bad.verdict is not None and "heading from north" in bad.verdict
+    slow = YawGuard()
+    for _ in range(100):  # standing still: nothing to judge, nothing kept
+        slow.update(x0, np.zeros(3), 0.0)
+    assert slow.verdict is None and len(slow.x) == 0

@@ -494,10 +494,16 @@ YAW_CHECK_MAX_DEG = 20.0
 def check_yaw_convention(run: GraphRun, yaw_rad: FloatArray) -> str:
     """`ok`, or why the yaw disagrees with the solution's course over ground (median over
     epochs faster than 2 m/s): e.g. a heading from north given where ENU yaw is expected."""
-    v = run.v_ecef_mps
+    return yaw_verdict(run.x_m[:, :3], run.v_ecef_mps, yaw_rad)
+
+
+def yaw_verdict(x_ecef_m: FloatArray, v_ecef_mps: FloatArray, yaw_rad: FloatArray) -> str:
+    """The verdict of `check_yaw_convention` on positions, ECEF velocities and yaws (rad);
+    `ok` while fewer than 10 epochs are fast enough to judge."""
+    v = np.asarray(v_ecef_mps, dtype=np.float64)
     good = np.all(np.isfinite(v), axis=1) & np.isfinite(yaw_rad)
-    x = run.x_m[good, :3]
-    if len(x) < 10:
+    x = np.asarray(x_ecef_m, dtype=np.float64)[good]
+    if len(x) < 10 or not np.all(np.isfinite(x)):
         return "ok"
     rot = _enu_rotation_at(x)
     v_enu = v[good] @ rot.T
@@ -505,7 +511,7 @@ def check_yaw_convention(run: GraphRun, yaw_rad: FloatArray) -> str:
     if fast.sum() < 10:
         return "ok"
     course = np.arctan2(v_enu[fast, 1], v_enu[fast, 0])
-    yaw = yaw_rad[good][fast]
+    yaw = np.asarray(yaw_rad)[good][fast]
 
     def spread(a: FloatArray) -> float:
         d = np.angle(np.exp(1j * (a - course)))
@@ -518,6 +524,33 @@ def check_yaw_convention(run: GraphRun, yaw_rad: FloatArray) -> str:
     if alt <= YAW_CHECK_MAX_DEG:
         return f"median {err:.0f} deg off; as a heading from north it fits ({alt:.0f} deg)"
     return f"median {err:.0f} deg off the course"
+
+
+class YawGuard:
+    """The yaw-convention check one epoch at a time (live): fixes and yaws are collected
+    until `n_fast` epochs are fast enough to judge; the verdict is then kept."""
+
+    def __init__(self, n_fast: int = 30) -> None:
+        self.n_fast = n_fast
+        self.x: list[FloatArray] = []
+        self.v: list[FloatArray] = []
+        self.yaw: list[float] = []
+        self.verdict: str | None = None  # None: not judged yet
+
+    def update(self, x_ecef_m: FloatArray, v_ecef_mps: FloatArray, yaw_rad: float) -> str | None:
+        """The verdict once judged (`ok` or why not), else None; only fast epochs are kept,
+        so memory stays bounded on a car that stands still."""
+        if self.verdict is not None:
+            return self.verdict
+        v = np.asarray(v_ecef_mps, dtype=np.float64)
+        ok = np.all(np.isfinite(x_ecef_m)) and np.all(np.isfinite(v)) and np.isfinite(yaw_rad)
+        if ok and float(np.linalg.norm(v)) > YAW_CHECK_MIN_SPEED_MPS:
+            self.x.append(np.asarray(x_ecef_m, dtype=np.float64))
+            self.v.append(v)
+            self.yaw.append(float(yaw_rad))
+            if len(self.x) >= self.n_fast:
+                self.verdict = yaw_verdict(np.array(self.x), np.array(self.v), np.array(self.yaw))
+        return self.verdict
 
 
 class StopDetector:
