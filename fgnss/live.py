@@ -28,7 +28,8 @@ from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.observables import prepare_epochs
 from fgnss.gnss.rinex import ObsData
 from fgnss.gnss.time import week_tow
-from fgnss.graph.engine import OnlineEngine, StopDetector, YawGuard, drive_inputs
+from fgnss.graph.engine import OnlineEngine, drive_inputs
+from fgnss.graph.guards import StopDetector, YawGuard
 from fgnss.sources.drive import Frame
 
 FloatArray = npt.NDArray[np.float64]

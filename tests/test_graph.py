@@ -373,7 +373,7 @@ def test_sigmas_mean_what_they_say_on_tst2019(dataset) -> None:  # type: ignore[
 
 def test_one_stop_detector_causal_and_backfilled() -> None:
     """The live engine's causal stops are the batch stops without their first seconds."""
-    from fgnss.graph.engine import StopDetector
+    from fgnss.graph.guards import StopDetector
 
     t = np.arange(20.0)
     speed = np.array([5, 5, 0.1, 0.1, 0.1, 0.1, 0.1, 5, 0.1, 0.1, np.nan, 0.1, 0.1, 0.1, 0.1,

@@ -248,7 +248,7 @@ def test_live_yaw_guard_rejects_a_heading_from_north() -> None:
     """Fed fixes moving north-east at 10 m/s with their ENU yaw the guard says ok; with the
     same yaws given as headings from north it rejects them, after 30 fast epochs."""
     from fgnss.gnss.frames import enu_rotation, geodetic_to_ecef
-    from fgnss.graph.engine import YawGuard
+    from fgnss.graph.guards import YawGuard
 
     x0 = geodetic_to_ecef(np.array([[22.3, 114.18, 5.0]]))[0]
     r = enu_rotation(np.array([22.3]), np.array([114.18]))[0]
