@@ -229,14 +229,12 @@ def _print_solved(res: SolveResult) -> bool:
     """One line per method: fixes (and flagged fixes by status); whether any was solved."""
     from collections import Counter
 
-    import numpy as np
-
-    from fgnss.methods import is_fix
+    from fgnss.methods import fixes
 
     n = res.batch.n_epochs
     any_fix = False
     for m, r in res.methods.items():
-        fixed = is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0])
+        fixed = fixes(r.sol)
         any_fix |= bool(fixed.any())
         flagged = Counter(str(s) for s in r.sol.status[fixed] if s != "ok")
         note = "".join(f", {v} {k}" for k, v in flagged.most_common())

@@ -143,6 +143,12 @@ def is_fix(status: npt.ArrayLike) -> npt.NDArray[np.bool_]:
     return np.isin(np.asarray(status).astype(str), [str(s) for s in FIX_STATUSES])
 
 
+def fixes(sol: EpochSolutions) -> npt.NDArray[np.bool_]:
+    """Epochs of a solution with a GNSS fix that carries coordinates (`is_fix`, and not a
+    `chi2_fail` dropped under compat)."""
+    return np.asarray(is_fix(sol.status) & np.isfinite(sol.x_ecef_m[:, 0]))
+
+
 @dataclass
 class MethodResult:
     name: str
@@ -172,5 +178,6 @@ __all__ = [
     "Status",
     "check_methods",
     "epoch_options",
+    "fixes",
     "is_fix",
 ]

@@ -32,6 +32,7 @@ from fgnss.io.ubx import UbxLog
 from fgnss.methods import (
     MethodResult,
     SolveResult,
+    fixes,
     is_fix,
 )
 
@@ -58,7 +59,7 @@ def evaluate_methods(
         has_truth &= subset
     out = {}
     for m, r in results.items():
-        solved = is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0])
+        solved = fixes(r.sol)
         err = np.full((batch.n_epochs, 3), np.nan)
         rows = has_truth & solved
         if np.any(rows):

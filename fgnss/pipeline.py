@@ -37,7 +37,7 @@ from fgnss.methods import (
     SolveResult,
     check_methods,
     epoch_options,
-    is_fix,
+    fixes,
 )
 from fgnss.outputs import (
     export_origin,
@@ -281,7 +281,7 @@ def run_solve(
             nonlocal origin
             bar.set_postfix_str(r.name)
             bar.update()
-            fixed = is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0])
+            fixed = fixes(r.sol)
             if origin is None and np.any(fixed):
                 origin = ecef_to_geodetic(r.sol.x_ecef_m[fixed][0])
             write_method(out, batch, r, inputs, list(cfg.output.exports), origin,
@@ -308,8 +308,7 @@ def run_solve(
             res.metrics, res.metrics_rtklib_subset = write_metrics(
                 out, batch, results, truth, cfg, rtk_subset
             )
-        solved = any(np.any(is_fix(r.sol.status) & np.isfinite(r.sol.x_ecef_m[:, 0]))
-                     for r in results.values())  # fmt: skip
+        solved = any(np.any(fixes(r.sol)) for r in results.values())
         # (a run that solved nothing is the caller's to report: it knows why)
         scored = (
             not solved or truth is None or any(m.get("n_solved", 0) for m in res.metrics.values())
