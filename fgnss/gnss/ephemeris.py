@@ -47,6 +47,7 @@ from fgnss.gnss.ephemeris_types import (
     KeplerEphemerides,
     NavData,
 )
+from fgnss.gnss.navmsg import sisa_m as sisa_of_index
 from fgnss.gnss.time import NS_PER_S, SECONDS_PER_WEEK
 
 FloatArray = npt.NDArray[np.float64]
@@ -182,34 +183,15 @@ def galileo_sisa_variance_m2(sisa_m: npt.ArrayLike, rtklib: bool = False) -> Flo
     napa = ~np.isfinite(v) | (v < 0.0) | (v > 6.0)
     if not rtklib:
         return np.asarray(np.where(napa, STD_GAL_NAPA_M**2, v**2), dtype=np.float64)
-    with np.errstate(invalid="ignore"):
-        idx = np.where(
-            v <= 0.5,
-            np.trunc(v / 0.01),
-            np.where(
-                v <= 1.0,
-                np.trunc((v - 0.5) / 0.02) + 50,
-                np.where(
-                    v <= 2.0,
-                    np.trunc((v - 1.0) / 0.04) + 75,
-                    np.trunc(np.trunc(v - 2.0) / 0.16 + 100),
-                ),
-            ),
+    with np.errstate(invalid="ignore"):  # RTKLIB's sisa_index(), truncations included
+        idx = np.select(
+            [v <= 0.5, v <= 1.0, v <= 2.0],
+            [np.trunc(v / 0.01), np.trunc((v - 0.5) / 0.02) + 50, np.trunc((v - 1.0) / 0.04) + 75],
+            np.trunc(np.trunc(v - 2.0) / 0.16 + 100),
         )
-    std = np.where(
-        idx <= 49,
-        idx * 0.01,
-        np.where(
-            idx <= 74,
-            0.5 + (idx - 50) * 0.02,
-            np.where(
-                idx <= 99,
-                1.0 + (idx - 75) * 0.04,
-                np.where(idx <= 125, 2.0 + (idx - 100) * 0.16, STD_GAL_NAPA_M),
-            ),
-        ),
-    )
-    return np.asarray(np.where(napa, STD_GAL_NAPA_M, std) ** 2, dtype=np.float64)
+    idx = np.where(napa, 255, idx)
+    std = np.array([sisa_of_index(int(i)) if i <= 125 else STD_GAL_NAPA_M for i in idx.ravel()])
+    return np.asarray(std.reshape(v.shape) ** 2, dtype=np.float64)
 
 
 def first_record_index(kep: KeplerEphemerides) -> IntArray:
