@@ -620,10 +620,12 @@ def optimize(
     return result
 
 
-def pose_cov_ecef(builder: DriveGraphBuilder, pose: gtsam.Pose3, cov6: npt.ArrayLike) -> FloatArray:
+def pose_cov_ecef(
+    builder: DriveGraphBuilder, rot: npt.ArrayLike, cov6: npt.ArrayLike
+) -> FloatArray:
     """ECEF covariance (3x3, m^2) of a pose's translation from its 6x6 tangent covariance
-    (GTSAM moves a Pose3's translation along its body axes)."""
-    rot = np.asarray(pose.rotation().matrix())
+    and its rotation `rot` (nav <- body; GTSAM moves the translation along the body axes)."""
+    rot = np.asarray(rot, dtype=np.float64)
     c_nav = rot @ np.asarray(cov6)[3:, 3:] @ rot.T
     r = builder.frame.ecef_r_nav if builder.frame is not None else np.eye(3)
     return np.asarray(r @ c_nav @ r.T)
@@ -707,7 +709,8 @@ def solve_batch_graph(
                 try:
                     marg = tree.marginalFactor(key_pose(k), gtsam.EliminateQR)
                     cov6 = np.linalg.inv(marg.information())
-                    run.cov_ecef_m2[e] = pose_cov_ecef(builder, result.atPose3(key_pose(k)), cov6)
+                    rot = result.atPose3(key_pose(k)).rotation().matrix()
+                    run.cov_ecef_m2[e] = pose_cov_ecef(builder, rot, cov6)
                 except RuntimeError:
                     failed += 1
         if failed:
@@ -763,14 +766,11 @@ class OnlineEngine:
             st = self.builder.read(self.lag.calculateEstimate(), k)
         self.builder.set_state(st)
         cov = None
-        try:  # the causal covariance of this epoch's position
-            if self.isam is not None:
-                pose = self.isam.calculateEstimatePose3(key_pose(k))
-                cov = pose_cov_ecef(self.builder, pose, self.isam.marginalCovariance(key_pose(k)))
-            else:
-                assert self.lag is not None
-                pose = self.lag.calculateEstimatePose3(key_pose(k))
-                cov = pose_cov_ecef(self.builder, pose, self.lag.marginalCovariance(key_pose(k)))
+        smoother: Any = self.isam if self.isam is not None else self.lag
+        try:  # the causal covariance of this epoch's position, at the state just read
+            assert st.rot_nav_body is not None  # read() always sets it
+            cov6 = smoother.marginalCovariance(key_pose(k))
+            cov = pose_cov_ecef(self.builder, st.rot_nav_body, cov6)
         except RuntimeError:  # an indefinite marginal: no covariance for this epoch
             cov = None
         fix = self.builder.fix(st, k, inp.t_s, up.status, time.perf_counter() - t0)
