@@ -162,6 +162,9 @@ class GatingConfig(_Model):
     panorama_threshold: Unit = 0.3  # panorama detector: occupied fraction that means NLOS
     uncertain_as_nlos: bool = True  # gate satellites at an obstacle edge too
     max_pdop: Pos = 10.0  # geometry guard: never drop below 4 + (systems - 1) or above this PDOP
+    inflate_factor: Pos = 100.0  # inflate (and the guard): variance factor of gated observations
+    huber_k: Pos = 1.345  # robust, epoch solvers: Huber threshold (normalised residual)
+    irls_iterations: PosInt = 3  # robust, epoch solvers: re-weighting passes
 
 
 class GraphConfig(_Model):
@@ -175,6 +178,10 @@ class GraphConfig(_Model):
     clock_jump_m: Pos = 1000.0  # a clock step larger than this (vs the drift) is a jump
     prior_pos_m: Pos = 100.0  # first epoch: position prior sigma about the WLS fix
     prior_vel_mps: Pos = 30.0  # first-epoch velocity prior sigma (m/s)
+    prior_clock_s: Pos = 1e-2  # first epoch: receiver clock prior sigma about the WLS clock (s)
+    prior_drift: Pos = 1e-5  # first epoch: clock drift prior sigma (s/s)
+    static_accel_psd_m2ps3: Pos = 1e-8  # the motion model's PSD between two stationary epochs
+    jump_clock_sigma_s: Pos = 1e-2  # a cut clock link (3000 km): the clock after a jump is free
     lag_s: Pos = 10.0  # fixed-lag smoother window
     max_gap_s: Pos = 120.0  # a longer gap between epochs cuts the motion and clock links
     relinearize_threshold: NonNeg = 5.0  # iSAM2 (m, m/s, rad): see docs/graph.md
@@ -193,18 +200,18 @@ class GraphConfig(_Model):
     attitude_sigma_deg: tuple[Pos, Pos, Pos] = (2.0, 2.0, 0.5)  # roll, pitch, yaw prior
     nonholonomic: bool = True  # with a yaw: the lateral velocity is ~0
     heading_lateral_mps: Pos = 0.3  # its sigma: lateral velocity in the yaw's frame (m/s)
-    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # antenna in the body frame
     stationary_detection: bool = True  # dynamic drives: zero velocity where the car stands
     stationary_speed_mps: NonNeg = 0.2  # Doppler speed below this ...
     stationary_min_s: NonNeg = 3.0  # ... for at least this long is a stop
 
 
 class ExtrinsicsConfig(_Model):
-    """Sensor mounting in the body frame (REP-103: x forward, y left, z up; m, deg)."""
+    """Sensor mounting in the body frame (REP-103: x forward, y left, z up; m, deg). The
+    graph modes estimate the body origin; with the defaults it is the antenna."""
 
-    lidar_xyz_m: tuple[float, float, float] = (0.0, 0.0, 1.9)  # LiDAR origin in the body frame
+    lidar_xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # LiDAR origin in the body frame
     lidar_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # LiDAR to body roll, pitch, yaw
-    antenna_xyz_m: tuple[float, float, float] = (0.0, 0.0, 1.9)  # GNSS antenna in the body frame
+    antenna_xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # GNSS antenna in the body frame
 
 
 EXPORTS: tuple[Literal["kml", "geojson", "tum"], ...] = ("kml", "geojson", "tum")
@@ -280,12 +287,19 @@ def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+RENAMED_KEYS = {  # old key -> its replacement (a clear error, not "unknown key")
+    "graph.lever_arm_m": "extrinsics.antenna_xyz_m",
+}
+
+
 def _check_keys(
     data: dict[str, Any], model: type[BaseModel], source: str, prefix: str = ""
 ) -> None:
     valid = _valid_keys(Config)
     for k, v in data.items():
         key = f"{prefix}{k}"
+        if key in RENAMED_KEYS:
+            raise ConfigError(f"{source}: config key '{key}' is now '{RENAMED_KEYS[key]}'")
         if k not in model.model_fields:
             close = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
             hint = f"; did you mean '{close[0]}'?" if close else ""

@@ -13,7 +13,9 @@ import numpy.typing as npt
 from fgnss.errors import FgnssError, InputError
 from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.files import DESCRIPTION, require_text, sniff
-from fgnss.gnss.rinex import ObsData, read_nav, read_navs, read_obs
+from fgnss.gnss.obsdata import ObsData
+from fgnss.gnss.rinex import read_obs
+from fgnss.gnss.rinex_nav import read_nav, read_navs
 from fgnss.io.ubx import UbxLog, is_ubx, read_ubx
 
 if TYPE_CHECKING:  # the gate is imported where used (scipy.ndimage via the LiDAR stage)

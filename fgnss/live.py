@@ -21,16 +21,18 @@ import numpy.typing as npt
 
 from fgnss.config import Config
 from fgnss.errors import ConfigError, FgnssError
-from fgnss.gating.gate import EpochObstacles, apply_policy, label_epochs
+from fgnss.gating.gate import EpochObstacles, gate_drive
 from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.epoch_solvers import ref_fixes, solve_epochs
 from fgnss.gnss.frames import ecef_to_geodetic
+from fgnss.gnss.obsdata import ObsData
 from fgnss.gnss.observables import prepare_epochs
-from fgnss.gnss.rinex import ObsData
 from fgnss.gnss.time import week_tow
-from fgnss.graph.engine import OnlineEngine, drive_inputs
 from fgnss.graph.guards import StopDetector, YawGuard
+from fgnss.graph.inputs import drive_inputs
+from fgnss.graph.smoothers import OnlineEngine
 from fgnss.sources.drive import Frame
+from fgnss.status import flag_fixes
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -67,6 +69,7 @@ class LivePositioner:
         self.n_seen = 0
         self.yaw_guard = YawGuard()  # the yaw convention, judged on the first fast epochs
         self.yaw_rejected = False
+        self.yaw_seen = False  # a yaw came with an epoch (later ones without: ok_no_yaw)
         self.last_fix_m: FloatArray | None = None  # the last WLS fix: x, y, z, clocks (m)
         self.last_t_ns: int | None = None  # the last epoch taken (later ones only)
 
@@ -96,17 +99,12 @@ class LivePositioner:
         except FgnssError:  # e.g. no ephemeris decoded yet on a fresh stream
             return LiveFix(t_ns, nan3, nan3, "no_ephemeris", 0, 0.0)
         ref = solve_epochs(batch, self.cfg.gnss, self.cfg.solver, self.opts)
-        exclude = var_scale = gated = yaw = None
+        weights = yaw = None
         if obstacles is not None:
-            label, reason = label_epochs(batch, ref, [obstacles], self.cfg)
-            gate = apply_policy(batch, label, reason, ref, self.cfg)
-            exclude, var_scale = gate.exclude, gate.var_scale
-            gated = gate.gated if self.cfg.gating.policy == "robust" else None
+            weights = gate_drive(batch, ref, [obstacles], self.cfg).weights
             if self.cfg.graph.heading_factor and not self.yaw_rejected:
                 yaw = np.array([obstacles.yaw_rad])
-        inputs = drive_inputs(
-            batch, self.cfg, self.opts, ref, exclude, var_scale, gated, yaw, self.last_fix_m
-        )
+        inputs = drive_inputs(batch, self.cfg, self.opts, ref, weights, yaw, self.last_fix_m)
         if ref_fixes(ref)[0]:
             self.last_fix_m = np.concatenate([ref.x_ecef_m[0], np.nan_to_num(ref.clock_m[0])])
         inp, mask = inputs.epochs[0], inputs.robust_masks[0]
@@ -124,9 +122,8 @@ class LivePositioner:
             log.warning("epoch %d: online graph update failed (%s); graph restarted", t_ns, err)
             self.engine = None
             return LiveFix(t_ns, nan3, nan3, "graph_restarted", n_sat, 0.0)
-        if fix is None:
+        if fix is None:  # the graph waits for a WLS fix (to start, or after a gap): why not
             return LiveFix(t_ns, nan3, nan3, str(ref.status[0]), n_sat, 0.0)
-        status = fix.status
         if obstacles is not None and yaw is not None:
             verdict = self.yaw_guard.update(fix.x_ecef_m, fix.v_ecef_mps, obstacles.yaw_rad)
             if verdict not in (None, "ok") and not self.yaw_rejected:
@@ -137,10 +134,19 @@ class LivePositioner:
                     verdict,
                 )
                 self.yaw_rejected = True
-        if self.yaw_rejected and status == "ok":
-            status = "ok_yaw_rejected"  # as the batch pipeline flags it: without heading
-        if obstacles is not None and not obstacles.available and status == "ok":
-            status = "ok_no_scan"  # as the batch pipeline flags it: ungated here
+        status = fix.status
+        if obstacles is not None:  # the notes the batch pipeline puts on its fixes
+            has_yaw = bool(np.isfinite(obstacles.yaw_rad))
+            self.yaw_seen = self.yaw_seen or has_yaw
+            no_yaw = self.yaw_seen and not has_yaw and self.cfg.graph.heading_factor
+            status = str(
+                flag_fixes(
+                    [fix.status],
+                    self.yaw_rejected,
+                    np.array([no_yaw]),
+                    np.array([not obstacles.available]),
+                )[0]
+            )
         llh = ecef_to_geodetic(fix.x_ecef_m[None])[0]
         return LiveFix(t_ns, fix.x_ecef_m, llh, status, n_sat, time.perf_counter() - t_start)
 

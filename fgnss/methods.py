@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import difflib
 from dataclasses import dataclass, field
-from enum import StrEnum
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -16,11 +15,12 @@ import numpy.typing as npt
 from fgnss.config import Config
 from fgnss.errors import ConfigError
 from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions
+from fgnss.status import FIX_STATUSES, Status, is_fix
 
 if TYPE_CHECKING:
-    from fgnss.gating.gate import GateResult
+    from fgnss.gating.policy import GateResult
     from fgnss.gnss.observables import EpochBatch
-    from fgnss.graph.engine import GraphRun
+    from fgnss.graph.smoothers import GraphRun
 
 
 @dataclass(frozen=True)
@@ -97,50 +97,6 @@ def check_methods(methods: list[str], cfg: Config, have_obstacles: bool | None =
             f"method '{gated[0]}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) or "
             "--obstacles"
         )
-
-
-class Status(StrEnum):
-    """Every value of the `status` column (docs/outputs.md)."""
-
-    OK = "ok"
-    CHI2_FAIL = "chi2_fail"
-    CLOCK_JUMP = "clock_jump"
-    GAP_RESTART = "gap_restart"
-    OK_YAW_REJECTED = "ok_yaw_rejected"
-    OK_NO_SCAN = "ok_no_scan"
-    OK_NO_YAW = "ok_no_yaw"
-    BRIDGED = "bridged"
-    TOO_FEW_SATS = "too_few_sats"
-    SINGULAR_GEOMETRY = "singular_geometry"
-    NO_CONVERGENCE = "no_convergence"
-    HIGH_GDOP = "high_gdop"
-    NO_VALID_OBS = "no_valid_obs"
-    CORRUPT_RECORD = "corrupt_record"
-    BAD_TIME = "bad_time"
-    NO_FIX_YET = "no_fix_yet"
-    NO_EPHEMERIS = "no_ephemeris"
-    GRAPH_RESTARTED = "graph_restarted"
-    OUT_OF_ORDER = "out_of_order"
-
-
-# a GNSS fix (coordinates from the measurements); `bridged` has coordinates but is no fix
-FIX_STATUSES = frozenset(
-    {
-        Status.OK,
-        Status.CHI2_FAIL,
-        Status.CLOCK_JUMP,
-        Status.GAP_RESTART,
-        Status.OK_YAW_REJECTED,
-        Status.OK_NO_SCAN,
-        Status.OK_NO_YAW,
-    }
-)
-
-
-def is_fix(status: npt.ArrayLike) -> npt.NDArray[np.bool_]:
-    """Epochs with a GNSS fix (FIX_STATUSES; a `chi2_fail` under `gnss.compat: rtklib` has
-    NaN coordinates: check them where that matters)."""
-    return np.isin(np.asarray(status).astype(str), [str(s) for s in FIX_STATUSES])
 
 
 def fixes(sol: EpochSolutions) -> npt.NDArray[np.bool_]:

@@ -1,6 +1,6 @@
-"""The run's outputs: per-method files, satellites.csv, the LiDAR frames and detections,
-run.json, the metrics, the online consistency check and the report (the writers the
-pipeline calls; each writes as it goes)."""
+"""The run's outputs: per-method files, satellites.csv, run.json, the metrics, the online
+consistency check and the report (the writers the pipeline calls; each writes as it goes).
+The LiDAR side (frames, detections, skyplots) is `fgnss.drive_outputs`."""
 
 from __future__ import annotations
 
@@ -22,7 +22,6 @@ from fgnss.gnss.observables import EpochBatch
 from fgnss.io.results import (
     PosHeader,
     atomic_write,
-    note_written,
     write_json,
     write_pos,
     write_solution_csv,
@@ -38,7 +37,6 @@ from fgnss.methods import (
 
 if TYPE_CHECKING:  # annotations only (the gate and the drives are imported where used)
     from fgnss.gating.gate import EpochObstacles
-    from fgnss.sources.drive import DriveSource
 
 
 log = logging.getLogger(__name__)
@@ -346,135 +344,6 @@ def write_receiver_outputs(out: Path, ubx: UbxLog) -> None:
         out / "receiver.json",
         {"receiver": ubx.receiver, "ubx": ubx.stats.as_dict(), "clock_resets": ubx.clock_resets},
     )
-
-
-DETECTION_COLUMNS = (
-    "gps_week",
-    "tow_s",
-    "x_m",
-    "y_m",
-    "z_m",
-    "yaw_deg",
-    "length_m",
-    "width_m",
-    "height_m",
-    "class",
-    "score",
-    "track_id",
-)
-
-
-def write_frames_and_detections(
-    out: Path,
-    batch: EpochBatch,
-    drive: DriveSource,
-    cfg: Config,
-    tolerance_s: float,
-    progress: bool = False,
-) -> tuple[float, list[EpochObstacles | None]]:
-    """One pass over the drive: frames.csv (pairing) and detections.csv (tall vehicles per
-    paired scan, tracked); a top-down plot of the scan with the most vehicles. Written as it
-    goes; returns the fraction of epochs with a scan and the per-epoch obstacles (ENU boxes at
-    the antenna, and the panorama image when `gating.detector: panorama`)."""
-    from tqdm import tqdm
-
-    from fgnss.lidar.plots import plot_scan
-    from fgnss.sources.drive import PairingStats, iter_frames
-    from fgnss.sources.obstacles import FrameObstacles
-
-    per_epoch: list[EpochObstacles | None] = [None] * batch.n_epochs
-    stats = PairingStats()
-    stage = FrameObstacles(cfg)
-    best: tuple[int, Any, Any, str] | None = None
-    with atomic_write(out / "frames.csv") as ff, atomic_write(out / "detections.csv") as fd:
-        ff.write("gps_week,tow_s,scan_dt_ms,roll_deg,pitch_deg,yaw_deg,n_vehicles,status\n")
-        fd.write(",".join(DETECTION_COLUMNS) + "\n")
-        frames = iter_frames(batch.t_ns, drive.scans(), drive.attitude(), tolerance_s, stats)
-        for fr in tqdm(
-            frames,
-            total=batch.n_epochs,
-            desc=f"{drive.name}: LiDAR scans",
-            unit="epoch",
-            disable=not progress,
-        ):
-            week, tow = int(batch.week[fr.epoch]), float(batch.tow_s[fr.epoch])
-            res = stage.step(fr)
-            per_epoch[fr.epoch] = res.obstacles
-            n_veh = len(res.tracked)
-            for o in res.tracked:
-                fd.write(
-                    f"{week},{tow:.3f},{o.center_m[0]:.3f},{o.center_m[1]:.3f},{o.center_m[2]:.3f},"
-                    f"{np.degrees(o.yaw_rad):.2f},{o.length_m:.3f},{o.width_m:.3f},{o.height_m:.3f},"
-                    f"{o.cls}{'*' if o.predicted else ''},{o.score:.3f},{o.track_id}\n"
-                )
-            if fr.scan is not None and (best is None or n_veh > best[0]):
-                best = (n_veh, fr.scan, res.detection, f"{week} {tow:.1f}")
-            dt = "nan" if fr.scan_t_ns is None else f"{(fr.scan_t_ns - fr.t_ns) / 1e6:.3f}"
-            ff.write(
-                f"{week},{tow:.3f},{dt},{np.degrees(fr.roll_rad):.3f},{np.degrees(fr.pitch_rad):.3f},"
-                f"{np.degrees(fr.yaw_rad):.3f},{n_veh},{res.status}\n"
-            )
-    if stats.bad_scans:
-        log.warning(
-            "%d LiDAR scan(s) could not be decoded (status bad_scan; first: %s)",
-            stats.bad_scans,
-            stats.first_bad,
-        )
-    if best is not None:
-        (out / "plots").mkdir(exist_ok=True)
-        note_written(out / "plots" / "scan_topdown.png")
-        plot_scan(
-            best[1],
-            best[2],
-            out / "plots" / "scan_topdown.png",
-            f"scan at GPS {best[3]}: {best[0]} vehicles",
-        )
-    return stats.with_scan / max(stats.epochs, 1), per_epoch
-
-
-def spread_epochs(count: npt.NDArray[np.int64], n: int) -> npt.NDArray[np.intp]:
-    """`n` epochs with gated satellites spread over the drive: the most gated epoch of each
-    of `n` equal parts of the epochs that have any (not n neighbours of one stop)."""
-    idx = np.flatnonzero(count > 0)
-    if idx.size == 0:
-        return idx
-    parts = np.array_split(idx, min(n, idx.size))
-    return np.array([p[np.argmax(count[p])] for p in parts if p.size], dtype=np.intp)
-
-
-def plot_gated_skyplots(
-    out: Path,
-    batch: EpochBatch,
-    results: dict[str, MethodResult],
-    obstacles: list[EpochObstacles | None],
-    n: int = 3,
-) -> None:
-    """plots/skyplot_<tow>.png at `n` gated epochs spread over the drive."""
-    from fgnss.gating.plots import plot_skyplot
-
-    gated = next((r for r in results.values() if r.gate is not None), None)
-    if gated is None or gated.gate is None:
-        return
-    count = (gated.gate.exclude | gated.gate.gated).sum(axis=1)
-    (out / "plots").mkdir(exist_ok=True)
-    for e in spread_epochs(count, n).tolist():
-        ob = obstacles[e]
-        if count[e] == 0 or ob is None:
-            continue
-        m = batch.valid[e]
-        names = [f"{s}{int(p):02d}" for s, p in zip(batch.sys[e][m], batch.prn[e][m], strict=True)]
-        tow = float(batch.tow_s[e])
-        note_written(out / "plots" / f"skyplot_{tow:.0f}.png")
-        plot_skyplot(
-            out / "plots" / f"skyplot_{tow:.0f}.png",
-            f"GPS week {int(batch.week[e])} TOW {tow:.1f}: "
-            f"{int(gated.gate.gated[e].sum())} gated ({gated.name})",
-            names,
-            gated.sol.az_deg[e][m],
-            gated.sol.el_deg[e][m],
-            gated.gate.gated[e][m],
-            ob.boxes,
-        )
 
 
 def truth_at_epochs(

@@ -16,11 +16,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-import numpy.typing as npt
 
 from fgnss.config import Config, dump_config
+from fgnss.drive_outputs import plot_gated_skyplots, write_frames_and_detections
 from fgnss.errors import ConfigError, FgnssError
-from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, solve_epochs
+from fgnss.gnss.epoch_solvers import EpochSolutions, solve_epochs
 from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.observables import EpochBatch, prepare_epochs
 from fgnss.inputs import read_inputs, read_obstacles_file, rtklib_epochs
@@ -42,12 +42,10 @@ from fgnss.methods import (
 from fgnss.outputs import (
     export_origin,
     online_consistency,
-    plot_gated_skyplots,
     pos_header,
     report,
     run_record,
     truth_at_epochs,
-    write_frames_and_detections,
     write_method,
     write_metrics,
     write_receiver_outputs,
@@ -56,8 +54,8 @@ from fgnss.outputs import (
 )
 
 if TYPE_CHECKING:  # imported where used: gtsam, rosbags and scipy.ndimage cost 0.3 s a run
-    from fgnss.gating.gate import EpochObstacles, GateResult
-    from fgnss.graph.engine import DriveInputs, GraphRun
+    from fgnss.gating.gate import EpochObstacles
+    from fgnss.gating.policy import GateResult
     from fgnss.sources.drive import DriveSource
 
 log = logging.getLogger(__name__)
@@ -89,16 +87,14 @@ def solve_batch(
         return refs[name]
 
     def gate_of(m: str, ref_name: str) -> GateResult:
-        from fgnss.gating.gate import apply_policy, label_epochs
+        from fgnss.gating.gate import gate_drive
 
         if obstacles is None:
             raise ConfigError(
                 f"method '{m}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) or --obstacles"
             )
         if ref_name not in gates:
-            ref = ref_of(ref_name)
-            label, reason = label_epochs(batch, ref, obstacles, cfg)
-            gates[ref_name] = apply_policy(batch, label, reason, ref, cfg)
+            gates[ref_name] = gate_drive(batch, ref_of(ref_name), obstacles, cfg)
         return gates[ref_name]
 
     order = [m for m in methods if not METHODS[m].gated] + [m for m in methods if METHODS[m].gated]
@@ -114,15 +110,19 @@ def solve_batch(
             no_scan = None
             if gated and obstacles is not None:
                 no_scan = np.array([o is None or not o.available for o in obstacles])
+            from fgnss.graph.solve import solve_graph
+
             sol, run = solve_graph(
-                batch, cfg, opts[REFERENCE], ref_of(REFERENCE), mode, gate, yaw, no_scan,
-                progress, m,
+                batch, cfg, opts[REFERENCE], ref_of(REFERENCE), mode,
+                None if gate is None else gate.weights, yaw, no_scan, progress, m,
             )  # fmt: skip
             n_ex = n_excl if gate is None else n_excl + gate.exclude.sum(axis=1)
             res = MethodResult(m, sol, n_ex, time.perf_counter() - t0, gate, run)
         elif spec.gated:
+            from fgnss.gating.policy import solve_weighted
+
             gate = gate_of(m, spec.reference or REFERENCE)
-            sol = solve_gated(batch, cfg, opts[m], gate)
+            sol = solve_weighted(batch, cfg, opts[m], gate)
             res = MethodResult(
                 m, sol, n_excl + gate.exclude.sum(axis=1), time.perf_counter() - t0, gate
             )
@@ -135,95 +135,6 @@ def solve_batch(
         if on_method is not None:
             on_method(res)
     return {m: out[m] for m in methods}
-
-
-def solve_graph(
-    batch: EpochBatch,
-    cfg: Config,
-    opts: EpochSolverOptions,
-    ref: EpochSolutions,
-    mode: str,
-    gate: GateResult | None = None,
-    yaw_rad: npt.NDArray[np.float64] | None = None,
-    no_scan: npt.NDArray[np.bool_] | None = None,
-    progress: bool = False,
-    name: str = "",
-) -> tuple[EpochSolutions, GraphRun | None]:
-    """One graph mode (`epoch`, `batch`, `isam2`, `fixed-lag`) on the batch, gated or not.
-    Fixes at epochs the gate could not see (`no_scan`) or without a yaw get the statuses
-    `ok_no_scan` / `ok_no_yaw`: their pseudoranges went in ungated / without heading."""
-    from fgnss.graph.engine import (
-        check_yaw_convention,
-        drive_inputs,
-        solve_batch_graph,
-        solve_online,
-        to_solutions,
-    )
-    from fgnss.graph.epoch import solve_epoch_graphs
-
-    exclude = None if gate is None else gate.exclude
-    var_scale = None if gate is None else gate.var_scale
-    if mode == "epoch":
-        return solve_epoch_graphs(batch, cfg, opts, ref, exclude, var_scale), None
-    gated = None if gate is None or cfg.gating.policy != "robust" else gate.gated
-    inputs = drive_inputs(batch, cfg, opts, ref, exclude, var_scale, gated, yaw_rad)
-    n_clk = len(batch.clock_systems)
-
-    name = name or mode
-
-    def run_mode(inp: DriveInputs) -> GraphRun:
-        if mode in ("batch", "gnc"):
-            return solve_batch_graph(inp, cfg, n_clk, mode == "gnc", progress, name)
-        return solve_online(inp, cfg, n_clk, mode, progress, name)
-
-    run = run_mode(inputs)
-    if yaw_rad is not None:
-        verdict = check_yaw_convention(run, yaw_rad)
-        if verdict != "ok":
-            log.warning(
-                "%s: the INS yaw disagrees with the GNSS velocity (%s); solved again without "
-                "heading factors. Yaw must be ENU (counter-clockwise from East); heading from "
-                "north is 90 deg - yaw",
-                name,
-                verdict,
-            )
-            run = run_mode(drive_inputs(batch, cfg, opts, ref, exclude, var_scale, gated, None))
-            run.status = np.where(run.status == "ok", "ok_yaw_rejected", run.status)
-        elif np.any(np.isfinite(yaw_rad)):  # a drive with a yaw: flag its gaps
-            no_yaw = (run.status == "ok") & ~np.isfinite(yaw_rad)
-            run.status = np.where(no_yaw, "ok_no_yaw", run.status)
-    if no_scan is not None:
-        run.status = np.where(
-            np.char.startswith(run.status, "ok") & no_scan, "ok_no_scan", run.status
-        )
-    n_jump = int(np.sum(run.status == "clock_jump"))
-    if n_jump:
-        log.warning(
-            "%s: %d receiver clock jump(s) detected; the clock link was cut there", name, n_jump
-        )
-    return to_solutions(run, batch, cfg, opts, exclude, var_scale), run
-
-
-HUBER_K = 1.345
-
-
-def solve_gated(
-    batch: EpochBatch, cfg: Config, opts: EpochSolverOptions, gate: GateResult
-) -> EpochSolutions:
-    """Drop / inflate per the gate; `robust` re-weights the gated observations with Huber's
-    kernel (IRLS, 3 passes) instead of dropping them."""
-    sol = solve_epochs(
-        batch, cfg.gnss, cfg.solver, opts, exclude=gate.exclude, var_scale=gate.var_scale
-    )
-    if cfg.gating.policy != "robust":
-        return sol
-    scale = gate.var_scale.copy()
-    for _ in range(3):
-        z = np.abs(np.nan_to_num(sol.residual_m)) / np.sqrt(sol.var_m2)
-        w = np.where(gate.gated & (z > HUBER_K), HUBER_K / np.maximum(z, 1e-9), 1.0)
-        scale = np.where(gate.gated, 1.0 / w, scale)
-        sol = solve_epochs(batch, cfg.gnss, cfg.solver, opts, exclude=gate.exclude, var_scale=scale)
-    return sol
 
 
 def run_solve(

@@ -14,13 +14,13 @@ LAYERS: list[tuple[str, ...]] = [
     ("fgnss.cli",),
     ("fgnss.api", "fgnss.live", "fgnss.datasets"),
     ("fgnss.pipeline",),
-    ("fgnss.outputs", "fgnss.inputs"),
+    ("fgnss.outputs", "fgnss.drive_outputs", "fgnss.inputs"),
     ("fgnss.methods",),
     ("fgnss.sources", "fgnss.eval", "fgnss.sim"),
     ("fgnss.gating", "fgnss.graph"),
     ("fgnss.io",),
     ("fgnss.lidar", "fgnss.gnss"),
-    ("fgnss.config", "fgnss.errors"),
+    ("fgnss.config", "fgnss.errors", "fgnss.status"),
 ]
 
 
@@ -95,10 +95,14 @@ def test_no_upward_imports_and_no_cycles() -> None:
             visit(n, [])
 
 
+# table-driven decoders: bit layouts of the navigation messages, UBX message formats
+DECODERS = {"fgnss.gnss.navmsg", "fgnss.io.ubx"}
+
+
 def test_module_sizes() -> None:
-    """pipeline.py reads like a table of contents; no module grows past ~900 lines except
-    the table-driven decoders and the models."""
+    """pipeline.py reads like a table of contents; no module grows past ~500 lines except
+    the table-driven decoders."""
     sizes = {m: len(p.read_text().splitlines()) for m, p in modules().items()}
-    assert sizes["fgnss.pipeline"] <= 400, sizes["fgnss.pipeline"]
-    big = {m: n for m, n in sizes.items() if n > 950}
+    assert sizes["fgnss.pipeline"] <= 300, sizes["fgnss.pipeline"]
+    big = {m: n for m, n in sizes.items() if n > 510 and m not in DECODERS}
     assert not big, big

@@ -72,7 +72,7 @@ def test_every_preset_loads(name: str) -> None:
     cfg = load_config(name)
     assert cfg.output.methods
     if name == "urbannav":  # the UrbanNav-HK extrinsics (docs/urbannav.md)
-        assert cfg.graph.lever_arm_m == (-0.86, 0.0, 0.31)
+        assert cfg.extrinsics.antenna_xyz_m == (-0.86, 0.0, 0.31)
         assert cfg.extrinsics.lidar_xyz_m == (0.0, 0.0, 0.28)
 
 

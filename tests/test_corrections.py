@@ -87,7 +87,8 @@ def test_ionosphere_scaling_per_signal_and_model(dataset) -> None:  # type: igno
     from fgnss.config import load_config
     from fgnss.gnss import constants as k
     from fgnss.gnss.observables import IONO_BDS, prepare_epochs
-    from fgnss.gnss.rinex import read_navs, read_obs
+    from fgnss.gnss.rinex import read_obs
+    from fgnss.gnss.rinex_nav import read_navs
 
     d = dataset("tst2019")
     obs = read_obs(d / "COM3_190428_124409.obs")

@@ -6,8 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from fgnss.gnss.ephemeris import glonass_orbit, kepler_orbit, select_kepler, ura_variance_m2
-from fgnss.gnss.rinex import read_nav, read_navs
+from fgnss.gnss.ephemeris import select_kepler, ura_variance_m2
+from fgnss.gnss.orbits import glonass_orbit, kepler_orbit
+from fgnss.gnss.rinex_nav import read_nav, read_navs
 from fgnss.gnss.time import NS_PER_S
 
 REPO = Path(__file__).resolve().parent.parent
@@ -139,8 +140,8 @@ def test_first_record_index_by_transmission_time() -> None:
 
 
 def test_rtklib_code_choice_per_file() -> None:
+    from fgnss.gnss.obsdata import ObsHeader
     from fgnss.gnss.observables import rtklib_codes
-    from fgnss.gnss.rinex import ObsHeader
 
     class Obs:  # only the header matters
         header = ObsHeader(

@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 
 from fgnss.config import load_config
-from fgnss.gnss.epoch_solvers import EpochSolverOptions, solve_epochs
+from fgnss.gnss.epoch_solvers import solve_epochs
+from fgnss.gnss.model import EpochSolverOptions
 from fgnss.gnss.observables import prepare_epochs
-from fgnss.gnss.rinex import read_navs, read_obs
+from fgnss.gnss.rinex import read_obs
+from fgnss.gnss.rinex_nav import read_navs
 from fgnss.inputs import rtklib_epochs
 from fgnss.io.rtklib import read_rtklib_pos, read_rtklib_stat
 from fgnss.io.truth import read_truth, static_truth_ecef

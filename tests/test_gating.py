@@ -83,10 +83,13 @@ def test_lidar_to_enu_projection_uses_yaw_and_extrinsics() -> None:
 
 def test_geometry_guard_keeps_epochs_solvable(tmp_path: Path) -> None:
     from fgnss.config import load_config
-    from fgnss.gating.gate import EpochObstacles, apply_policy
-    from fgnss.gnss.epoch_solvers import EpochSolverOptions, solve_epochs
+    from fgnss.gating.gate import EpochObstacles
+    from fgnss.gating.policy import apply_policy
+    from fgnss.gnss.epoch_solvers import solve_epochs
+    from fgnss.gnss.model import EpochSolverOptions
     from fgnss.gnss.observables import prepare_epochs
-    from fgnss.gnss.rinex import read_navs, read_obs
+    from fgnss.gnss.rinex import read_obs
+    from fgnss.gnss.rinex_nav import read_navs
 
     d = Path(__file__).resolve().parent.parent / "datasets" / "geonet0759"
     cfg = load_config(None, ["gnss.systems=[G]", "gating.detector=bus-ray"])
@@ -97,14 +100,7 @@ def test_geometry_guard_keeps_epochs_solvable(tmp_path: Path) -> None:
     )  # everything gated: dropping would leave nothing
     gate = apply_policy(batch, label, np.full(label.shape, "bus_box"), ref, cfg)
     assert gate.guard_epochs.all() and not gate.exclude.any()
-    sol = solve_epochs(
-        batch,
-        cfg.gnss,
-        cfg.solver,
-        EpochSolverOptions(20.0, "paper"),
-        gate.exclude,
-        var_scale=gate.var_scale,
-    )
+    sol = solve_epochs(batch, cfg.gnss, cfg.solver, EpochSolverOptions(20.0, "paper"), gate.weights)
     assert (sol.status == "ok").sum() == (ref.status == "ok").sum()
     del EpochObstacles
 

@@ -12,12 +12,15 @@ from fgnss.config import Config, load_config
 from fgnss.gnss.constants import CLIGHT_MPS
 from fgnss.gnss.epoch_solvers import solve_epochs
 from fgnss.gnss.observables import EpochBatch, prepare_epochs
-from fgnss.gnss.rinex import read_navs, read_obs
-from fgnss.graph.engine import OnlineEngine, drive_inputs
+from fgnss.gnss.rinex import read_obs
+from fgnss.gnss.rinex_nav import read_navs
+from fgnss.graph.inputs import drive_inputs
+from fgnss.graph.smoothers import OnlineEngine
+from fgnss.graph.solve import solve_graph
 from fgnss.io.truth import read_truth, static_truth_ecef
 from fgnss.methods import REFERENCE, epoch_options
 from fgnss.outputs import evaluate_methods, online_consistency
-from fgnss.pipeline import solve_batch, solve_graph
+from fgnss.pipeline import solve_batch
 
 GEONET_XYZ = (-3976219.5082, 3382372.5671, 3652512.9849)
 
@@ -193,7 +196,8 @@ def test_graph_on_simulated_drives(
 
 def test_yaw_convention_check_against_gnss_course() -> None:
     from fgnss.gnss.frames import enu_rotation, geodetic_to_ecef
-    from fgnss.graph.engine import GraphRun, check_yaw_convention
+    from fgnss.graph.smoothers import GraphRun
+    from fgnss.graph.solve import check_yaw_convention
 
     n = 60
     x0 = np.asarray(geodetic_to_ecef(np.array([[22.3, 114.17, 10.0]]))[0])
@@ -304,8 +308,9 @@ def test_marginal_covariances_equal_the_dense_inverse(dataset) -> None:  # type:
     import gtsam
 
     from fgnss.gnss.epoch_solvers import solve_epochs
-    from fgnss.graph.engine import DriveGraphBuilder, chrono_ordering, optimize
+    from fgnss.graph.builder import DriveGraphBuilder
     from fgnss.graph.factors import key_dim, key_pose
+    from fgnss.graph.smoothers import chrono_ordering, optimize
 
     cfg, b = _geonet(dataset)
     opts = epoch_options(REFERENCE, cfg)

@@ -17,7 +17,8 @@ from typer.testing import CliRunner
 
 from fgnss.cli import app
 from fgnss.gnss.files import sniff
-from fgnss.gnss.rinex import read_nav, read_obs
+from fgnss.gnss.rinex import read_obs
+from fgnss.gnss.rinex_nav import read_nav
 from fgnss.io.results import RUN_INCOMPLETE, RUN_LOCK, RUN_MARKER
 
 REPO = Path(__file__).resolve().parent.parent

@@ -11,10 +11,13 @@ import numpy as np
 import pytest
 
 from fgnss.config import load_config
+from fgnss.gating.gate import EpochObstacles
 from fgnss.gnss.epoch_solvers import solve_epochs
 from fgnss.gnss.observables import prepare_epochs
-from fgnss.gnss.rinex import read_navs, read_obs
-from fgnss.graph.engine import drive_inputs, solve_online
+from fgnss.gnss.rinex import read_obs
+from fgnss.gnss.rinex_nav import read_navs
+from fgnss.graph.inputs import drive_inputs
+from fgnss.graph.smoothers import solve_online
 from fgnss.io.ubx import UbxStream, read_ubx
 from fgnss.live import LivePositioner, run_live
 from fgnss.methods import REFERENCE, epoch_options
@@ -151,7 +154,7 @@ def test_lever_arm_moves_the_estimate_by_the_rotated_arm(dataset) -> None:  # ty
     """geonet0759 (static) with an INS yaw of 30 deg: a lever arm l in the body frame puts the
     estimated body origin at the antenna minus R(yaw) l, to the mm, in every epoch."""
     from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation
-    from fgnss.pipeline import solve_graph
+    from fgnss.graph.solve import solve_graph
 
     d = dataset("geonet0759")
     lever = (1.2, -0.4, 1.9)
@@ -161,7 +164,7 @@ def test_lever_arm_moves_the_estimate_by_the_rotated_arm(dataset) -> None:  # ty
     )
     yaw = np.full(b.n_epochs, np.radians(30.0))
     sols = []
-    for sets in (base, [*base, f"graph.lever_arm_m=[{lever[0]},{lever[1]},{lever[2]}]"]):
+    for sets in (base, [*base, f"extrinsics.antenna_xyz_m=[{lever[0]},{lever[1]},{lever[2]}]"]):
         cfg = load_config(None, sets)
         opts = epoch_options(REFERENCE, cfg)
         ref = solve_epochs(b, cfg.gnss, cfg.solver, opts)
@@ -180,7 +183,7 @@ def test_stop_detection_on_the_simulated_drive() -> None:
     """Doppler stop detection against the simulator's truth speed on hk_drive_dynamic."""
     from fgnss.datasets import ensure_dataset
     from fgnss.gnss.frames import geodetic_to_ecef
-    from fgnss.graph.engine import stationary_epochs
+    from fgnss.graph.inputs import stationary_epochs
     from fgnss.io.truth import read_truth
 
     d = ensure_dataset("hk_drive_dynamic")
@@ -223,7 +226,7 @@ def test_live_replay_with_the_bag_equals_the_batch_pipeline(tmp_path: Path) -> N
 
 
 def test_a_failing_graph_update_restarts_and_the_run_goes_on(dataset, monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    from fgnss.graph import engine
+    from fgnss.graph import smoothers as engine
 
     d = dataset("tst2019")
     obs = read_obs(d / "COM3_190428_124409.obs")
@@ -265,3 +268,42 @@ def test_live_yaw_guard_rejects_a_heading_from_north() -> None:
     for _ in range(100):  # standing still: nothing to judge, nothing kept
         slow.update(x0, np.zeros(3), 0.0)
     assert slow.verdict is None and len(slow.x) == 0
+
+
+@pytest.mark.slow
+def test_batch_replay_and_live_give_identical_statuses(tmp_path: Path) -> None:
+    """One drive with dropped scans and dropped epochs through the three paths: the batch
+    pipeline's isam2-ne, `run_live` replaying the files, and the live API stepped by hand
+    with each epoch's frame. Every epoch's status is the same in all three, and the scan
+    drop-outs are flagged (`ok_no_scan`), not silently solved ungated."""
+    from fgnss.pipeline import run_solve
+    from fgnss.sim.run import simulate
+    from fgnss.sim.scenario import load_scenario
+    from fgnss.sources.drive import sim_drive
+    from fgnss.sources.obstacles import FrameObstacles
+
+    sc = load_scenario("dynamic_drive", duration_s=60.0)
+    sc = sc.model_copy(update={"faults": sc.faults.model_copy(update={"drop_scan_prob": 0.15})})
+    d = tmp_path / "sim"
+    simulate(sc, 7, d, progress=False)
+    sets = ["gating.detector=bus-ray", "output.report=false"]
+    cfg = load_config(None, sets)
+    res = run_solve(
+        d / "rover.obs", [d / "rover.nav"], cfg, ["isam2-ne"], tmp_path / "b", drive=sim_drive(d)
+    )
+    batch_status = [str(s) for s in res.methods["isam2-ne"].sol.status]
+    epochs = iter_epochs(str(d / "rover.obs"), [d / "rover.nav"], pace=0, drive=sim_drive(d))
+    run_live(LivePositioner(cfg), epochs, tmp_path / "l", name="isam2-ne")
+    a = np.genfromtxt(
+        tmp_path / "l" / "live-isam2-ne.csv", delimiter=",", names=True, dtype=None, encoding=None
+    )
+    replay_status = [str(s) for s in a["status"]]
+    pos, stage, live_status = LivePositioner(cfg), FrameObstacles(cfg), []
+    for obs, nav, frame in iter_epochs(str(d / "rover.obs"), [d / "rover.nav"], pace=0,
+                                       drive=sim_drive(d)):  # fmt: skip
+        ob = None if frame is None else stage.step(frame).obstacles
+        ob = ob if ob is not None else EpochObstacles([], available=False)
+        live_status.append(pos.step(obs, nav, ob).status)
+    assert batch_status == replay_status == live_status
+    assert batch_status.count("ok_no_scan") >= 3
+    assert batch_status.count("ok") >= 30

@@ -10,7 +10,8 @@ import pytest
 from fgnss.config import load_config
 from fgnss.errors import ConfigError
 from fgnss.gnss.observables import prepare_epochs
-from fgnss.gnss.rinex import read_navs, read_obs
+from fgnss.gnss.rinex import read_obs
+from fgnss.gnss.rinex_nav import read_navs
 from fgnss.methods import METHODS, Status, check_methods, epoch_options, is_fix
 from fgnss.pipeline import solve_batch
 

@@ -6,7 +6,8 @@ import pytest
 from fgnss.config import load_config
 from fgnss.errors import NavigationError, RinexError
 from fgnss.gnss.observables import prepare_epochs
-from fgnss.gnss.rinex import read_nav, read_navs, read_obs
+from fgnss.gnss.rinex import read_obs
+from fgnss.gnss.rinex_nav import read_nav, read_navs
 
 REPO = Path(__file__).resolve().parent.parent
 GEONET = REPO / "datasets" / "geonet0759"

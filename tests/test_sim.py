@@ -13,9 +13,10 @@ import pytest
 
 from fgnss.config import load_config
 from fgnss.errors import ConfigError
-from fgnss.gnss.ephemeris import kepler_orbit
 from fgnss.gnss.observables import prepare_epochs
-from fgnss.gnss.rinex import read_nav, read_obs
+from fgnss.gnss.orbits import kepler_orbit
+from fgnss.gnss.rinex import read_obs
+from fgnss.gnss.rinex_nav import read_nav
 from fgnss.gnss.time import NS_PER_S, gpst_to_unix_ns
 from fgnss.io.rosbag import iter_messages, pointcloud2_to_array, quat_to_rpy
 from fgnss.io.truth import read_truth

@@ -7,10 +7,12 @@ import pytest
 
 from fgnss.config import load_config
 from fgnss.gnss.ephemeris_types import KEPLER_FIELDS
-from fgnss.gnss.epoch_solvers import EpochSolverOptions, solve_epochs
+from fgnss.gnss.epoch_solvers import solve_epochs
+from fgnss.gnss.model import EpochSolverOptions
 from fgnss.gnss.navmsg import bits_u, galileo_inav_word
 from fgnss.gnss.observables import prepare_epochs
-from fgnss.gnss.rinex import read_nav, read_obs
+from fgnss.gnss.rinex import read_obs
+from fgnss.gnss.rinex_nav import read_nav
 from fgnss.io.rtklib import read_rtklib_pos
 from fgnss.io.ubx import read_ubx
 
@@ -243,8 +245,8 @@ def _encode(
 
 def test_beidou_d2_geo_pages_round_trip(dataset) -> None:  # type: ignore[no-untyped-def]
     """A real C01 (GEO) ephemerides encoded into D2 subframe-1 pages decodes back exactly."""
-    from fgnss.gnss.ephemeris import kepler_orbit
     from fgnss.gnss.navmsg import _BDS_D2, PI_SC, URA_NOMINAL_M, decode_bds_d2
+    from fgnss.gnss.orbits import kepler_orbit
 
     nav = read_nav(dataset("tst2019") / "hksc1180.19b")
     kep = nav.kepler

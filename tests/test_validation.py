@@ -15,9 +15,11 @@ from typer.testing import CliRunner
 
 from fgnss.cli import app
 from fgnss.config import Config, load_config
-from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, solve_epochs
+from fgnss.gnss.epoch_solvers import EpochSolutions, solve_epochs
+from fgnss.gnss.model import EpochSolverOptions
 from fgnss.gnss.observables import EpochBatch, prepare_epochs
-from fgnss.gnss.rinex import read_nav, read_navs, read_obs
+from fgnss.gnss.rinex import read_obs
+from fgnss.gnss.rinex_nav import read_nav, read_navs
 from fgnss.pipeline import solve_batch
 
 REPO = Path(__file__).resolve().parent.parent

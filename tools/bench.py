@@ -34,9 +34,11 @@ def _median_time(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
 def bench_gnss(data: Path, repeat: int) -> dict[str, Any]:
     """Issue 2: reading the 1.9 MB tst2019 RINEX 3 file (vs georinex) and the whole drive."""
     from fgnss.config import load_config
-    from fgnss.gnss.epoch_solvers import EpochSolverOptions, solve_epochs
+    from fgnss.gnss.epoch_solvers import solve_epochs
+    from fgnss.gnss.model import EpochSolverOptions
     from fgnss.gnss.observables import prepare_epochs
-    from fgnss.gnss.rinex import read_navs, read_obs
+    from fgnss.gnss.rinex import read_obs
+    from fgnss.gnss.rinex_nav import read_navs
 
     d = data / "tst2019"
     obs_path = d / "COM3_190428_124409.obs"
@@ -305,9 +307,10 @@ def bench_graph(data: Path, repeat: int) -> dict[str, Any]:
     from fgnss.config import load_config
     from fgnss.gnss.epoch_solvers import solve_epochs
     from fgnss.gnss.observables import prepare_epochs
-    from fgnss.gnss.rinex import read_navs, read_obs
+    from fgnss.gnss.rinex import read_obs
+    from fgnss.gnss.rinex_nav import read_navs
+    from fgnss.graph.solve import solve_graph
     from fgnss.methods import REFERENCE, epoch_options
-    from fgnss.pipeline import solve_graph
 
     d = data / "tst2019"
     obs_path = d / "COM3_190428_124409.obs"
@@ -359,8 +362,9 @@ def bench_online_memory(data: Path, repeat: int) -> dict[str, Any]:
     from fgnss.gnss.constants import CLIGHT_MPS
     from fgnss.gnss.corrections import sagnac_m
     from fgnss.gnss.frames import enu_rotation, geodetic_to_ecef
-    from fgnss.graph.engine import EpochInput, OnlineEngine
+    from fgnss.graph.builder import EpochInput
     from fgnss.graph.factors import EpochMeasurements
+    from fgnss.graph.smoothers import OnlineEngine
 
     rng = np.random.default_rng(1)
     lat, lon = 22.3, 114.17
@@ -413,7 +417,8 @@ def bench_live(data: Path, repeat: int) -> dict[str, Any]:
     from fgnss.config import load_config
     from fgnss.gnss.epoch_solvers import solve_epochs
     from fgnss.gnss.observables import prepare_epochs
-    from fgnss.gnss.rinex import read_navs, read_obs
+    from fgnss.gnss.rinex import read_obs
+    from fgnss.gnss.rinex_nav import read_navs
     from fgnss.live import LivePositioner
     from fgnss.methods import REFERENCE, epoch_options
 

@@ -12,7 +12,8 @@ from pathlib import Path
 
 from fgnss.config import load_config
 from fgnss.gnss.observables import prepare_epochs
-from fgnss.gnss.rinex import read_navs, read_obs
+from fgnss.gnss.rinex import read_obs
+from fgnss.gnss.rinex_nav import read_navs
 from fgnss.io.truth import read_truth
 from fgnss.outputs import evaluate_methods
 from fgnss.pipeline import solve_batch

@@ -24,9 +24,12 @@ from fgnss.config import DEFAULT_CODES, Config, load_config
 from fgnss.gnss import constants as k
 from fgnss.gnss import ephemeris, observables
 from fgnss.gnss.ephemeris_types import NavData
-from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, solve_epochs
+from fgnss.gnss.epoch_solvers import EpochSolutions, solve_epochs
+from fgnss.gnss.model import EpochSolverOptions
+from fgnss.gnss.obsdata import ObsData
 from fgnss.gnss.observables import IONO_BDS, EpochBatch, prepare_epochs
-from fgnss.gnss.rinex import ObsData, read_navs, read_obs
+from fgnss.gnss.rinex import read_obs
+from fgnss.gnss.rinex_nav import read_navs
 from fgnss.io.rtklib import read_rtklib_pos
 from fgnss.io.ubx import read_ubx
 

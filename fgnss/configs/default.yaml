@@ -34,6 +34,10 @@ gating:
   policy: drop               # drop | robust | inflate
   theta_thres_deg: 5.0
   s_threshold: 10.0
+  max_pdop: 10.0             # geometry guard: never drop below 4 + (systems - 1) or above this PDOP
+  inflate_factor: 100.0      # inflate (and the guard): variance factor of gated observations
+  huber_k: 1.345             # robust, epoch solvers: Huber threshold on normalised residuals
+  irls_iterations: 3         # robust, epoch solvers: re-weighting passes
 graph:
   robust_kernel: huber       # huber | cauchy | dcs | gm | tukey | none
   robust_all: true           # drive graphs: kernel on every pseudorange (else only gated ones)
@@ -43,6 +47,10 @@ graph:
   clock_jump_m: 1000.0       # larger clock steps are treated as receiver clock jumps
   prior_pos_m: 100.0         # first-epoch priors about the WLS fix
   prior_vel_mps: 30.0
+  prior_clock_s: 1.0e-2      # first-epoch receiver clock prior (s) about the WLS clock
+  prior_drift: 1.0e-5        # first-epoch clock drift prior (s/s)
+  static_accel_psd_m2ps3: 1.0e-8  # motion PSD between two stationary epochs (m^2/s^3)
+  jump_clock_sigma_s: 1.0e-2 # after a receiver clock jump the clock link is this loose (s)
   lag_s: 10.0                # fixed-lag-ne window (s)
   max_gap_s: 120.0          # a longer time gap restarts the graph (status gap_restart)
   relinearize_threshold: 5.0 # iSAM2: relinearise a state that moved more (m, m/s, rad); pseudoranges
@@ -63,8 +71,11 @@ graph:
   attitude_sigma_deg: [2.0, 2.0, 0.5]  # roll, pitch (level vehicle assumed), yaw
   nonholonomic: true         # with a yaw: velocity across the heading is ~0
   heading_lateral_mps: 0.3   # its sigma (m/s)
-  lever_arm_m: [0.0, 0.0, 0.0]  # GNSS antenna in the body frame (x fwd, y left, z up; m): the
-                             # graph estimates the body origin (e.g. the truth's IMU), not the antenna
+extrinsics:                  # sensors in the body frame (x fwd, y left, z up; m, deg)
+  lidar_xyz_m: [0.0, 0.0, 0.0]    # LiDAR origin
+  lidar_rpy_deg: [0.0, 0.0, 0.0]  # LiDAR to body roll, pitch, yaw
+  antenna_xyz_m: [0.0, 0.0, 0.0]  # GNSS antenna: the graph modes estimate the body origin
+                             # (e.g. the truth's IMU); by default the antenna is the origin
 output:
   methods: [ls, ls-ef, wls-ef]
   truth_max_gap_s: 1.5       # truth is interpolated across gaps no longer than this (s)

@@ -13,16 +13,16 @@ lidar:
 graph:
   robust_kernel: huber
   motion: dynamic            # a drive: no drive-level static assumption (stops are detected)
+extrinsics:
   # UrbanNav-HK extrinsic.yaml (HK-Medium-Urban-1 / TST-20210517): body = the Xsens IMU;
   # ANTENNA_T_IMU translation (x right, y forward, z up) = (0, 0.86, -0.31) m, "measured
   # manually (+-0.1)". Read as the IMU seen from the antenna, the antenna sits 0.86 m behind
   # and 0.31 m above the IMU: (-0.86, 0, 0.31) in our body frame (x forward, y left, z up).
   # The SPAN truth is 0.14 m above the IMU (body_T_SPAN); the remaining 0.14 m is left to
   # the truth comparison. Check both against your drive's extrinsic.yaml.
-  lever_arm_m: [-0.86, 0.0, 0.31]
-extrinsics:
+  # The graph modes estimate the body origin (the IMU); the epoch solvers the antenna.
   lidar_xyz_m: [0.0, 0.0, 0.28]    # CENTER_LiDAR_T_IMU: the HDL-32E 0.28 m above the IMU
   lidar_rpy_deg: [0.0, 0.0, 0.0]
-  antenna_xyz_m: [-0.86, 0.0, 0.31]  # the same antenna position (for the skyplot)
+  antenna_xyz_m: [-0.86, 0.0, 0.31]
 output:
   methods: [ls, ls-ef, wls-ef, wls-ef-ne, fgo, fgo-ne, isam2-ne]

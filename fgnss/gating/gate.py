@@ -1,5 +1,5 @@
-"""The NLOS gate over a drive (no I/O): per-epoch obstacles -> per-observation labels -> the
-policy (`drop`, `robust`, `inflate`) with a geometry guard, as inputs to the solvers."""
+"""The NLOS gate over a drive (no I/O): per-epoch obstacles -> per-observation labels ->
+the policy's weights (`fgnss.gating.policy`), as inputs to the solvers."""
 
 from __future__ import annotations
 
@@ -10,12 +10,9 @@ import numpy.typing as npt
 
 from fgnss.config import Config
 from fgnss.gating.criteria import BoxENU, panorama_criterion, paper_criterion, ray_criterion
-from fgnss.gating.skyplot import azel_to_enu
-from fgnss.gnss.epoch_solvers import EpochSolutions, dops
+from fgnss.gating.policy import GateResult, apply_policy
+from fgnss.gnss.epoch_solvers import EpochSolutions
 from fgnss.gnss.observables import EpochBatch
-
-FloatArray = npt.NDArray[np.float64]
-INFLATE_FACTOR = 100.0  # variance factor of gated observations under `inflate` (sigma x 10)
 
 
 @dataclass
@@ -27,16 +24,6 @@ class EpochObstacles:
     panorama: npt.NDArray[np.bool_] | None = None  # elevation x azimuth occupancy (1 deg)
     available: bool = True  # False: no scan or no attitude at this epoch
     yaw_rad: float = float("nan")  # INS yaw (ENU, counter-clockwise from East) at the epoch
-
-
-@dataclass
-class GateResult:
-    label: npt.NDArray[np.str_]  # (E, S) los | nlos | uncertain | unknown
-    reason: npt.NDArray[np.str_]
-    exclude: npt.NDArray[np.bool_]  # (E, S) dropped
-    var_scale: FloatArray  # (E, S) variance factors (inflate / robust start)
-    gated: npt.NDArray[np.bool_]  # (E, S) nlos (or uncertain when counted as nlos)
-    guard_epochs: npt.NDArray[np.bool_]  # (E,) the geometry guard changed the policy
 
 
 def label_epochs(
@@ -71,44 +58,9 @@ def label_epochs(
     return label, reason
 
 
-def apply_policy(
-    batch: EpochBatch,
-    label: npt.NDArray[np.str_],
-    reason: npt.NDArray[np.str_],
-    ref: EpochSolutions,
-    cfg: Config,
+def gate_drive(
+    batch: EpochBatch, ref: EpochSolutions, obstacles: list[EpochObstacles | None], cfg: Config
 ) -> GateResult:
-    """Turn labels into exclusions / variance factors, never leaving an epoch unsolvable."""
-    g = cfg.gating
-    gated = (label == "nlos") | ((label == "uncertain") & g.uncertain_as_nlos)
-    gated &= batch.valid
-    n_ep = batch.n_epochs
-    exclude = np.zeros_like(gated)
-    var_scale = np.ones(gated.shape)
-    guard = np.zeros(n_ep, dtype=bool)
-    n_clk_present = np.array(
-        [len({str(s) for s in batch.sys[e][ref.used[e]]}) for e in range(n_ep)]
-    )
-    need = 3 + np.maximum(n_clk_present, 1) + 0  # 4 + (systems - 1)
-    for e in np.flatnonzero(gated.any(axis=1)).tolist():
-        if g.policy == "drop":
-            keep = ref.used[e] & ~gated[e]
-            ok = int(keep.sum()) >= need[e] and _pdop(ref, e, keep, batch) <= g.max_pdop
-            if ok:
-                exclude[e] = gated[e]
-            else:
-                guard[e] = True
-                var_scale[e] = np.where(gated[e], INFLATE_FACTOR, 1.0)
-        elif g.policy in ("inflate", "robust"):
-            var_scale[e] = np.where(gated[e], INFLATE_FACTOR if g.policy == "inflate" else 1.0, 1.0)
-    reason = reason.copy()
-    reason[exclude] = np.char.add(reason[exclude], ":dropped")
-    reason[guard[:, None] & gated] = np.char.add(reason[guard[:, None] & gated], ":guard_inflated")
-    return GateResult(label, reason, exclude, var_scale, gated, guard)
-
-
-def _pdop(ref: EpochSolutions, e: int, keep: npt.NDArray[np.bool_], batch: EpochBatch) -> float:
-    """PDOP of epoch `e` with the `keep` satellites (one clock per system, as the solvers)."""
-    los = azel_to_enu(ref.az_deg[e], ref.el_deg[e])[None]
-    d = dops(np.nan_to_num(los), keep[None], batch.clock_col[e][None], len(batch.clock_systems))
-    return float(d[0, 1]) if np.isfinite(d[0, 1]) else np.inf
+    """The gate of a drive (or of one live epoch): labels, then the policy's weights."""
+    label, reason = label_epochs(batch, ref, obstacles, cfg)
+    return apply_policy(batch, label, reason, ref, cfg)

@@ -26,43 +26,24 @@ import numpy.typing as npt
 
 from fgnss.config import GnssConfig, SolverConfig
 from fgnss.gnss import fde
-from fgnss.gnss.constants import CLIGHT_MPS, OMGE_GPS_RADPS, RE_WGS84_M
-from fgnss.gnss.corrections import klobuchar_bds_m, klobuchar_gps_m, saastamoinen_m, sagnac_m
-from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation, enu_to_azel
-from fgnss.gnss.observables import IONO_BDS, EpochBatch
-from fgnss.gnss.time import BDT_MINUS_GPST_S, SECONDS_PER_WEEK
-from fgnss.gnss.weighting import paper_cofactor, rtklib_variance_m2
+from fgnss.gnss.model import (
+    EpochSolverOptions,
+    Evaluation,
+    dops,
+    evaluate,
+    min_satellites,
+    normal_equations,
+    solve_normal,
+)
+from fgnss.gnss.observables import EpochBatch
+from fgnss.gnss.weighting import ObsWeights
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 IdxArray = npt.NDArray[np.intp]
 
-_CLOCK_PRIOR_VAR_M2 = 0.01  # pseudo-observation fixing the clock of an absent system (RTKLIB)
 _COARSE_STEP_M = 10.0
 _COARSE_MAX_ITER = 10
-
-
-@dataclass(frozen=True)
-class EpochSolverOptions:
-    """What distinguishes LS, LS-EF and WLS-EF (and the NLOS-gated variants)."""
-
-    elevation_mask_deg: float | None  # None: no mask
-    weighting: str  # "unit" | "paper" | "rtklib"
-
-
-@dataclass
-class Evaluation:
-    """The measurement model evaluated at given states (n epochs x S slots)."""
-
-    residual_m: FloatArray
-    jac: FloatArray  # (n, S, 3 + K)
-    var_m2: FloatArray
-    used: BoolArray
-    az_deg: FloatArray
-    el_deg: FloatArray
-    los_enu: FloatArray
-    iono_m: FloatArray
-    tropo_m: FloatArray
 
 
 @dataclass
@@ -94,164 +75,22 @@ def ref_fixes(sol: EpochSolutions) -> BoolArray:
     return np.asarray(ok & np.isfinite(sol.x_ecef_m[:, 0]))
 
 
-def evaluate(
-    batch: EpochBatch,
-    epochs: IdxArray,
-    x: FloatArray,
-    gnss: GnssConfig,
-    opts: EpochSolverOptions,
-    exclude: BoolArray | None = None,
-    var_scale: FloatArray | None = None,
-) -> Evaluation:
-    """Residuals, Jacobian and variances for `epochs` at states `x` (n, 3 + K); `var_scale`
-    (n, S) multiplies the variances (NLOS `inflate`/`robust` policies)."""
-    n_clk = len(batch.clock_systems)
-    pos = x[:, :3]
-    sv = batch.x_sv_ecef_m[epochs]
-    valid = batch.valid[epochs]
-    if exclude is not None:
-        valid = valid & ~exclude
-    d = sv - pos[:, None, :]
-    rng = np.linalg.norm(d, axis=2)
-    e = d / rng[..., None]
-    rho = rng + sagnac_m(sv, pos[:, None, :])
-    near_surface = np.linalg.norm(pos, axis=1) > 0.5 * RE_WGS84_M
-    llh = np.zeros((len(epochs), 3))
-    llh[:, 2] = -RE_WGS84_M
-    if np.any(near_surface):
-        llh[near_surface] = ecef_to_geodetic(pos[near_surface])
-    rot = enu_rotation(llh[:, 0], llh[:, 1])
-    los = np.einsum("nij,nsj->nsi", rot, e)
-    az, el = enu_to_azel(los)
-    el = np.where(near_surface[:, None], el, 90.0)  # far from the Earth: no geometry yet
-
-    iono_l1 = np.zeros_like(rho)
-    iono = np.zeros_like(rho)
-    if gnss.iono == "klobuchar":
-        lat_b = np.broadcast_to(llh[:, 0:1], el.shape)
-        lon_b = np.broadcast_to(llh[:, 1:2], el.shape)
-        tow = np.broadcast_to(batch.tow_s[epochs][:, None], el.shape)
-        iono_l1 = klobuchar_gps_m(
-            tow, lat_b, lon_b, az, el, batch.iono_coeffs.get("GPS", np.zeros(8))
-        )
-        if "BDS" in batch.iono_coeffs:
-            sow_bdt = np.mod(tow + BDT_MINUS_GPST_S, SECONDS_PER_WEEK)
-            bds = klobuchar_bds_m(sow_bdt, lat_b, lon_b, az, el, batch.iono_coeffs["BDS"])
-            iono_l1 = np.where(batch.iono_model[epochs] == IONO_BDS, bds, iono_l1)
-        ok_h = (llh[:, 2] >= -1e3)[:, None]
-        iono_l1 = np.where(ok_h, iono_l1, 0.0)
-        iono = iono_l1 * batch.iono_scale[epochs]
-    tropo = np.zeros_like(rho)
-    if gnss.tropo == "saastamoinen":
-        tropo = saastamoinen_m(llh[:, 0:1], llh[:, 2:3], el, gnss.humidity)
-
-    clk_col = batch.clock_col[epochs]
-    clk = np.take_along_axis(x[:, 3:], clk_col, axis=1)
-    v = batch.pr_corr_m[epochs] - (rho + clk + iono + tropo)
-    used = valid & np.isfinite(v)
-    if opts.elevation_mask_deg is not None:
-        used &= el >= opts.elevation_mask_deg
-    jac = np.zeros((*el.shape, 3 + n_clk))
-    jac[..., :3] = -e
-    if gnss.compat != "rtklib":  # the exact Jacobian, with the Sagnac term's (as GTSAM's)
-        jac[..., 0] -= OMGE_GPS_RADPS * sv[..., 1] / CLIGHT_MPS
-        jac[..., 1] += OMGE_GPS_RADPS * sv[..., 0] / CLIGHT_MPS
-    np.put_along_axis(jac[..., 3:], clk_col[..., None], 1.0, axis=2)
-
-    if opts.weighting == "unit":
-        var = np.full_like(rho, gnss.sigma0_m**2)
-    elif opts.weighting == "paper":
-        var = gnss.sigma0_m**2 * paper_cofactor(el, batch.cn0_dbhz[epochs], gnss.paper_weight)
-    elif opts.weighting == "rtklib":
-        var = rtklib_variance_m2(
-            batch.sys[epochs],
-            np.maximum(el, 1e-3),
-            batch.var_eph_m2[epochs],
-            iono_l1,
-            gnss.rtklib_weight,
-            gnss.iono == "klobuchar",
-            gnss.tropo == "saastamoinen",
-            batch.iono_var_scale[epochs],
-        )
-    else:
-        raise ValueError(f"unknown weighting {opts.weighting!r}")
-    if var_scale is not None:
-        var = var * var_scale
-    return Evaluation(v, jac, var, used, az, el, los, iono, tropo)
-
-
-def _normal_equations(ev: Evaluation, n_clk: int) -> tuple[FloatArray, FloatArray, BoolArray]:
-    w = np.where(ev.used, 1.0 / ev.var_m2, 0.0)
-    jac = np.where(ev.used[..., None], ev.jac, 0.0)
-    jw = jac * w[..., None]
-    n_mat = np.einsum("nsi,nsj->nij", jw, jac)
-    b = np.einsum("nsi,ns->ni", jw, np.where(ev.used, ev.residual_m, 0.0))
-    has_clk = np.zeros((ev.used.shape[0], n_clk), dtype=bool)
-    for c in range(n_clk):
-        has_clk[:, c] = np.any(jac[..., 3 + c] > 0, axis=1)
-    idx = np.arange(n_clk) + 3
-    n_mat[:, idx, idx] += np.where(has_clk, 0.0, 1.0 / _CLOCK_PRIOR_VAR_M2)
-    return n_mat, b, has_clk
-
-
-def _solve(n_mat: FloatArray, b: FloatArray) -> tuple[FloatArray, BoolArray]:
-    """Batched solve; rows whose normal matrix is singular get NaN and ok=False."""
-    try:
-        cond_ok = np.linalg.cond(n_mat) < 1e12
-    except np.linalg.LinAlgError:
-        cond_ok = np.zeros(n_mat.shape[0], dtype=bool)
-    dx = np.full(b.shape, np.nan)
-    if np.any(cond_ok):
-        dx[cond_ok] = np.linalg.solve(n_mat[cond_ok], b[cond_ok][..., None])[..., 0]
-    return dx, cond_ok
-
-
-def dops(
-    los_enu: FloatArray, used: BoolArray, clock_col: npt.NDArray[np.intp], n_clk: int
-) -> FloatArray:
-    """GDOP, PDOP, HDOP, VDOP (n, 4) with one clock per system; NaN when not computable."""
-    g = np.zeros((*los_enu.shape[:2], 3 + n_clk))
-    g[..., :3] = -los_enu
-    np.put_along_axis(g[..., 3:], clock_col[..., None], 1.0, axis=2)
-    g = np.where(used[..., None], g, 0.0)
-    n_mat = np.einsum("nsi,nsj->nij", g, g)
-    present = np.any(g[..., 3:] != 0, axis=1)
-    idx = np.arange(n_clk) + 3
-    n_mat[:, idx, idx] += np.where(present, 0.0, 1.0)
-    out = np.full((los_enu.shape[0], 4), np.nan)
-    ok = np.linalg.cond(n_mat) < 1e12 if len(n_mat) else np.zeros(0, bool)
-    if np.any(ok):
-        q = np.linalg.inv(n_mat[ok])
-        diag = np.diagonal(q, axis1=1, axis2=2)
-        clk_diag = np.where(present[ok], diag[:, 3:], 0.0)
-        out[ok, 0] = np.sqrt(diag[:, :3].sum(axis=1) + clk_diag.sum(axis=1))
-        out[ok, 1] = np.sqrt(diag[:, :3].sum(axis=1))
-        out[ok, 2] = np.sqrt(diag[:, :2].sum(axis=1))
-        out[ok, 3] = np.sqrt(diag[:, 2])
-    return out
-
-
-def _min_sats(has_clk: BoolArray) -> npt.NDArray[np.int64]:
-    return 3 + has_clk.sum(axis=1)
-
-
 def solve_epochs(
     batch: EpochBatch,
     gnss: GnssConfig,
     solver: SolverConfig,
     opts: EpochSolverOptions,
-    exclude: BoolArray | None = None,
+    weights: ObsWeights | None = None,
     x0: FloatArray | None = None,
-    var_scale: FloatArray | None = None,
 ) -> EpochSolutions:
-    """Solve every epoch of `batch`; `exclude` (E, S) removes observations (e.g. NLOS) and
-    `var_scale` (E, S) inflates their variances. Fixes are validated; with `gnss.fde: raim`
-    failing epochs lose satellites until they pass (see `fgnss.gnss.fde`)."""
+    """Solve every epoch of `batch`; `weights` (E, S) drop observations (e.g. NLOS) and
+    inflate variances. Fixes are validated; with `gnss.fde: raim` failing epochs lose
+    satellites until they pass (see `fgnss.gnss.fde`)."""
     rtklib = gnss.compat == "rtklib"
     raim = gnss.fde == "raim"
-    sol = _solve_all(batch, gnss, solver, opts, exclude, x0, var_scale, raim or not rtklib)
+    sol = _solve_all(batch, gnss, solver, opts, weights, x0, raim or not rtklib)
     if raim and np.any(sol.status == "chi2_fail"):
-        sol = _fault_exclusion(batch, gnss, solver, opts, sol, exclude, var_scale)
+        sol = _fault_exclusion(batch, gnss, solver, opts, sol, weights)
         if rtklib:  # as RTKLIB: what still fails is dropped
             _drop_rows(sol, sol.status == "chi2_fail")
     return sol
@@ -263,8 +102,7 @@ def _fault_exclusion(
     solver: SolverConfig,
     opts: EpochSolverOptions,
     sol: EpochSolutions,
-    exclude: BoolArray | None,
-    var_scale: FloatArray | None,
+    weights: ObsWeights | None,
 ) -> EpochSolutions:
     """`gnss.fde: raim` on the `chi2_fail` epochs of `sol` (their fixes kept): see fde."""
 
@@ -274,10 +112,10 @@ def _fault_exclusion(
         return fde.EpochRows(x, s.status, s.used, s.chi2, s.chi2_limit)
 
     def resolve(ep: npt.NDArray[np.intp], exc: BoolArray, x_start: FloatArray) -> fde.EpochRows:
-        vs = None if var_scale is None else var_scale[ep]
-        return rows(_solve_all(batch.take(ep), gnss, solver, opts, exc, x_start, vs, True))
+        w = _sub_weights(weights, ep, exc)
+        return rows(_solve_all(batch.take(ep), gnss, solver, opts, w, x_start, True))
 
-    base = np.zeros(batch.valid.shape, bool) if exclude is None else exclude
+    base = np.zeros(batch.valid.shape, bool) if weights is None else weights.exclude
     cand = np.flatnonzero(sol.status == "chi2_fail")
     new_exc, fde_mask = fde.exclusion_loop(
         cand,
@@ -290,17 +128,24 @@ def _fault_exclusion(
     )
     changed = np.flatnonzero(np.any(fde_mask, axis=1))
     if changed.size:  # the epochs that lost satellites, solved with their final exclusions
-        vs = None if var_scale is None else var_scale[changed]
+        w = _sub_weights(weights, changed, new_exc[changed])
         x_all = np.concatenate([sol.x_ecef_m, sol.clock_m], axis=1)
-        s = _solve_all(
-            batch.take(changed), gnss, solver, opts, new_exc[changed], x_all[changed], vs, True
-        )
+        s = _solve_all(batch.take(changed), gnss, solver, opts, w, x_all[changed], True)
         for f in dataclasses.fields(EpochSolutions):
             v = getattr(sol, f.name)
             if isinstance(v, np.ndarray) and f.name != "fde_excluded":
                 v[changed] = getattr(s, f.name)
     sol.fde_excluded = fde_mask
     return sol
+
+
+def _sub_weights(
+    weights: ObsWeights | None, ep: npt.NDArray[np.intp], exclude: BoolArray
+) -> ObsWeights:
+    """The weights of the sub-batch `ep` with its own exclusions."""
+    if weights is None:
+        return ObsWeights(exclude, np.ones(exclude.shape))
+    return weights.rows(ep).with_exclude(exclude)
 
 
 def _drop_rows(sol: EpochSolutions, rows: BoolArray) -> None:
@@ -329,9 +174,8 @@ def _solve_all(
     gnss: GnssConfig,
     solver: SolverConfig,
     opts: EpochSolverOptions,
-    exclude: BoolArray | None = None,
+    weights: ObsWeights | None = None,
     x0: FloatArray | None = None,
-    var_scale: FloatArray | None = None,
     keep_failed: bool = True,
 ) -> EpochSolutions:
     n_ep = batch.n_epochs
@@ -347,8 +191,6 @@ def _solve_all(
     no_obs = ~np.any(batch.valid, axis=1) & active
     status[no_obs] = "no_valid_obs"
     active &= ~no_obs
-    exc = exclude
-    vs = var_scale
     # Coarse phase: from the Earth's centre (or x0) without the elevation mask until the step
     # is below COARSE_STEP_M, so that the mask is first applied near the solution (RTKLIB
     # gets the same effect by starting from the previous epoch's fix).
@@ -358,17 +200,9 @@ def _solve_all(
         idx = np.flatnonzero(coarse)
         if idx.size == 0:
             break
-        ev = evaluate(
-            batch,
-            idx,
-            x[idx],
-            gnss,
-            coarse_opts,
-            None if exc is None else exc[idx],
-            None if vs is None else vs[idx],
-        )
-        n_mat, b, _ = _normal_equations(ev, n_clk)
-        dx, ok = _solve(n_mat, b)
+        ev = evaluate(batch, idx, x[idx], gnss, coarse_opts, weights)
+        n_mat, b, _ = normal_equations(ev, n_clk)
+        dx, ok = solve_normal(n_mat, b)
         x[idx[ok]] += dx[ok]
         done = ~ok | (np.linalg.norm(np.where(ok[:, None], dx, 0.0), axis=1) < _COARSE_STEP_M)
         coarse[idx[done]] = False
@@ -376,21 +210,13 @@ def _solve_all(
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
-        ev = evaluate(
-            batch,
-            idx,
-            x[idx],
-            gnss,
-            opts,
-            None if exc is None else exc[idx],
-            None if vs is None else vs[idx],
-        )
-        n_mat, b, has_clk = _normal_equations(ev, n_clk)
-        few = ev.used.sum(axis=1) < _min_sats(has_clk)
+        ev = evaluate(batch, idx, x[idx], gnss, opts, weights)
+        n_mat, b, _ = normal_equations(ev, n_clk)
+        few = ev.used.sum(axis=1) < min_satellites(ev.used, batch.clock_col[idx], n_clk)
         status[idx[few]] = "too_few_sats"
         active[idx[few]] = False
         keep = ~few
-        dx, ok = _solve(n_mat[keep], b[keep])
+        dx, ok = solve_normal(n_mat[keep], b[keep])
         idk = idx[keep]
         status[idk[~ok]] = "singular_geometry"
         active[idk[~ok]] = False
@@ -401,11 +227,11 @@ def _solve_all(
         active[idk[ok][conv]] = False
     # Levenberg-Marquardt fallback for epochs that did not converge
     for i in np.flatnonzero(active).tolist():
-        x[i], st, nit = _levenberg_marquardt(batch, i, x[i], gnss, solver, opts, exc, vs)
+        x[i], st, nit = _levenberg_marquardt(batch, i, x[i], gnss, solver, opts, weights)
         status[i] = st
         n_iter[i] += nit
 
-    return finalize(batch, x, status, n_iter, gnss, solver, opts, exc, vs, keep_failed=keep_failed)
+    return finalize(batch, x, status, n_iter, gnss, solver, opts, weights, keep_failed=keep_failed)
 
 
 def finalize(
@@ -416,8 +242,7 @@ def finalize(
     gnss: GnssConfig,
     solver: SolverConfig,
     opts: EpochSolverOptions,
-    exc: BoolArray | None = None,
-    vs: FloatArray | None = None,
+    weights: ObsWeights | None = None,
     cov_ecef_m2: FloatArray | None = None,
     gdop_gate: bool = True,
     validate: bool = True,
@@ -431,7 +256,7 @@ def finalize(
     status = status.copy()
     all_idx = np.arange(n_ep)
     x_eval = np.where(np.isfinite(x), x, 0.0)
-    ev = evaluate(batch, all_idx, x_eval, gnss, opts, exc, vs)
+    ev = evaluate(batch, all_idx, x_eval, gnss, opts, weights)
     dop_all = dops(ev.los_enu, ev.used, batch.clock_col, n_clk)
     # RTKLIB 2.4.3 checks a GDOP computed with one receiver clock for all systems
     gate = (
@@ -448,7 +273,7 @@ def finalize(
         ev_t = (
             ev
             if opts.weighting == "rtklib"
-            else evaluate(batch, all_idx, x_eval, gnss, _test_opts(opts), exc, vs)
+            else evaluate(batch, all_idx, x_eval, gnss, _test_opts(opts), weights)
         )
         used_t = ev.used & tested[:, None]
         stat, dof = fde.chi_square(ev.residual_m, ev_t.var_m2, used_t, batch.clock_col, n_clk)
@@ -463,7 +288,7 @@ def finalize(
         good |= status == "chi2_fail"
     used = ev.used & good[:, None]
     if cov_ecef_m2 is None:
-        n_mat, _, _ = _normal_equations(ev, n_clk)
+        n_mat, _, _ = normal_equations(ev, n_clk)
         cov = np.full((n_ep, 3, 3), np.nan)
         if np.any(good):
             ok_c = np.linalg.cond(n_mat[good]) < 1e14
@@ -525,18 +350,15 @@ def _levenberg_marquardt(
     gnss: GnssConfig,
     solver: SolverConfig,
     opts: EpochSolverOptions,
-    exclude: BoolArray | None,
-    var_scale: FloatArray | None = None,
+    weights: ObsWeights | None,
 ) -> tuple[FloatArray, str, int]:
     """Solve one epoch with LM from `x`; returns state, status and iterations."""
     n_clk = len(batch.clock_systems)
     idx = np.array([i])
-    exc = None if exclude is None else exclude[idx]
-    vsc = None if var_scale is None else var_scale[idx]
     xk = np.where(np.isfinite(x), x, 0.0)
-    ev = evaluate(batch, idx, xk[None], gnss, opts, exc, vsc)
-    n_mat, b, has_clk = _normal_equations(ev, n_clk)
-    if ev.used.sum() < _min_sats(has_clk)[0]:
+    ev = evaluate(batch, idx, xk[None], gnss, opts, weights)
+    n_mat, b, _ = normal_equations(ev, n_clk)
+    if ev.used.sum() < min_satellites(ev.used, batch.clock_col[idx], n_clk)[0]:
         return xk, "too_few_sats", 0
     lam = 1e-3 * float(np.max(np.diag(n_mat[0])))
     nu = 2.0
@@ -551,14 +373,14 @@ def _levenberg_marquardt(
         if np.linalg.norm(h) <= eps * (np.linalg.norm(xk) + eps):
             return xk, "ok", it
         x_new = xk + h
-        ev_new = evaluate(batch, idx, x_new[None], gnss, opts, exc, vsc)
+        ev_new = evaluate(batch, idx, x_new[None], gnss, opts, weights)
         cost_new = _cost(ev_new)
         denom = float(h @ (lam * h + b[0]))
         rho = (cost - cost_new) / denom if denom > 0 else -1.0
         if rho > 0:
             xk, ev, cost = x_new, ev_new, cost_new
-            n_mat, b, has_clk = _normal_equations(ev, n_clk)
-            if ev.used.sum() < _min_sats(has_clk)[0]:
+            n_mat, b, _ = normal_equations(ev, n_clk)
+            if ev.used.sum() < min_satellites(ev.used, batch.clock_col[idx], n_clk)[0]:
                 return xk, "too_few_sats", it
             lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu = 2.0

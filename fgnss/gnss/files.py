@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fgnss.errors import InputError
+from fgnss.errors import InputError, RinexError
 
 HEAD_BYTES = 65536
 COMPRESSED = {
@@ -113,3 +113,40 @@ def require_text(path: Path, what: str) -> None:
     if kind == "missing":
         raise InputError(path, f"{what} not found")
     raise InputError(path, f"{DESCRIPTION[kind]}, not {what}")
+
+
+def rinex_lines(path: Path) -> list[str]:
+    """The file's lines, decompressed first when it is gzip, .Z, bzip2, zip or Hatanaka."""
+    try:
+        data = rinex_bytes(path)
+    except InputError as err:
+        raise RinexError(path, err.message) from err
+    text = data.decode("latin-1")
+    del data  # a 200 MB file: the bytes go before the lines are made
+    if not text or text.isspace():
+        raise RinexError(path, "file is empty")
+    return text.splitlines()
+
+
+def rinex_float(s: str) -> float:
+    s = s.strip()
+    if not s:
+        return float("nan")
+    return float(s.replace("D", "E").replace("d", "E"))
+
+
+def rinex_version(path: Path, lines: list[str]) -> tuple[float, str, str]:
+    first = lines[0]
+    if "RINEX VERSION / TYPE" not in first:
+        kind = sniff_bytes("\n".join(lines[:200]).encode("latin-1"))
+        what = {"text": "a text file, not RINEX", "rinex": "not a RINEX file fgnss reads"}.get(
+            kind, f"it is {DESCRIPTION[kind]}"
+        )
+        raise RinexError(path, f"first line is not a 'RINEX VERSION / TYPE' record: {what}", 1)
+    try:
+        version = float(first[:9])
+    except ValueError as err:
+        raise RinexError(path, f"bad RINEX version {first[:9].strip()!r}", 1) from err
+    if not (2.0 <= version < 4.0):
+        raise RinexError(path, f"RINEX version {version} is not supported (2.10-3.05)", 1)
+    return version, first[20:21], first[40:41]

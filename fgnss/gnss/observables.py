@@ -34,9 +34,10 @@ from fgnss.config import GnssConfig
 from fgnss.errors import NavigationError
 from fgnss.gnss import constants as k
 from fgnss.gnss.corrections import KLOBUCHAR_DEFAULT
-from fgnss.gnss.ephemeris import MAX_VAR_EPH_M2, first_record_index, satellite_states
+from fgnss.gnss.ephemeris import MAX_VAR_EPH_M2, first_record_index
 from fgnss.gnss.ephemeris_types import NavData
-from fgnss.gnss.rinex import ObsData, order_epochs
+from fgnss.gnss.obsdata import ObsData, order_epochs
+from fgnss.gnss.orbits import satellite_states
 from fgnss.gnss.time import week_tow
 
 FloatArray = npt.NDArray[np.float64]

@@ -1,6 +1,9 @@
-"""Pseudorange variance models (m^2): `paper` (eq. 8), `rtklib` (RTKLIB 2.4.3 SPP), `unit`."""
+"""Pseudorange variance models (m^2): `paper` (eq. 8), `rtklib` (RTKLIB 2.4.3 SPP), `unit`;
+and `ObsWeights`, what a gate makes of them per observation."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -8,6 +11,43 @@ import numpy.typing as npt
 from fgnss.config import PaperWeightConfig, RtklibWeightConfig
 
 FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class ObsWeights:
+    """Per-observation weights (E, S) over a batch's epochs and slots, as the NLOS gate's
+    policy (`fgnss.gating.policy`) sets them and every solver takes them: observations
+    dropped, variance factors of the rest, and which pseudoranges a graph's robust kernel
+    wraps (`robust`: None = all of them)."""
+
+    exclude: BoolArray
+    var_scale: FloatArray
+    robust: BoolArray | None = None
+
+    @classmethod
+    def neutral(cls, shape: tuple[int, int]) -> ObsWeights:
+        """Nothing dropped, nothing scaled."""
+        return cls(np.zeros(shape, bool), np.ones(shape))
+
+    def rows(self, idx: npt.ArrayLike) -> ObsWeights:
+        """The weights of epochs `idx` (a sub-batch's rows)."""
+        i = np.asarray(idx)
+        return ObsWeights(
+            self.exclude[i], self.var_scale[i], None if self.robust is None else self.robust[i]
+        )
+
+    def with_exclude(self, exclude: BoolArray) -> ObsWeights:
+        return ObsWeights(exclude, self.var_scale, self.robust)
+
+    def with_scale(self, var_scale: FloatArray) -> ObsWeights:
+        return ObsWeights(self.exclude, var_scale, self.robust)
+
+
+def rows_of(w: ObsWeights | None, idx: npt.ArrayLike) -> ObsWeights | None:
+    """`w.rows(idx)`, None staying None."""
+    return None if w is None else w.rows(idx)
+
 
 RTKLIB_ERR_CBIAS_M = 0.3  # code bias error std
 RTKLIB_ERR_BRDCI = 0.5  # broadcast iono model error factor

@@ -14,9 +14,12 @@ import numpy.typing as npt
 
 from fgnss.config import Config
 from fgnss.gnss.constants import CLIGHT_MPS
-from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, finalize, ref_fixes
+from fgnss.gnss.epoch_solvers import EpochSolutions, finalize, ref_fixes
+from fgnss.gnss.model import EpochSolverOptions
 from fgnss.gnss.observables import EpochBatch
-from fgnss.graph.factors import epoch_measurements, key_clk, key_pos, pseudorange_factors
+from fgnss.gnss.weighting import ObsWeights
+from fgnss.graph.factors import key_clk, key_pos, pseudorange_factors
+from fgnss.graph.inputs import epoch_measurements
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -29,8 +32,7 @@ def solve_epoch_graphs(
     cfg: Config,
     opts: EpochSolverOptions,
     ref: EpochSolutions,
-    exclude: npt.NDArray[np.bool_] | None = None,
-    var_scale: FloatArray | None = None,
+    weights: ObsWeights | None = None,
 ) -> EpochSolutions:
     """Solve each epoch that `ref` (the numpy WLS of the same options) solved, starting from
     the previous epoch's graph fix (the first from 100 m off `ref`'s); other epochs keep
@@ -51,7 +53,7 @@ def solve_epoch_graphs(
             x0 = prev.copy()
         xe = x0
         for it in range(OUTER_MAX_ITER):
-            m = epoch_measurements(batch, cfg, opts, xe, e, exclude, var_scale)
+            m = epoch_measurements(batch, cfg.gnss, opts, xe, e, weights)
             if m is None:
                 break
             graph = gtsam.NonlinearFactorGraph()
@@ -87,4 +89,4 @@ def solve_epoch_graphs(
                 xe[3 + c] = 0.0
         x[e] = xe
         prev = xe
-    return finalize(batch, x, status, n_iter, cfg.gnss, cfg.solver, opts, exclude, var_scale)
+    return finalize(batch, x, status, n_iter, cfg.gnss, cfg.solver, opts, weights)

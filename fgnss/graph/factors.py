@@ -9,11 +9,6 @@ import gtsam
 import numpy as np
 import numpy.typing as npt
 
-from fgnss.config import Config
-from fgnss.gnss.constants import CLIGHT_MPS
-from fgnss.gnss.epoch_solvers import EpochSolverOptions, Evaluation, evaluate
-from fgnss.gnss.observables import EpochBatch
-
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -76,55 +71,6 @@ class EpochMeasurements:
     wavelength_m: FloatArray | None = None
     v_sv_ecef_mps: FloatArray | None = None
     x_eval_ecef_m: FloatArray | None = None  # where the model was evaluated (Doppler line of sight)
-
-
-def epoch_measurements(
-    batch: EpochBatch,
-    cfg: Config,
-    opts: EpochSolverOptions,
-    x_m: FloatArray,
-    e: int,
-    exclude: npt.NDArray[np.bool_] | None = None,
-    var_scale: FloatArray | None = None,
-) -> EpochMeasurements | None:
-    """Epoch `e`'s pseudorange factors' inputs, with the elevation mask, weights and
-    iono/tropo delays of the numpy model evaluated at `x_m` = (x, y, z, clocks...) in m."""
-    if not np.all(np.isfinite(x_m[:3])):
-        return None
-    x = np.nan_to_num(np.asarray(x_m, dtype=float))[None]
-    idx = np.array([e])
-    ev = evaluate(
-        batch,
-        idx,
-        x,
-        cfg.gnss,
-        opts,
-        None if exclude is None else exclude[idx],
-        None if var_scale is None else var_scale[idx],
-    )
-    return measurements_from(batch, ev, 0, e, x[0])
-
-
-def measurements_from(
-    batch: EpochBatch, ev: Evaluation, j: int, e: int, x_eval_m: FloatArray
-) -> EpochMeasurements | None:
-    """Row j of an evaluation (batch epoch e, evaluated at `x_eval_m`) as factor inputs:
-    the used pseudoranges, their Doppler, and where the model was evaluated."""
-    s = np.flatnonzero(ev.used[j])
-    if not s.size:
-        return None
-    # residual v = pr_corr - (rho + clk + I + T) -> pr_corr - I - T = v + rho + clk
-    return EpochMeasurements(
-        batch.pr_corr_m[e, s] - ev.iono_m[j, s] - ev.tropo_m[j, s],
-        batch.x_sv_ecef_m[e, s],
-        batch.clock_col[e, s],
-        np.sqrt(ev.var_m2[j, s]),
-        s,
-        batch.doppler_hz[e, s],
-        CLIGHT_MPS / batch.freq_hz[e, s],
-        batch.v_sv_ecef_mps[e, s],
-        np.asarray(x_eval_m[:3], dtype=float).copy(),
-    )
 
 
 def pseudorange_factors(

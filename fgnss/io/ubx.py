@@ -23,7 +23,7 @@ from fgnss.errors import InputError
 from fgnss.gnss.ephemeris import check_ephemerides
 from fgnss.gnss.ephemeris_types import KEPLER_FIELDS, GlonassEphemerides, KeplerEphemerides, NavData
 from fgnss.gnss.navmsg import NavDecoder, crc24q
-from fgnss.gnss.rinex import ObsData, ObsHeader
+from fgnss.gnss.obsdata import ObsData, ObsHeader
 from fgnss.gnss.time import NS_PER_S, SECONDS_PER_WEEK
 
 log = logging.getLogger(__name__)

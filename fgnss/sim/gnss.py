@@ -19,9 +19,9 @@ import numpy.typing as npt
 
 from fgnss.gnss import constants as k
 from fgnss.gnss.corrections import klobuchar_bds_m, klobuchar_gps_m, saastamoinen_m, sagnac_m
-from fgnss.gnss.ephemeris import kepler_at
 from fgnss.gnss.ephemeris_types import KeplerEphemerides
 from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation, enu_to_azel, enu_to_ecef
+from fgnss.gnss.orbits import kepler_at
 from fgnss.gnss.time import BDT_MINUS_GPST_S, NS_PER_S, SECONDS_PER_WEEK, week_tow
 from fgnss.sim.raycast import BoxScene
 from fgnss.sim.scene import Box, Scene

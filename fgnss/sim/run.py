@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from fgnss.gnss.ephemeris_types import KeplerEphemerides
 from fgnss.gnss.frames import ecef_to_geodetic
-from fgnss.gnss.rinex import read_navs
+from fgnss.gnss.rinex_nav import read_navs
 from fgnss.gnss.time import datetime_to_ns, gpst_to_unix_ns, leap_seconds_at_gpst_ns, week_tow
 from fgnss.io.results import atomic_write, note_written
 from fgnss.io.rinex_write import ObsRecord, write_nav, write_obs

@@ -12,7 +12,9 @@ from pathlib import Path
 
 from fgnss.errors import FgnssError, InputError
 from fgnss.gnss.ephemeris_types import NavData
-from fgnss.gnss.rinex import ObsData, order_epochs, read_navs, read_obs
+from fgnss.gnss.obsdata import ObsData, order_epochs
+from fgnss.gnss.rinex import read_obs
+from fgnss.gnss.rinex_nav import read_navs
 from fgnss.io.ubx import UbxStream, is_ubx
 from fgnss.sources.drive import DriveSource, Frame, iter_frames
 

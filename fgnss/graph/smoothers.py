@@ -1,0 +1,348 @@
+"""The drive graph's smoothers: the batch smoother (`fgo`: Gauss-Newton, Levenberg-Marquardt
+as the fallback, marginal covariances per epoch; `fgo-gnc`: graduated non-convexity) and the
+online engine (iSAM2 over the whole drive, or the fixed-lag smoother), all on the factors of
+`fgnss.graph.builder`."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import gtsam
+import numpy as np
+import numpy.typing as npt
+
+from fgnss.config import Config
+from fgnss.graph.builder import DriveGraphBuilder, EpochInput, Fix
+from fgnss.graph.factors import key_pose
+from fgnss.graph.inputs import DriveInputs
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+# Clocks in seconds (PseudorangeFactor's unit) put entries of (c / sigma)^2 ~ 1e17 next to
+# O(1) position ones: Cholesky of the normal equations loses the positions, QR does not.
+LINEAR_SOLVER = "MULTIFRONTAL_QR"
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class GraphRun:
+    """A graph mode's estimates per epoch (batch rows; NaN before the graph starts)."""
+
+    x_m: FloatArray  # (E, 3 + K): position and clocks (m), as the epoch solvers
+    v_ecef_mps: FloatArray
+    status: npt.NDArray[np.str_]
+    cov_ecef_m2: FloatArray
+    latency_s: FloatArray  # (E,) online modes: per-update time
+    smoothed_x_m: FloatArray | None = None  # online modes: final smoothed estimates
+    fixes: list[Fix] = field(default_factory=list)
+    quat_nav_body: FloatArray | None = None  # (E, 4) x, y, z, w: the estimated attitude
+    ecef_r_nav: FloatArray | None = None  # the nav (local ENU) frame's axes in ECEF
+
+
+def _empty(n_ep: int, n_clk: int) -> GraphRun:
+    return GraphRun(
+        np.full((n_ep, 3 + n_clk), np.nan),
+        np.full((n_ep, 3), np.nan),
+        np.full(n_ep, "no_fix_yet", dtype="<U24"),
+        np.full((n_ep, 3, 3), np.nan),
+        np.full(n_ep, np.nan),
+    )
+
+
+def _store(run: GraphRun, e: int, fix: Fix) -> None:
+    run.x_m[e] = np.concatenate([fix.x_ecef_m, fix.clock_m])
+    _store_attitude(run, e, fix)
+
+
+def _store_attitude(run: GraphRun, e: int, fix: Fix) -> None:
+    if fix.quat_nav_body is None:
+        return
+    if run.quat_nav_body is None:
+        run.quat_nav_body = np.full((len(run.status), 4), np.nan)
+    run.quat_nav_body[e] = fix.quat_nav_body
+    run.v_ecef_mps[e] = fix.v_ecef_mps
+
+
+def chrono_ordering(keys: list[int]) -> gtsam.Ordering:
+    """Eliminate epoch by epoch (`keys` in time order): a drive graph is a chain, and this
+    keeps the fill-in to one epoch's states (LM on tst2019: 3.8 s vs 8.3 s with COLAMD)."""
+    order = gtsam.Ordering()
+    for key in keys:
+        order.push_back(key)
+    return order
+
+
+GN_MAX_ITER = 30
+
+
+def _gauss_newton(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    rel_tol: float,
+    ordering: gtsam.Ordering | None,
+) -> tuple[gtsam.Values, bool]:
+    """Gauss-Newton with QR; (result, converged within GN_MAX_ITER without raising the cost)."""
+    params = gtsam.GaussNewtonParams()
+    params.setLinearSolverType(LINEAR_SOLVER)
+    params.setRelativeErrorTol(rel_tol)
+    params.setMaxIterations(GN_MAX_ITER)
+    if ordering is not None:
+        params.setOrdering(ordering)
+    opt = gtsam.GaussNewtonOptimizer(graph, values, params)
+    result = opt.optimize()
+    e0, e1 = graph.error(values), graph.error(result)
+    return result, bool(np.isfinite(e1) and e1 <= e0 and opt.iterations() < GN_MAX_ITER)
+
+
+def optimize(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    rel_tol: float,
+    ordering: gtsam.Ordering | None = None,
+) -> gtsam.Values:
+    """Minimise until the cost falls by less than the fraction `rel_tol` per iteration
+    (robust kernels make the tail slow: 1e-5 gets cm, 1e-10 um), with QR (see
+    LINEAR_SOLVER). From the WLS start Gauss-Newton converges (tst2019: the same fixes as
+    Levenberg-Marquardt within 3e-5 m, 14 % faster); where it does not (cost up, or no
+    convergence in GN_MAX_ITER), Levenberg-Marquardt takes over from the better point."""
+    result, ok = _gauss_newton(graph, values, rel_tol, ordering)
+    if ok:
+        return result
+    start = result if graph.error(result) <= graph.error(values) else values
+    params = gtsam.LevenbergMarquardtParams()
+    params.setlambdaInitial(1e-9)  # close to the optimum: begin as Gauss-Newton
+    if ordering is not None:
+        params.setOrdering(ordering)
+    params.setMaxIterations(1000)  # the tolerance decides; robust tails are slow
+    params.setRelativeErrorTol(rel_tol)
+    params.setLinearSolverType(LINEAR_SOLVER)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, start, params).optimize()
+    if rel_tol < 1e-8:  # LM can stall at its lambda bound near kernel kinks: finish with GN
+        result = _gauss_newton(graph, result, rel_tol, ordering)[0]
+    return result
+
+
+def pose_cov_ecef(
+    builder: DriveGraphBuilder, rot: npt.ArrayLike, cov6: npt.ArrayLike
+) -> FloatArray:
+    """ECEF covariance (3x3, m^2) of a pose's translation from its 6x6 tangent covariance
+    and its rotation `rot` (nav <- body; GTSAM moves the translation along the body axes)."""
+    rot = np.asarray(rot, dtype=np.float64)
+    c_nav = rot @ np.asarray(cov6)[3:, 3:] @ rot.T
+    r = builder.frame.ecef_r_nav if builder.frame is not None else np.eye(3)
+    return np.asarray(r @ c_nav @ r.T)
+
+
+def _epochs(inputs: DriveInputs, label: str, progress: bool) -> Any:
+    """The drive's (input, robust mask) pairs, with a progress bar named `label`."""
+    from tqdm import tqdm
+
+    pairs = zip(inputs.epochs, inputs.robust_masks, strict=True)
+    return tqdm(pairs, total=len(inputs.epochs), desc=label, unit="epoch", disable=not progress,
+                leave=False)  # fmt: skip
+
+
+def solve_batch_graph(
+    inputs: DriveInputs,
+    cfg: Config,
+    n_clk: int,
+    gnc: bool = False,
+    progress: bool = False,
+    name: str = "fgo",
+) -> GraphRun:
+    """`fgo`: all epochs in one graph, Levenberg-Marquardt, marginal covariances per epoch.
+    `gnc`: Gaussian pseudoranges and GTSAM's graduated non-convexity (truncated least
+    squares) instead of M-estimators; the motion and clock factors are known inliers."""
+    n_ep = len(inputs.epochs)
+    run = _empty(n_ep, n_clk)
+    builder = DriveGraphBuilder(cfg, n_clk, kernels=not gnc)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    rows: dict[int, int] = {}
+    inliers: list[int] = []
+    keys: list[int] = []
+    for e, (inp, mask) in enumerate(_epochs(inputs, f"{name}: building the graph", progress)):
+        up = builder.add(inp, mask)
+        if up is None:
+            continue
+        keys += up.keys
+        n0 = graph.size()
+        inliers += range(n0, n0 + up.graph.size() - up.n_pr)
+        graph.push_back(up.graph)
+        values.insert(up.values)
+        rows[builder.k] = e
+        run.status[e] = up.status
+    if not rows:
+        return run
+    if progress:  # GTSAM's optimisers report nothing while they run: say what is going on
+        from tqdm import tqdm
+
+        how = "graduated non-convexity (TLS)" if gnc else "Gauss-Newton / Levenberg-Marquardt"
+        tqdm.write(f"{name}: optimising {len(rows)} epochs, {graph.size()} factors ({how})")
+    if gnc:
+        lm = gtsam.LevenbergMarquardtParams()
+        lm.setLinearSolverType(LINEAR_SOLVER)
+        lm.setOrdering(chrono_ordering(keys))
+        params = gtsam.GncLMParams(lm)
+        params.setLossType(gtsam.GncLossType.TLS)
+        params.setAllowNonNoiseModelFactors(True)
+        params.setKnownInliers(inliers)
+        opt = gtsam.GncLMOptimizer(graph, values, params)
+        opt.setInlierCostThresholdsAtProbability(0.99)
+        result = opt.optimize()
+    else:
+        result = optimize(graph, values, cfg.graph.batch_rel_tol, chrono_ordering(keys))
+    for k, e in rows.items():
+        _store(run, e, builder.fix(builder.read(result, k), k, 0.0, ""))
+    run.ecef_r_nav = None if builder.frame is None else builder.frame.ecef_r_nav
+    if cfg.graph.covariance:
+        _marginal_covariances(run, graph, result, builder, keys, rows)
+    return run
+
+
+def _marginal_covariances(
+    run: GraphRun,
+    graph: gtsam.NonlinearFactorGraph,
+    result: gtsam.Values,
+    builder: DriveGraphBuilder,
+    keys: list[int],
+    rows: dict[int, int],
+) -> None:
+    """Each epoch's position covariance (ECEF m^2) into `run`. QR throughout: elimination in
+    time order, then each epoch's marginal factor (the Bayes tree's marginalCovariance uses
+    Cholesky, which loses the positions next to clocks in seconds); equal to the dense
+    inverse within 1e-9 (tests/test_graph.py)."""
+    failed = 0
+    try:
+        tree = graph.linearize(result).eliminateMultifrontal(
+            chrono_ordering(keys), gtsam.EliminateQR
+        )
+    except RuntimeError:
+        failed = len(rows)
+    else:
+        for k, e in rows.items():
+            try:
+                marg = tree.marginalFactor(key_pose(k), gtsam.EliminateQR)
+                cov6 = np.linalg.inv(marg.information())
+                rot = result.atPose3(key_pose(k)).rotation().matrix()
+                run.cov_ecef_m2[e] = pose_cov_ecef(builder, rot, cov6)
+            except RuntimeError:
+                failed += 1
+    if failed:
+        log.warning("batch graph: no marginal covariance at %d of %d epochs", failed, len(rows))
+
+
+class OnlineEngine:
+    """Online positioning: `step()` takes one epoch and returns its causal fix at once.
+
+    `mode="isam2"` keeps the whole drive in iSAM2 (smoothed estimates of every epoch at the
+    end via `smoothed()`); `mode="fixed-lag"` marginalises states older than `graph.lag_s`
+    (bounded memory). Each update adds only the new epoch's factors and values."""
+
+    def __init__(self, cfg: Config, n_clk: int, mode: str = "isam2") -> None:
+        self.cfg, self.n_clk, self.mode = cfg, n_clk, mode
+        self.builder = DriveGraphBuilder(cfg, n_clk, predict_init=True)
+        self.keys: list[int] = []  # iSAM2: every state key in time order (smoothed())
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(cfg.graph.relinearize_threshold)
+        params.relinearizeSkip = cfg.graph.relinearize_skip
+        params.setFactorization("QR")
+        if mode == "isam2":
+            self.isam: gtsam.ISAM2 | None = gtsam.ISAM2(params)
+            self.lag: gtsam.IncrementalFixedLagSmoother | None = None
+        elif mode == "fixed-lag":
+            self.isam = None
+            self.lag = gtsam.IncrementalFixedLagSmoother(cfg.graph.lag_s, params)
+        else:
+            raise ValueError(f"unknown online mode {mode!r}: isam2 | fixed-lag")
+
+    def step(self, inp: EpochInput, robust_mask: BoolArray | None = None) -> Fix | None:
+        t0 = time.perf_counter()
+        up = self.builder.add(inp, robust_mask)
+        if up is None:
+            return None
+        k = self.builder.k
+        if self.isam is not None:
+            self.keys += up.keys
+            self.isam.update(up.graph, up.values)
+            for _ in range(self.cfg.graph.online_extra_updates):
+                self.isam.update()
+            # only this epoch's states: the full estimate grows with the drive
+            st = self.builder.read(self.isam, k)
+        else:
+            assert self.lag is not None
+            stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+            for key in up.keys:
+                stamps.insert((key, inp.t_s))
+            self.lag.update(up.graph, up.values, stamps)
+            for _ in range(self.cfg.graph.online_extra_updates):
+                self.lag.update()
+            st = self.builder.read(self.lag.calculateEstimate(), k)
+        self.builder.set_state(st)
+        cov = None
+        smoother: Any = self.isam if self.isam is not None else self.lag
+        try:  # the causal covariance of this epoch's position, at the state just read
+            assert st.rot_nav_body is not None  # read() always sets it
+            cov6 = smoother.marginalCovariance(key_pose(k))
+            cov = pose_cov_ecef(self.builder, st.rot_nav_body, cov6)
+        except RuntimeError:  # an indefinite marginal: no covariance for this epoch
+            cov = None
+        fix = self.builder.fix(st, k, inp.t_s, up.status, time.perf_counter() - t0)
+        fix.cov_ecef_m2 = cov
+        return fix
+
+    def smoothed(self) -> gtsam.Values:
+        """The smoothed estimate of all states kept. iSAM2 relinearises only variables that
+        moved more than `graph.relinearize_threshold`, which leaves robust-kernel weights
+        stale (tens of m on urban drives); so the end state is polished by Levenberg-Marquardt
+        on iSAM2's own factors, from iSAM2's estimate."""
+        if self.isam is not None:
+            return optimize(
+                self.isam.getFactorsUnsafe(),
+                self.isam.calculateEstimate(),
+                self.cfg.graph.batch_rel_tol,
+                chrono_ordering(self.keys),
+            )
+        assert self.lag is not None
+        return self.lag.calculateEstimate()
+
+
+def solve_online(
+    inputs: DriveInputs,
+    cfg: Config,
+    n_clk: int,
+    mode: str,
+    progress: bool = False,
+    name: str = "isam2",
+) -> GraphRun:
+    """Replay a drive through the online engine; the causal fixes are the result, the
+    smoothed end state (iSAM2) is kept for the batch-vs-online check."""
+    n_ep = len(inputs.epochs)
+    run = _empty(n_ep, n_clk)
+    eng = OnlineEngine(cfg, n_clk, mode)
+    rows: dict[int, int] = {}
+    for e, (inp, mask) in enumerate(_epochs(inputs, f"{name}: epoch by epoch", progress)):
+        fix = eng.step(inp, mask)
+        if fix is None:
+            continue
+        rows[fix.k] = e
+        run.x_m[e] = np.concatenate([fix.x_ecef_m, fix.clock_m])
+        run.v_ecef_mps[e] = fix.v_ecef_mps
+        run.status[e] = fix.status
+        run.latency_s[e] = fix.latency_s
+        _store_attitude(run, e, fix)
+        if fix.cov_ecef_m2 is not None:
+            run.cov_ecef_m2[e] = fix.cov_ecef_m2
+    if eng.builder.frame is not None:
+        run.ecef_r_nav = eng.builder.frame.ecef_r_nav
+    if mode == "isam2" and rows:
+        est = eng.smoothed()
+        run.smoothed_x_m = np.full_like(run.x_m, np.nan)
+        for k, e in rows.items():
+            fix = eng.builder.fix(eng.builder.read(est, k), k, 0.0, "")
+            run.smoothed_x_m[e] = np.concatenate([fix.x_ecef_m, fix.clock_m])
+    return run
