@@ -32,9 +32,15 @@ ensure_venv() {
     if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
         echo "bootstrap: installing fgnss and its dependencies into .venv" >&2
         .venv/bin/python -m pip install -q --upgrade pip >/dev/null
-        .venv/bin/python -m pip install -q -e '.[dev]'
+        # a path-entry editable install: setuptools' default import finder for a flat layout
+        # costs 25 ms at every start (a third of `fgnss --help`); plain -e where compat is gone
+        .venv/bin/python -m pip install -q -e '.[dev]' --config-settings editable_mode=compat \
+            2>/dev/null || .venv/bin/python -m pip install -q -e '.[dev]'
         echo "$want" > "$stamp"
     fi
+    # bytecode for fgnss's own modules (pip compiles only what it installs; with
+    # PYTHONDONTWRITEBYTECODE set every run would compile them again: 0.15 s a start)
+    .venv/bin/python -m compileall -q fgnss >/dev/null || true
 }
 
 cmd=${1:-}

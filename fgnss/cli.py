@@ -2,24 +2,45 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
 from fgnss import __version__
 from fgnss.errors import FgnssError
 
 if TYPE_CHECKING:
-    from fgnss.methods import SolveResult
+    from rich.console import Console
+    from rich.table import Table
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
-console = Console(stderr=True)
-out_console = Console(width=None if sys.stdout.isatty() else 132)
+    from fgnss.methods import SolveResult
+    from fgnss.sources.drive import DriveSource
+
+# plain (click) help and usage errors: rich's formatting costs 0.15 s on every `--help`
+HELP = (
+    "fgnss: factor-graph GNSS positioning for urban canyons, with LiDAR NLOS gating. "
+    "Run `fgnss COMMAND --help` for a command's options; docs/ has the details."
+)
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=HELP, rich_markup_mode=None)
+
+
+@functools.cache
+def _console(stderr: bool) -> Console:
+    """The rich console for tables and messages, made on first use (rich costs 40 ms)."""
+    from rich.console import Console
+
+    if stderr:
+        return Console(stderr=True)
+    return Console(width=None if sys.stdout.isatty() else 132)
+
+
+def _print(*args: Any) -> None:
+    _console(False).print(*args)
+
 
 DATASETS = Path(__file__).resolve().parent.parent / "datasets"
 
@@ -69,6 +90,8 @@ class _OnceFilter(logging.Filter):
 def metrics_table(title: str, metrics: dict[str, dict[str, Any]]) -> Table:
     """The paper's table (MAE, Std, RMSE, % < 5 m, % < 10 m, % > 15 m) plus availability;
     compact headers so that it reads at 80 columns."""
+    from rich.table import Table
+
     t = Table(title=title, caption="m; % of epochs with truth; excl = mean satellites excluded",
               padding=(0, 1), collapse_padding=True)  # fmt: skip
     for col in ("method", "MAE", "Std", "RMSE", "RMS H", "RMS V", "<5m", "<10m", ">15m", "avail",
@@ -166,7 +189,6 @@ def solve(
     """Position every epoch of a drive with the chosen methods and write the results."""
     from fgnss.config import load_config
     from fgnss.pipeline import run_solve
-    from fgnss.sources.drive import DriveSource
 
     try:
         sets = list(set_ or [])
@@ -205,10 +227,10 @@ def solve(
     if not solved_any:
         _fail(FgnssError(f"no epoch could be solved ({_status_summary(res)}); results in {out}"))
     if res.metrics:
-        out_console.print(metrics_table(f"{obs.name} vs truth ({n} epochs)", res.metrics))
+        _print(metrics_table(f"{obs.name} vs truth ({n} epochs)", res.metrics))
     if res.metrics_rtklib_subset:
-        out_console.print(metrics_table("on the epochs RTKLIB solves", res.metrics_rtklib_subset))
-    out_console.print(f"results in {out}")
+        _print(metrics_table("on the epochs RTKLIB solves", res.metrics_rtklib_subset))
+    _print(f"results in {out}")
 
 
 def _status_summary(res: SolveResult) -> str:
@@ -238,7 +260,7 @@ def _print_solved(res: SolveResult) -> bool:
         any_fix |= bool(fixed.any())
         flagged = Counter(str(s) for s in r.sol.status[fixed] if s != "ok")
         note = "".join(f", {v} {k}" for k, v in flagged.most_common())
-        out_console.print(f"{m}: {int(fixed.sum())}/{n} epochs solved{note} ({r.seconds:.2f} s)")
+        _print(f"{m}: {int(fixed.sum())}/{n} epochs solved{note} ({r.seconds:.2f} s)")
     return any_fix
 
 
@@ -266,7 +288,7 @@ def demo(
             _demo_drives(out, index)
     except FgnssError as err:
         _fail(err)
-    out_console.print(f"results and reports in {out}")
+    _print(f"results and reports in {out}")
 
 
 def _demo_drives(out: Path, index: list[str]) -> None:
@@ -294,7 +316,7 @@ def _demo_drives(out: Path, index: list[str]) -> None:
             paper_mae_m=PAPER_MAE_M.get(name),
             progress=sys.stderr.isatty(),
         )
-        out_console.print(metrics_table(f"{name}: {spec.description}", res.metrics))
+        _print(metrics_table(f"{name}: {spec.description}", res.metrics))
         index += [f"- [{name}]({name}/report.html): {spec.description}", ""]
     write_text(out / "report.md", "\n".join(index))
 
@@ -327,7 +349,7 @@ def simulate(
             res = run_sim(sc, seed, out, list(nav) if nav else None, progress=sys.stderr.isatty())
     except FgnssError as err:
         _fail(err)
-    out_console.print(
+    _print(
         f"{sc.name}: {res.n_epochs} GNSS epochs, {res.n_scans} scans, {res.n_obs} observations "
         f"({', '.join(f'{k} {v}' for k, v in sorted(res.label_counts.items()))}) "
         f"in {res.seconds:.1f} s -> {out}"
@@ -388,7 +410,7 @@ def live(
             iter_epochs(obs, list(nav or []), pace, drive=drive),
             out,
             max_epochs or 0,
-            None if quiet else out_console.print,
+            None if quiet else _print,
             name=mode + ("-ne" if drive is not None else ""),
         )
     except FgnssError as err:
@@ -396,7 +418,7 @@ def live(
     if summary["n_epochs"] == 0:
         _fail(FgnssError(f"{obs}: the stream delivered no epoch (no RXM-RAWX / observations)"))
     lat = summary["latency_ms"]
-    out_console.print(
+    _print(
         f"{summary['n_epochs']} epochs, {summary['n_fixes']} fixes; latency per epoch "
         f"median {lat['median']:.1f} ms, p99 {lat['p99']:.1f} ms"
     )
@@ -410,7 +432,7 @@ def main() -> None:
     try:
         app()  # click handles usage errors and exits itself
     except KeyboardInterrupt:
-        console.print("interrupted: files already written are complete")
+        _console(True).print("interrupted: files already written are complete")
         sys.exit(130)
     except Exception as err:  # the last resort: never a bare traceback for a user
         if debug:

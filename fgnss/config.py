@@ -229,9 +229,32 @@ class OutputConfig(_Model):
     tum_time: Literal["gpst", "unix"] = "gpst"  # TUM timestamps: GPST since 1980 or Unix UTC
 
 
+class OdometryConfig(_Model):
+    """LiDAR odometry (KISS-ICP registration against a local voxel map) and its graph factor."""
+
+    voxel_m: Pos = 1.0  # map voxel (m); scans are downsampled at 0.5x and 1.5x of it
+    min_range_m: NonNeg = 2.0  # points closer to the LiDAR are dropped (m)
+    max_range_m: Pos = 80.0  # and farther ones; the local map keeps points within this (m)
+    max_points_per_voxel: PosInt = 20  # the local map keeps at most this many points per voxel
+    initial_threshold_m: Pos = 2.0  # KISS-ICP's first correspondence threshold (m)
+    max_iterations: PosInt = 100  # ICP iterations per scan
+    min_points: PosInt = 200  # a scan with fewer points (after filtering) is not registered
+    movable_size_m: NonNeg = 15.0  # objects this small (footprint) ...
+    movable_top_m: NonNeg = 4.8  # ... and lower than this above the ground are left out (0: keep)
+    min_fitness: Unit = 0.5  # share of a scan's points next to the map after alignment
+    max_deviation_m: NonNeg = 1.5  # a registration this far from the predicted motion ...
+    max_deviation_frac: NonNeg = 0.3  # ... plus this share of the predicted distance ...
+    max_deviation_deg: NonNeg = 3.0  # ... or turned this much more is rejected
+    sigma_m: Pos = 0.05  # relative-pose factor: translation sigma per epoch (m) ...
+    sigma_frac: NonNeg = 0.01  # ... plus this share of the distance travelled
+    sigma_deg: Pos = 0.1  # rotation sigma per epoch (deg)
+    max_chain_s: Pos = 2.0  # epochs farther apart than this get no odometry factor (s)
+
+
 class Config(_Model):
     gnss: GnssConfig = Field(default_factory=GnssConfig)
     lidar: LidarConfig = Field(default_factory=LidarConfig)
+    odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     solver: SolverConfig = Field(default_factory=SolverConfig)
     gating: GatingConfig = Field(default_factory=GatingConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)
@@ -417,89 +440,3 @@ def load_config(path: str | Path | None = None, sets: list[str] | None = None) -
 def dump_config(cfg: Config) -> str:
     """The resolved configuration as YAML (written beside the results)."""
     return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
-
-
-def _yaml_comments(text: str) -> dict[str, str]:
-    """Inline comments of a commented YAML preset per dotted key (a comment-only line
-    indented under a key continues that key's comment)."""
-    out: dict[str, str] = {}
-    stack: list[tuple[int, str]] = []
-    last = ""
-    for line in text.splitlines():
-        body, _, comment = line.partition("#")
-        indent = len(line) - len(line.lstrip())
-        if not body.strip():
-            if comment.strip() and last and indent > 0:
-                out[last] = (out.get(last, "") + " " + comment.strip()).strip()
-            continue
-        key = body.split(":", 1)[0].strip()
-        while stack and stack[-1][0] >= indent:
-            stack.pop()
-        stack.append((indent, key))
-        last = ".".join(k for _, k in stack)
-        if comment.strip():
-            out[last] = comment.strip()
-    return out
-
-
-def config_reference() -> str:
-    """docs/configuration.md: every key of the config models with its type, default and
-    the comment of the packaged default.yaml (regenerate: python tools/gen_config_docs.py)."""
-    comments = _yaml_comments(preset_path("default").read_text())
-    lines = [
-        "# Configuration reference",
-        "",
-        "Generated from the config models (`fgnss/config.py`) and the comments of",
-        "`configs/default.yaml` by `python tools/gen_config_docs.py`; a test keeps it current.",
-        "Override any key with `--set key=value` (YAML value) or a YAML file (`--config`).",
-        "",
-    ]
-
-    def code_comments(model: type[BaseModel]) -> dict[str, str]:
-        import inspect
-        import re
-
-        out: dict[str, str] = {}
-        cur = ""
-        for line in inspect.getsource(model).splitlines():
-            m = re.match(r"    (\w+):", line)  # a field (its comment may end a wrapped line)
-            if m:
-                cur = m.group(1)
-            code_part, hash_, comment = line.partition("#")
-            if hash_ and cur and code_part.strip() and cur not in out:
-                out[cur] = comment.strip()
-        return out
-
-    def walk(model: type[BaseModel], prefix: str) -> None:
-        code = code_comments(model)
-        rows: list[str] = []
-        subs: list[tuple[str, type[BaseModel]]] = []
-        defaults = model().model_dump(mode="json")
-        for name, f in model.model_fields.items():
-            key = f"{prefix}{name}"
-            ann = f.annotation
-            if isinstance(ann, type) and issubclass(ann, BaseModel):
-                subs.append((key, ann))
-                continue
-            default = defaults[name]
-            typ = ann.__name__ if isinstance(ann, type) else str(ann)
-            typ = typ.replace("typing.", "").replace("Literal", "one of ")
-            typ = typ.replace("|", "\\|")
-            dflt = (
-                yaml.safe_dump(default, default_flow_style=True, width=10**6)
-                .strip()
-                .removesuffix("...")
-            )
-            desc = (comments.get(key) or code.get(name, "")).replace("|", "\\|")
-            rows.append(f"| `{key}` | {typ} | `{dflt.strip()}` | {desc} |")
-        if rows:
-            lines.extend([f"## `{prefix.rstrip('.')}`", ""])
-            doc = (model.__doc__ or "").strip().split("\n\n")[0].replace("\n", " ")
-            if doc and not doc.startswith("!!"):
-                lines.extend([doc, ""])
-            lines.extend(["| key | type | default | meaning |", "|---|---|---|---|", *rows, ""])
-        for key, sub in subs:
-            walk(sub, key + ".")
-
-    walk(Config, "")
-    return "\n".join(lines)

@@ -88,46 +88,50 @@ def write_satellites_csv(path: Path, batch: EpochBatch, results: dict[str, Metho
         "reason",
     ]
     head += [f"used_{m}" for m in names] + [f"residual_{m}_m" for m in names]
+    az, el = ref.sol.az_deg[e_idx, s_idx], ref.sol.el_deg[e_idx, s_idx]
+    gate = next((r.gate for r in results.values() if r.gate is not None), None)
+    fde_any = np.zeros(batch.valid.shape, dtype=bool)
+    for r in results.values():
+        if r.sol.fde_excluded is not None:
+            fde_any |= r.sol.fde_excluded
+    reason = batch.reason[e_idx, s_idx].astype(object)
+    reason = np.where(reason == "", np.where(fde_any[e_idx, s_idx], "fde", "ok"), reason)
+    label = np.full(e_idx.size, "unknown", dtype=object)
+    if gate is not None:
+        g_label = gate.label[e_idx, s_idx]
+        g_reason = gate.reason[e_idx, s_idx].astype(object)
+        seen = g_label != "unknown"
+        label = np.where(seen, g_label.astype(object), label)
+        add = seen & (g_reason != "")
+        reason = np.where(add, np.where(reason == "ok", g_reason, reason + ";" + g_reason), reason)
+    cols = [
+        batch.week[e_idx].astype(np.int64).astype(str),
+        _fmt(batch.tow_s[e_idx], ".3f"),
+        batch.sys[e_idx, s_idx],
+        batch.prn[e_idx, s_idx].astype(np.int64).astype(str),
+        _fmt(az, ".2f"),
+        _fmt(el, ".2f"),
+        _fmt(batch.cn0_dbhz[e_idx, s_idx], ".1f"),
+        batch.code[e_idx, s_idx],
+        _fmt(batch.pr_m[e_idx, s_idx], ".3f"),
+        _fmt(ref.sol.residual_m[e_idx, s_idx], ".3f"),
+        label,
+        reason,
+    ]
+    cols += [np.where(results[m].sol.used[e_idx, s_idx], "1", "0") for m in names]
+    cols += [_fmt(results[m].sol.residual_m[e_idx, s_idx], ".3f") for m in names]
     with atomic_write(path) as f:
         f.write(",".join(head) + "\n")
-        az, el = ref.sol.az_deg, ref.sol.el_deg
-        gate = next((r.gate for r in results.values() if r.gate is not None), None)
-        fde_any = np.zeros(batch.valid.shape, dtype=bool)
-        for r in results.values():
-            if r.sol.fde_excluded is not None:
-                fde_any |= r.sol.fde_excluded
-        for e, s in zip(e_idx.tolist(), s_idx.tolist(), strict=True):
-            reason = batch.reason[e, s] or ("fde" if fde_any[e, s] else "ok")
-            label = "unknown"
-            if gate is not None and gate.label[e, s] != "unknown":
-                label = str(gate.label[e, s])
-                if gate.reason[e, s]:
-                    reason = (
-                        str(gate.reason[e, s])
-                        if reason == "ok"
-                        else f"{reason};{gate.reason[e, s]}"
-                    )
-            cols = [
-                str(int(batch.week[e])),
-                f"{batch.tow_s[e]:.3f}",
-                str(batch.sys[e, s]),
-                str(int(batch.prn[e, s])),
-                _fmt(az[e, s], ".2f"),
-                _fmt(el[e, s], ".2f"),
-                _fmt(batch.cn0_dbhz[e, s], ".1f"),
-                str(batch.code[e, s]),
-                _fmt(batch.pr_m[e, s], ".3f"),
-                _fmt(ref.sol.residual_m[e, s], ".3f"),
-                label,
-                reason,
-            ]
-            cols += ["1" if results[m].sol.used[e, s] else "0" for m in names]
-            cols += [_fmt(results[m].sol.residual_m[e, s], ".3f") for m in names]
-            f.write(",".join(cols) + "\n")
+        lists = [c if isinstance(c, list) else np.asarray(c).astype(str).tolist() for c in cols]
+        f.writelines(",".join(row) + "\n" for row in zip(*lists, strict=True))
 
 
-def _fmt(v: float, spec: str) -> str:
-    return "nan" if not np.isfinite(v) else format(float(v), spec)
+def _fmt(v: npt.ArrayLike, spec: str) -> list[str]:
+    """Numbers as text with `spec` (e.g. ".3f"); NaN and infinities as "nan" (a list
+    comprehension: 3x faster than numpy's char.mod)."""
+    a = np.asarray(v, dtype=np.float64)
+    pattern = f"%{spec}"
+    return [pattern % x for x in np.where(np.isfinite(a), a, np.nan).tolist()]
 
 
 def write_method(

@@ -20,7 +20,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("fgnss.gating", "fgnss.graph"),
     ("fgnss.io",),
     ("fgnss.lidar", "fgnss.gnss"),
-    ("fgnss.config", "fgnss.errors", "fgnss.status"),
+    ("fgnss.config", "fgnss.config_docs", "fgnss.errors", "fgnss.status"),
 ]
 
 

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 from fgnss.cli import app
 from fgnss.errors import InputError
 from fgnss.io.pcd import read_pcd
-from fgnss.io.rosbag import TYPESTORE, BagWriter, iter_messages, pointcloud2_to_array
+from fgnss.io.rosbag import BagWriter, iter_messages, pointcloud2_to_array, typestore
 from fgnss.sim.run import simulate
 from fgnss.sim.scenario import load_scenario
 
@@ -78,7 +78,7 @@ def _rewrite(src: Path, dst: Path, edit) -> None:  # type: ignore[no-untyped-def
     """Copy a bag message by message, `edit(k, topic, msg)` changing the k-th cloud."""
     w = BagWriter(dst)
     k = 0
-    with AnyReader([src], default_typestore=TYPESTORE) as r:
+    with AnyReader([src], default_typestore=typestore()) as r:
         for conn, t, raw in r.messages():
             msg = r.deserialize(raw, conn.msgtype)
             if conn.msgtype.endswith("PointCloud2"):
@@ -114,7 +114,7 @@ def test_a_bad_scan_is_a_status_and_the_drive_goes_on(drive: Path, tmp_path: Pat
 
 def test_damaged_records_are_skipped_and_counted(drive: Path, tmp_path: Path, caplog) -> None:  # type: ignore[no-untyped-def]
     src = drive / "drive.bag"
-    with AnyReader([src], default_typestore=TYPESTORE) as r:
+    with AnyReader([src], default_typestore=typestore()) as r:
         rd = r.readers[0]
         chunk = rd.chunks[rd.chunk_infos[2].pos]
         n_all = sum(1 for _ in r.messages())

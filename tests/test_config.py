@@ -57,7 +57,7 @@ def test_dump_round_trip(tmp_path: Path) -> None:
 def test_configuration_reference_is_current() -> None:
     """docs/configuration.md is what tools/gen_config_docs.py makes of the models, and every
     key has a meaning."""
-    from fgnss.config import config_reference
+    from fgnss.config_docs import config_reference
 
     doc = Path(__file__).resolve().parent.parent / "docs" / "configuration.md"
     text = config_reference()

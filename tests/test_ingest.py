@@ -16,7 +16,6 @@ from fgnss.gnss.time import NS_PER_S, from_week_tow, unix_to_gpst_ns
 from fgnss.io.pcd import pcd_stamp_ns, read_pcd
 from fgnss.io.rosbag import (
     NOVATEL_MSGDEFS,
-    TYPESTORE,
     BagWriter,
     iter_messages,
     pointcloud2_msg,
@@ -24,6 +23,7 @@ from fgnss.io.rosbag import (
     quat_to_rpy,
     register_msgdefs,
     rpy_to_quat,
+    typestore,
 )
 from fgnss.io.sources import read_yaw_csv
 from fgnss.io.truth import dms_to_deg, read_span_truth
@@ -128,7 +128,7 @@ def _check_read_back(path: Path, clouds: list[np.ndarray]) -> None:
 def test_ros1_bag_round_trip(tmp_path: Path, endian: str) -> None:
     path = tmp_path / "x.bag"
     w = BagWriter(path)
-    ts1 = TYPESTORE
+    ts1 = typestore()
     clouds = [_cloud(endian, seed=k) for k in range(3)]
     for k, c in enumerate(clouds):
         t = T0 + k * 100_000_000
@@ -173,7 +173,7 @@ def test_missing_topic_lists_the_bag_topics(tmp_path: Path) -> None:
 
 
 def test_navsatfix_and_novatel_inspvax_from_text(tmp_path: Path) -> None:
-    T = TYPESTORE.types
+    T = typestore().types
     path = tmp_path / "gt.bag"
     w = BagWriter(path)
     hdr = T["std_msgs/msg/Header"](

@@ -550,7 +550,67 @@ def bench_big_files(data: Path, repeat: int) -> dict[str, Any]:
     return out
 
 
+def _wall(cmd: list[str], repeat: int, env: dict[str, str] | None = None) -> float:
+    """Median wall time (s) of a command run `repeat` times (output discarded)."""
+    import subprocess
+
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bench_cli(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 14: end to end through the CLI on tst2019 GC (1760 epochs): `fgnss --help`, wls-ef
+    without and with the report, batch fgo and fgo-gnc; baselines in the same run: the
+    interpreter's start, `import numpy`, and RTKLIB's rnx2rtkp on the same files when
+    $RNX2RTKP names it (its figures are the issue's reference: rnx2rtkp 0.42 s)."""
+    import shutil
+    import tempfile
+
+    d = data / "tst2019"
+    obs = d / "COM3_190428_124409.obs"
+    navs = [d / "hksc1180.19n", d / "hksc1180.19b"]
+    if not obs.exists():
+        return {"skipped": f"{obs} not found"}
+    exe = [sys.executable, "-m", "fgnss.cli"]
+    fgnss_bin = Path(sys.executable).parent / "fgnss"
+    if fgnss_bin.exists():  # the installed entry point, as users run it
+        exe = [str(fgnss_bin)]
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        args = ["solve", "--obs", str(obs), "--nav", str(navs[0]), "--nav", str(navs[1])]
+        args += ["--set", "gnss.systems=[G,C]", "--out", str(Path(tmp) / "o"), "--force"]
+        out["python_start_s"] = _wall([sys.executable, "-c", "pass"], repeat)
+        out["import_numpy_s"] = _wall([sys.executable, "-c", "import numpy"], repeat)
+        out["help_s"] = _wall([*exe, "--help"], repeat)
+        no_report = ["--set", "output.report=false"]
+        out["wls_ef_s"] = _wall([*exe, *args, "--methods", "wls-ef", *no_report], repeat)
+        out["wls_ef_report_s"] = _wall([*exe, *args, "--methods", "wls-ef"], repeat)
+        rep = max(1, min(repeat, 2))
+        out["fgo_s"] = _wall([*exe, *args, "--methods", "fgo", *no_report], rep)
+        out["fgo_gnc_s"] = _wall([*exe, *args, "--methods", "fgo-gnc", *no_report], 1)
+        rtk = os.environ.get("RNX2RTKP") or shutil.which("rnx2rtkp")
+        if rtk:
+            cmd = [rtk, "-p", "0", "-sys", "G,C", "-o", str(Path(tmp) / "r.pos"), str(obs)]
+            out["rnx2rtkp_s"] = _wall([*cmd, *map(str, navs)], repeat)
+            out["wls_ef_vs_rnx2rtkp"] = out["wls_ef_s"] / out["rnx2rtkp_s"]
+        else:
+            out["rnx2rtkp_s"] = "not found (set RNX2RTKP=/path/to/rnx2rtkp)"
+    out["targets"] = {
+        "help_s": "<= 0.15",
+        "wls_ef_s": "<= 0.6",
+        "wls_ef_report_s": "<= 1.0",
+        "fgo_s": "<= 3",
+        "fgo_gnc_s": "<= 8",
+    }
+    return out
+
+
 SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
+    "cli": bench_cli,
     "big_files": bench_big_files,
     "gating": bench_gating,
     "detection": bench_detection,

@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from fgnss.config import config_reference
+from fgnss.config_docs import config_reference
 
 if __name__ == "__main__":
     out = Path(__file__).resolve().parent.parent / "docs" / "configuration.md"

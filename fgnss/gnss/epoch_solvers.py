@@ -34,6 +34,7 @@ from fgnss.gnss.model import (
     min_satellites,
     normal_equations,
     solve_normal,
+    spd_cond,
 )
 from fgnss.gnss.observables import EpochBatch
 from fgnss.gnss.weighting import ObsWeights
@@ -291,7 +292,7 @@ def finalize(
         n_mat, _, _ = normal_equations(ev, n_clk)
         cov = np.full((n_ep, 3, 3), np.nan)
         if np.any(good):
-            ok_c = np.linalg.cond(n_mat[good]) < 1e14
+            ok_c = spd_cond(n_mat[good]) < 1e14
             gi = np.flatnonzero(good)[ok_c]
             cov[gi] = np.linalg.inv(n_mat[gi])[:, :3, :3]
     else:

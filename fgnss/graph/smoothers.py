@@ -184,16 +184,7 @@ def solve_batch_graph(
         how = "graduated non-convexity (TLS)" if gnc else "Gauss-Newton / Levenberg-Marquardt"
         tqdm.write(f"{name}: optimising {len(rows)} epochs, {graph.size()} factors ({how})")
     if gnc:
-        lm = gtsam.LevenbergMarquardtParams()
-        lm.setLinearSolverType(LINEAR_SOLVER)
-        lm.setOrdering(chrono_ordering(keys))
-        params = gtsam.GncLMParams(lm)
-        params.setLossType(gtsam.GncLossType.TLS)
-        params.setAllowNonNoiseModelFactors(True)
-        params.setKnownInliers(inliers)
-        opt = gtsam.GncLMOptimizer(graph, values, params)
-        opt.setInlierCostThresholdsAtProbability(0.99)
-        result = opt.optimize()
+        result = _gnc(graph, values, keys, inliers)
     else:
         result = optimize(graph, values, cfg.graph.batch_rel_tol, chrono_ordering(keys))
     for k, e in rows.items():
@@ -202,6 +193,32 @@ def solve_batch_graph(
     if cfg.graph.covariance:
         _marginal_covariances(run, graph, result, builder, keys, rows)
     return run
+
+
+GNC_INNER_ITERATIONS = 1
+
+
+def _gnc(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list[int], inliers: list[int]
+) -> gtsam.Values:
+    """GTSAM's graduated non-convexity with the truncated-least-squares loss, the non-pseudo-
+    range factors known inliers. Each step of the continuation re-weights and then takes
+    GNC_INNER_ITERATIONS Gauss-Newton step(s) (QR, in time order) instead of solving to
+    convergence with Levenberg-Marquardt, and the continuation grows super-linearly: on
+    tst2019 that is 15.5 s instead of 50 s, at a lower error (3D MAE 15.5 m vs 19.2 m; two
+    inner steps give the same fixes within 2e-5 m)."""
+    gn = gtsam.GaussNewtonParams()
+    gn.setLinearSolverType(LINEAR_SOLVER)
+    gn.setOrdering(chrono_ordering(keys))
+    gn.setMaxIterations(GNC_INNER_ITERATIONS)
+    params = gtsam.GncGaussNewtonParams(gn)
+    params.setLossType(gtsam.GncLossType.TLS)
+    params.setScheduler(gtsam.GncScheduler.SuperLinear)
+    params.setAllowNonNoiseModelFactors(True)
+    params.setKnownInliers(inliers)
+    opt = gtsam.GncGaussNewtonOptimizer(graph, values, params)
+    opt.setInlierCostThresholdsAtProbability(0.99)
+    return opt.optimize()
 
 
 def _marginal_covariances(

@@ -17,12 +17,13 @@ from fgnss.gnss.frames import (
     quat_xyzw_to_rotation,
     rotation_to_quat_xyzw,
 )
-from fgnss.gnss.time import from_week_tow, gpst_to_utc_ns, ns_to_datetime
+from fgnss.gnss.time import from_week_tow, gpst_to_utc_ns
 from fgnss.io.results import atomic_write, printable
 
 FloatArray = npt.NDArray[np.float64]
 
 UNIX_MINUS_GPS_EPOCH_NS = 315_964_800 * 10**9  # 1980-01-06 - 1970-01-01
+GPS_EPOCH_UTC = np.datetime64("1980-01-06T00:00:00", "ns")
 KML_COLOURS = ("ff0000ff", "ff00ff00", "ffff0000", "ff00ffff", "ffff00ff", "ffffff00")
 
 
@@ -34,13 +35,24 @@ def _llh(x_ecef_m: FloatArray) -> FloatArray:
     return ecef_to_geodetic(np.where(np.isfinite(x_ecef_m), x_ecef_m, 0.0))
 
 
-def _lonlath(p: FloatArray) -> list[float]:
-    return [round(float(p[1]), 9), round(float(p[0]), 9), round(float(p[2]), 3)]
+def _lonlath(llh: FloatArray) -> list[list[float]]:
+    """[lon_deg, lat_deg, h_m] per row, rounded to 1e-9 deg and 1 mm (GeoJSON order)."""
+    out = np.stack([np.round(llh[:, 1], 9), np.round(llh[:, 0], 9), np.round(llh[:, 2], 3)], 1)
+    return [list(map(float, row)) for row in out.tolist()]
 
 
-def _utc_iso(week: int, tow_s: float) -> str:
-    t = int(from_week_tow(np.array([week]), np.array([tow_s]))[0])
-    return ns_to_datetime(gpst_to_utc_ns(t)).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+def _utc_iso(week: npt.ArrayLike, tow_s: npt.ArrayLike) -> list[str]:
+    """ISO 8601 UTC times (microseconds, `Z`) of GPS weeks and seconds of week."""
+    t = from_week_tow(week, tow_s)
+    if t.size == 0:
+        return []
+    lo, hi = int(t.min()), int(t.max())
+    if gpst_to_utc_ns(lo) - lo == gpst_to_utc_ns(hi) - hi:  # one leap second count
+        utc = t + (gpst_to_utc_ns(lo) - lo)
+    else:
+        utc = np.array([gpst_to_utc_ns(int(x)) for x in t], dtype=np.int64)
+    stamps = GPS_EPOCH_UTC + utc.astype("timedelta64[ns]")
+    return [f"{s}Z" for s in np.datetime_as_string(stamps, unit="us")]
 
 
 def write_kml(
@@ -56,7 +68,9 @@ def write_kml(
     good = _good(x_ecef_m)
     llh = _llh(x_ecef_m)
     wk, tw = np.asarray(week), np.asarray(tow_s)
-    coords = " ".join(f"{p[1]:.9f},{p[0]:.9f},{p[2]:.3f}" for p in llh[good])
+    points = [f"{p[1]:.9f},{p[0]:.9f},{p[2]:.3f}" for p in llh[good].tolist()]
+    coords = " ".join(points)
+    when = _utc_iso(wk[good], tw[good])
     nm = escape(printable(name))
     with atomic_write(path) as f:
         f.write('<?xml version="1.0" encoding="UTF-8"?>\n')
@@ -76,13 +90,11 @@ def write_kml(
                 f"<coordinates>{coords}</coordinates></LineString></Placemark>\n"
             )
         f.write(f"<Folder><name>{nm} fixes</name>\n")
-        for i in np.flatnonzero(good):
-            p = llh[i]
+        for tow, t_utc, xyz in zip(tw[good].tolist(), when, points, strict=True):
             f.write(
                 # OGC KML 2.2 order: name, TimeStamp, styleUrl, geometry
-                f"<Placemark><name>{tw[i]:.1f}</name><TimeStamp><when>"
-                f"{_utc_iso(int(wk[i]), float(tw[i]))}</when></TimeStamp><styleUrl>#fix</styleUrl>"
-                f"<Point><coordinates>{p[1]:.9f},{p[0]:.9f},{p[2]:.3f}</coordinates></Point>"
+                f"<Placemark><name>{tow:.1f}</name><TimeStamp><when>{t_utc}</when></TimeStamp>"
+                f"<styleUrl>#fix</styleUrl><Point><coordinates>{xyz}</coordinates></Point>"
                 "</Placemark>\n"
             )
         f.write("</Folder></Document></kml>\n")
@@ -104,37 +116,35 @@ def write_geojson(
     llh = _llh(x_ecef_m)
     wk, tw, st, ns = (np.asarray(a) for a in (week, tow_s, status, n_sats))
     feats: list[dict[str, object]] = []
+    coords = _lonlath(llh[good])
     if good.sum() >= 2:  # RFC 7946: a LineString has two or more positions
         feats.append(
             {
                 "type": "Feature",
                 "properties": {"name": name, "kind": "track"},
-                "geometry": {"type": "LineString", "coordinates": [_lonlath(p) for p in llh[good]]},
+                "geometry": {"type": "LineString", "coordinates": coords},
             }
         )
-    for i in np.flatnonzero(good):
+    idx = np.flatnonzero(good)
+    err = None if error_3d_m is None else np.round(np.asarray(error_3d_m, float)[idx], 3)
+    rows = zip(
+        wk[idx].tolist(), np.round(tw[idx].astype(float), 3).tolist(), st[idx].astype(str).tolist(),
+        ns[idx].tolist(), coords, strict=True,
+    )  # fmt: skip
+    for j, (week_j, tow_j, st_j, ns_j, xyz) in enumerate(rows):
         props: dict[str, object] = {
-            "gps_week": int(wk[i]),
-            "tow_s": round(float(tw[i]), 3),
-            "status": str(st[i]),
-            "n_sats": int(ns[i]),
+            "gps_week": int(week_j),
+            "tow_s": tow_j,
+            "status": st_j,
+            "n_sats": int(ns_j),
         }
-        if error_3d_m is not None and np.isfinite(error_3d_m[i]):
-            props["error_3d_m"] = round(float(error_3d_m[i]), 3)
-        p = llh[i]
-        feats.append(
-            {
-                "type": "Feature",
-                "properties": props,
-                "geometry": {
-                    "type": "Point",
-                    "coordinates": _lonlath(p),
-                },
-            }
-        )
+        if err is not None and np.isfinite(err[j]):
+            props["error_3d_m"] = float(err[j])
+        point = {"type": "Point", "coordinates": xyz}
+        feats.append({"type": "Feature", "properties": props, "geometry": point})
+    text = json.dumps({"type": "FeatureCollection", "name": name, "features": feats})
     with atomic_write(path) as f:
-        json.dump({"type": "FeatureCollection", "name": name, "features": feats}, f)
-        f.write("\n")
+        f.write(text + "\n")
 
 
 def write_tum(

@@ -7,6 +7,7 @@ over points.
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -15,9 +16,6 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from rosbags.highlevel import AnyReader
-from rosbags.rosbag1 import Writer as Ros1Writer
-from rosbags.typesys import Stores, get_typestore
 
 from fgnss.errors import InputError
 
@@ -33,24 +31,35 @@ CLOUD_DTYPE = np.dtype(
     [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2")]
 )
 
-TYPESTORE = get_typestore(Stores.ROS1_NOETIC)
+
+@functools.cache
+def typestore() -> Any:
+    """The ROS1 Noetic message types (rosbags), built on first use: 0.1 s, which an
+    epoch-only run should not pay."""
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    register_msgdefs(NOVATEL_MSGDEFS, store)
+    return store
+
+
 CLOUD_TYPES = ("sensor_msgs/msg/PointCloud2",)
 ATTITUDE_TYPES = ("sensor_msgs/msg/Imu", "nav_msgs/msg/Odometry")
 
 
 def _stamp(t_ns: int) -> Any:
-    return TYPESTORE.types["builtin_interfaces/msg/Time"](
+    return typestore().types["builtin_interfaces/msg/Time"](
         sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000
     )
 
 
 def _header(t_ns: int, frame: str, seq: int) -> Any:
-    return TYPESTORE.types["std_msgs/msg/Header"](seq=seq, stamp=_stamp(t_ns), frame_id=frame)
+    return typestore().types["std_msgs/msg/Header"](seq=seq, stamp=_stamp(t_ns), frame_id=frame)
 
 
 def pointcloud2_msg(points: npt.NDArray[np.void], t_ns: int, frame: str, seq: int = 0) -> Any:
     """A PointCloud2 message of a structured array (its dtype defines fields and layout)."""
-    pf = TYPESTORE.types["sensor_msgs/msg/PointField"]
+    pf = typestore().types["sensor_msgs/msg/PointField"]
     dt = points.dtype
     assert dt.fields is not None
     fields = []
@@ -60,7 +69,7 @@ def pointcloud2_msg(points: npt.NDArray[np.void], t_ns: int, frame: str, seq: in
         big = big or fdt.byteorder == ">"
         fields.append(pf(name=name, offset=off, datatype=_NP_TO_PF[fdt.str[1:]], count=1))
     data = np.frombuffer(np.ascontiguousarray(points).tobytes(), dtype=np.uint8)
-    return TYPESTORE.types["sensor_msgs/msg/PointCloud2"](
+    return typestore().types["sensor_msgs/msg/PointCloud2"](
         header=_header(t_ns, frame, seq),
         height=1,
         width=int(points.shape[0]),
@@ -133,7 +142,7 @@ def pointcloud2_to_array(msg: Any, fields: tuple[str, ...] = CLOUD_FIELDS) -> np
 def imu_msg(
     t_ns: int, quat_xyzw: FloatArray, gyro: FloatArray, acc: FloatArray, frame: str, seq: int
 ) -> Any:
-    t = TYPESTORE.types
+    t = typestore().types
     q = t["geometry_msgs/msg/Quaternion"](
         x=float(quat_xyzw[0]), y=float(quat_xyzw[1]), z=float(quat_xyzw[2]), w=float(quat_xyzw[3])
     )
@@ -156,6 +165,8 @@ class BagWriter:
     def __init__(self, path: Path) -> None:
         if path.exists():
             path.unlink()
+        from rosbags.rosbag1 import Writer as Ros1Writer
+
         self.w = Ros1Writer(path)
         self.w.open()
         self.conns: dict[str, Any] = {}
@@ -163,9 +174,9 @@ class BagWriter:
 
     def write(self, topic: str, msgtype: str, t_ns: int, msg: Any) -> None:
         if topic not in self.conns:
-            self.conns[topic] = self.w.add_connection(topic, msgtype, typestore=TYPESTORE)
+            self.conns[topic] = self.w.add_connection(topic, msgtype, typestore=typestore())
             self.seq[topic] = 0
-        self.w.write(self.conns[topic], t_ns, TYPESTORE.serialize_ros1(msg, msgtype))
+        self.w.write(self.conns[topic], t_ns, typestore().serialize_ros1(msg, msgtype))
         self.seq[topic] += 1
 
     def close(self) -> None:
@@ -182,7 +193,9 @@ class BagMessage:
 def bag_topics(path: Path) -> dict[str, str]:
     """Topic -> message type of a bag."""
     try:
-        with AnyReader([path], default_typestore=TYPESTORE) as r:
+        from rosbags.highlevel import AnyReader
+
+        with AnyReader([path], default_typestore=typestore()) as r:
             return {c.topic: c.msgtype for c in r.connections}
     except Exception as err:  # rosbags raises several unrelated types for bad files
         raise InputError(path, f"cannot open bag: {err}") from err
@@ -194,7 +207,9 @@ def iter_messages(path: str | Path, topics: list[str]) -> Iterator[BagMessage]:
     if not p.exists():
         raise InputError(p, "bag not found")
     try:
-        reader = AnyReader([p], default_typestore=TYPESTORE)
+        from rosbags.highlevel import AnyReader
+
+        reader = AnyReader([p], default_typestore=typestore())
         reader.open()
     except Exception as err:  # rosbags raises several unrelated types for bad files
         raise InputError(p, f"cannot open bag: {err}") from err
@@ -335,17 +350,14 @@ uint16 seconds_since_update
 }
 
 
-def register_msgdefs(defs: dict[str, str], typestore: Any = TYPESTORE) -> None:
+def register_msgdefs(defs: dict[str, str], store: Any = None) -> None:
     """Register message types from their .msg text (e.g. NovAtel INSPVAX) in a typestore."""
     from rosbags.typesys import get_types_from_msg
 
     types: dict[str, Any] = {}
     for name, text in defs.items():
         types.update(get_types_from_msg(text, name))
-    typestore.register(types)
-
-
-register_msgdefs(NOVATEL_MSGDEFS)
+    (typestore() if store is None else store).register(types)
 
 
 def message_time_ns(msg: Any) -> int:

@@ -133,6 +133,43 @@ def ground_heights(xyz: FloatArray, cfg: LidarConfig) -> FloatArray:
     return np.where(np.isfinite(g), g, xyz[:, 2])
 
 
+def grid_clusters(xy: FloatArray, cell_m: float) -> tuple[npt.NDArray[np.intp], int]:
+    """Euclidean clusters of points by grid connectivity (8-neighbour cells of `cell_m`):
+    a label per point (1..n) and n."""
+    ij = np.floor(xy / cell_m).astype(np.int64)
+    ij -= ij.min(axis=0)
+    grid = np.zeros(tuple(ij.max(axis=0) + 1), dtype=bool)
+    grid[ij[:, 0], ij[:, 1]] = True
+    lab, n_lab = ndimage.label(grid, structure=np.ones((3, 3), dtype=bool))
+    return np.asarray(lab[ij[:, 0], ij[:, 1]]), int(n_lab)
+
+
+def movable_mask(
+    xyz: FloatArray, cfg: LidarConfig, max_size_m: float, max_top_m: float
+) -> npt.NDArray[np.bool_]:
+    """Points of things that may move (N,): clusters of the points between the ground and
+    `lidar.max_height_m` whose footprint fits within `max_size_m` and whose top stays below
+    `max_top_m` above the ground (vehicles, people). The ground, buildings, poles and trees
+    (taller, or longer) stay: the static scene odometry and maps are made of."""
+    out = np.zeros(len(xyz), dtype=bool)
+    if len(xyz) == 0:
+        return out
+    hag = xyz[:, 2] - ground_heights(xyz, cfg)
+    band = np.flatnonzero((hag >= cfg.ground_height_m) & (hag < cfg.max_height_m))
+    if band.size == 0:
+        return out
+    lab, n = grid_clusters(xyz[band, :2], cfg.cluster_cell_m)
+    lo = np.full((n + 1, 2), np.inf)
+    hi = np.full((n + 1, 2), -np.inf)
+    np.minimum.at(lo, lab, xyz[band, :2])
+    np.maximum.at(hi, lab, xyz[band, :2])
+    top = np.full(n + 1, -np.inf)
+    np.maximum.at(top, lab, hag[band])
+    small = (np.hypot(*(hi - lo).T) <= max_size_m) & (top < max_top_m)
+    out[band] = small[lab]
+    return out
+
+
 def _fit_rect(xy: FloatArray, max_points: int = 150) -> tuple[float, float, float, float, float]:
     """(yaw, u0, u1, v0, v1) of the rectangle whose edges the points hug best.
 
@@ -171,13 +208,7 @@ def detect(points: npt.NDArray[Any], cfg: LidarConfig) -> ScanResult:
     obj, obj_g = xyz[keep], gz[keep]
     if obj.shape[0] == 0:
         return ScanResult([], n_in, int(is_ground.sum()), 0, warn)
-    c = cfg.cluster_cell_m
-    ij = np.floor(obj[:, :2] / c).astype(np.int64)
-    ij -= ij.min(axis=0)
-    grid = np.zeros(tuple(ij.max(axis=0) + 1), dtype=bool)
-    grid[ij[:, 0], ij[:, 1]] = True
-    lab, n_lab = ndimage.label(grid, structure=np.ones((3, 3), dtype=bool))
-    pl = lab[ij[:, 0], ij[:, 1]]
+    pl, n_lab = grid_clusters(obj[:, :2], cfg.cluster_cell_m)
     counts = np.bincount(pl, minlength=n_lab + 1)
     order = np.argsort(pl, kind="stable")
     bounds = np.concatenate([[0], np.cumsum(counts)])

@@ -1,0 +1,287 @@
+"""LiDAR odometry (no I/O): each scan registered against a local voxel map with KISS-ICP
+(point-to-point ICP with an adaptive threshold, Vizzo et al. 2023), seeded with a predicted
+motion, judged by a quality test; the scan poses chained and read at the GNSS epochs.
+
+Seeds come from the caller (the GNSS Doppler velocity and the INS attitude change, so that
+1 Hz scans 10 m apart still register); without one the last relative motion is repeated, as
+KISS-ICP does. Scans with a per-point time field are deskewed with the seed. A registration
+is rejected (its seed stands in for it and the map is not updated) when fewer than
+`odometry.min_fitness` of its points lie next to the map after alignment (`poor_fit`) or when
+it lands farther from the seed than `odometry.max_deviation_*` (`far_from_prediction`).
+
+Frames: `lidar_T_*` are LiDAR-frame poses, `body_T_lidar` the extrinsics; relative poses are
+`inv(T_prev) @ T_cur` (4x4, the current frame seen from the previous one).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from fgnss.config import LidarConfig, OdometryConfig
+from fgnss.gnss.frames import rot_rpy
+from fgnss.lidar.detect import movable_mask
+
+FloatArray = npt.NDArray[np.float64]
+
+OK, FIRST, FEW_POINTS, POOR_FIT, FAR = (
+    "ok",
+    "first_scan",
+    "few_points",
+    "poor_fit",
+    "far_from_prediction",
+)
+TIME_FIELDS = ("time", "t", "timestamp", "offset_time")  # per-point times (Velodyne, Ouster)
+
+
+def pose_matrix(rot: FloatArray, t: FloatArray) -> FloatArray:
+    out = np.eye(4)
+    out[:3, :3] = rot
+    out[:3, 3] = t
+    return out
+
+
+def body_T_lidar(
+    xyz_m: tuple[float, float, float], rpy_deg: tuple[float, float, float]
+) -> FloatArray:
+    """The LiDAR's pose in the body frame from `extrinsics.lidar_xyz_m` / `lidar_rpy_deg`."""
+    return pose_matrix(rot_rpy(*np.radians(rpy_deg)), np.asarray(xyz_m, dtype=np.float64))
+
+
+def rotation_angle_deg(rot: FloatArray) -> float:
+    """The angle (deg) of a rotation matrix."""
+    c = (np.trace(rot[:3, :3]) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def rpy_of(rot: FloatArray) -> FloatArray:
+    """Roll, pitch, yaw (rad, ZYX) of a rotation matrix."""
+    r = rot[:3, :3]
+    return np.array(
+        [
+            np.arctan2(r[2, 1], r[2, 2]),
+            -np.arcsin(np.clip(r[2, 0], -1.0, 1.0)),
+            np.arctan2(r[1, 0], r[0, 0]),
+        ]
+    )
+
+
+@dataclass
+class ScanResult:
+    """One scan's registration: its pose in the odometry frame (the first scan's LiDAR
+    frame), the relative motion from the last scan, and how good it was."""
+
+    t_ns: int
+    pose: FloatArray  # 4x4 odom <- lidar
+    rel: FloatArray  # 4x4 last scan <- this scan
+    status: str
+    fitness: float  # share of the scan's points next to the map after alignment (NaN: none)
+    n_points: int
+    seconds: float
+
+
+def scan_xyz(
+    points: npt.NDArray[Any], odo: OdometryConfig, lidar: LidarConfig
+) -> tuple[FloatArray, FloatArray | None]:
+    """The points odometry registers (N, 3): finite, outside the ego-vehicle box, without
+    the movable objects (`movable_mask`: moving buses bias ICP towards their own motion), and
+    their times within the scan normalised to [0, 1] when the cloud has a time field."""
+    names = points.dtype.names or ()
+    xyz = np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float64)
+    keep = np.all(np.isfinite(xyz), axis=1)
+    x0, x1, y0, y1 = lidar.ego_box_m
+    keep &= ~((xyz[:, 0] > x0) & (xyz[:, 0] < x1) & (xyz[:, 1] > y0) & (xyz[:, 1] < y1))
+    if odo.movable_top_m > 0:
+        idx = np.flatnonzero(keep)
+        keep[idx[movable_mask(xyz[idx], lidar, odo.movable_size_m, odo.movable_top_m)]] = False
+    t = None
+    field = next((f for f in TIME_FIELDS if f in names), None)
+    if field is not None:
+        tt = np.asarray(points[field], dtype=np.float64)[keep]
+        span = float(np.nanmax(tt) - np.nanmin(tt)) if tt.size else 0.0
+        if span > 0 and np.all(np.isfinite(tt)):
+            t = (tt - tt.min()) / span
+    return xyz[keep], t
+
+
+class ScanOdometry:
+    """KISS-ICP's components (its C++ registration, voxel map, adaptive threshold and
+    deskewing) driven scan by scan with our seeds and quality test."""
+
+    def __init__(self, cfg: OdometryConfig) -> None:
+        from kiss_icp.pybind import kiss_icp_pybind as kp
+
+        self.kp = kp
+        self.cfg = cfg
+        self.map = kp._VoxelHashMap(
+            voxel_size=cfg.voxel_m,
+            max_distance=cfg.max_range_m,
+            max_points_per_voxel=cfg.max_points_per_voxel,
+        )
+        self.reg = kp._Registration(
+            max_num_iterations=cfg.max_iterations, convergence_criterion=1e-4, max_num_threads=1
+        )
+        self.threshold = kp._AdaptiveThreshold(
+            initial_threshold=cfg.initial_threshold_m, min_motion_th=0.1, max_range=cfg.max_range_m
+        )
+        self.pre = {
+            d: kp._Preprocessor(cfg.max_range_m, cfg.min_range_m, d, 1) for d in (False, True)
+        }
+        self.pose = np.eye(4)
+        self.last_delta = np.eye(4)
+        self.started = False
+
+    def _voxels(self, xyz: FloatArray) -> npt.NDArray[np.int64]:
+        """One integer key per point's map voxel."""
+        v = np.floor(xyz / self.cfg.voxel_m).astype(np.int64)
+        return (v[:, 0] * 73856093) ^ (v[:, 1] * 19349663) ^ (v[:, 2] * 83492791)
+
+    def _fitness(self, source: FloatArray, pose: FloatArray) -> float:
+        """Share of the aligned source points whose voxel (or a face neighbour's) holds map
+        points: a cheap stand-in for the inlier ratio of the final correspondences."""
+        cloud = np.asarray(self.map._point_cloud())
+        if not len(cloud) or not len(source):
+            return float("nan")
+        occupied = np.unique(self._voxels(cloud))
+        pts = source @ pose[:3, :3].T + pose[:3, 3]
+        hit = np.zeros(len(pts), bool)
+        step = self.cfg.voxel_m
+        for d in (np.zeros(3), *np.vstack([np.eye(3), -np.eye(3)]) * 0.5 * step):
+            hit |= np.isin(self._voxels(pts + d), occupied)
+        return float(hit.mean())
+
+    def step(
+        self,
+        points_xyz: FloatArray,
+        t_ns: int,
+        point_times: FloatArray | None = None,
+        seed: FloatArray | None = None,
+    ) -> ScanResult:
+        """Register one scan ((N, 3) in the LiDAR frame); `seed` is the predicted motion from
+        the last scan (4x4, last <- this)."""
+        t0 = time.perf_counter()
+        kp, cfg = self.kp, self.cfg
+        motion = self.last_delta if seed is None else seed
+        deskew = point_times is not None
+        frame = np.asarray(
+            self.pre[deskew]._preprocess(
+                kp._Vector3dVector(points_xyz),
+                np.zeros(len(points_xyz)) if point_times is None else point_times,
+                motion,
+            )
+        )
+        if len(frame) < cfg.min_points:
+            self.pose = self.pose @ motion
+            return ScanResult(t_ns, self.pose.copy(), motion.copy(), FEW_POINTS, np.nan,
+                              len(frame), time.perf_counter() - t0)  # fmt: skip
+        down = np.asarray(kp._voxel_down_sample(kp._Vector3dVector(frame), cfg.voxel_m * 0.5))
+        source = np.asarray(kp._voxel_down_sample(kp._Vector3dVector(down), cfg.voxel_m * 1.5))
+        if not self.started:
+            self.map._update(kp._Vector3dVector(down), self.pose)
+            self.started = True
+            return ScanResult(t_ns, self.pose.copy(), np.eye(4), FIRST, np.nan, len(frame),
+                              time.perf_counter() - t0)  # fmt: skip
+        sigma = self.threshold._compute_threshold()
+        guess = self.pose @ motion
+        new = np.asarray(
+            self.reg._align_points_to_map(
+                points=kp._Vector3dVector(source),
+                voxel_map=self.map,
+                initial_guess=guess,
+                max_correspondance_distance=3.0 * sigma,
+                kernel=sigma / 3.0,
+            )
+        )
+        rel = np.linalg.inv(self.pose) @ new
+        fitness = self._fitness(source, new)
+        status = OK
+        if not fitness >= cfg.min_fitness:
+            status = POOR_FIT
+        elif seed is not None:
+            dev = np.linalg.inv(seed) @ rel
+            dist = float(np.linalg.norm(seed[:3, 3]))
+            too_far = (
+                np.linalg.norm(dev[:3, 3]) > cfg.max_deviation_m + cfg.max_deviation_frac * dist
+            )
+            if too_far or rotation_angle_deg(dev) > cfg.max_deviation_deg:
+                status = FAR
+        if status != OK:  # the prediction stands in; the map keeps what it knew
+            rel = motion
+            new = self.pose @ motion
+        else:
+            self.threshold._update_model_deviation(np.linalg.inv(guess) @ new)
+            self.map._update(kp._Vector3dVector(down), new)
+            self.last_delta = rel
+        self.pose = new
+        return ScanResult(t_ns, new.copy(), rel.copy(), status, fitness, len(frame),
+                          time.perf_counter() - t0)  # fmt: skip
+
+
+@dataclass
+class OdometryEpoch:
+    """The odometry between two consecutive GNSS epochs, in the body frame."""
+
+    rel: FloatArray  # 4x4 body(previous epoch) <- body(this epoch)
+    status: str  # ok, or the worst status among the scans between them
+    fitness: float  # the lowest fitness among those scans
+    n_scans: int
+
+
+def interpolate_pose(t_ns: npt.NDArray[np.int64], poses: FloatArray, t: int) -> FloatArray | None:
+    """The pose (4x4) at time `t` from a time-ordered chain (linear in translation, the
+    relative rotation scaled by its angle), None outside the chain."""
+    if len(t_ns) == 0 or t < t_ns[0] or t > t_ns[-1]:
+        return None
+    j = int(np.searchsorted(t_ns, t, side="right")) - 1
+    if j >= len(t_ns) - 1 or t_ns[j] == t:
+        return np.asarray(poses[j]).copy()
+    a = (t - t_ns[j]) / (t_ns[j + 1] - t_ns[j])
+    p0, p1 = poses[j], poses[j + 1]
+    d = np.linalg.inv(p0) @ p1
+    from scipy.spatial.transform import Rotation
+
+    rv = Rotation.from_matrix(d[:3, :3]).as_rotvec() * a
+    step = pose_matrix(Rotation.from_rotvec(rv).as_matrix(), d[:3, 3] * a)
+    return np.asarray(p0 @ step)
+
+
+def epoch_odometry(
+    epoch_t_ns: npt.NDArray[np.int64],
+    scans: list[ScanResult],
+    body_t_lidar: FloatArray,
+    max_chain_s: float,
+) -> list[OdometryEpoch | None]:
+    """Per GNSS epoch the body-frame motion since the previous epoch, read off the scan
+    chain at the epochs' times; None at the first epoch, outside the chain, across gaps
+    longer than `max_chain_s`, or where a scan between them was not registered."""
+    t_scan = np.array([s.t_ns for s in scans], dtype=np.int64)
+    poses = np.array([s.pose for s in scans]) if scans else np.zeros((0, 4, 4))
+    lidar_t_body = np.linalg.inv(body_t_lidar)
+    out: list[OdometryEpoch | None] = [None] * len(epoch_t_ns)
+    prev: FloatArray | None = None
+    for k, t in enumerate(epoch_t_ns.tolist()):
+        cur = interpolate_pose(t_scan, poses, t)
+        if cur is not None:
+            cur = cur @ lidar_t_body  # odom <- body
+        if k > 0 and cur is not None and prev is not None:
+            t0 = int(epoch_t_ns[k - 1])
+            if (t - t0) * 1e-9 <= max_chain_s:
+                # the scans whose registrations the motion t0 -> t rests on: those after
+                # the one at or before t0, up to the first at or after t
+                lo = int(np.searchsorted(t_scan, t0, side="right"))
+                hi = int(np.searchsorted(t_scan, t, side="left"))
+                idx = np.arange(lo, min(hi, len(scans) - 1) + 1)
+                bad = [scans[i].status for i in idx if scans[i].status not in (OK, FIRST)]
+                fit = [scans[i].fitness for i in idx if np.isfinite(scans[i].fitness)]
+                out[k] = OdometryEpoch(
+                    np.linalg.inv(prev) @ cur,
+                    bad[0] if bad else OK,
+                    float(min(fit)) if fit else float("nan"),
+                    len(idx),
+                )
+        prev = cur
+    return out
