@@ -200,6 +200,7 @@ class GraphConfig(_Model):
     attitude_sigma_deg: tuple[Pos, Pos, Pos] = (2.0, 2.0, 0.5)  # roll, pitch, yaw prior
     nonholonomic: bool = True  # with a yaw: the lateral velocity is ~0
     heading_lateral_mps: Pos = 0.3  # its sigma: lateral velocity in the yaw's frame (m/s)
+    lidar_odometry: bool = False  # LiDAR drives: KISS-ICP relative-pose factors (odometry.*)
     stationary_detection: bool = True  # dynamic drives: zero velocity where the car stands
     stationary_speed_mps: NonNeg = 0.2  # Doppler speed below this ...
     stationary_min_s: NonNeg = 3.0  # ... for at least this long is a stop
@@ -245,6 +246,8 @@ class OdometryConfig(_Model):
     max_deviation_m: NonNeg = 1.5  # a registration this far from the predicted motion ...
     max_deviation_frac: NonNeg = 0.3  # ... plus this share of the predicted distance ...
     max_deviation_deg: NonNeg = 3.0  # ... or turned this much more is rejected
+    max_doppler_gap_m: NonNeg = 0.3  # an epoch's odometry this far from the Doppler motion ...
+    max_doppler_gap_frac: NonNeg = 0.05  # ... plus this share of it gets no factor
     sigma_m: Pos = 0.05  # relative-pose factor: translation sigma per epoch (m) ...
     sigma_frac: NonNeg = 0.01  # ... plus this share of the distance travelled
     sigma_deg: Pos = 0.1  # rotation sigma per epoch (deg)

@@ -18,6 +18,8 @@ from fgnss.methods import MethodResult
 
 if TYPE_CHECKING:  # annotations only (the gate and the drives are imported where used)
     from fgnss.gating.gate import EpochObstacles
+    from fgnss.gnss.epoch_solvers import EpochSolutions
+    from fgnss.graph.factors import RelativePose
     from fgnss.sources.drive import DriveSource
 
 log = logging.getLogger(__name__)
@@ -105,6 +107,57 @@ def write_frames_and_detections(
             f"scan at GPS {best[3]}: {best[0]} vehicles",
         )
     return stats.with_scan / max(stats.epochs, 1), per_epoch
+
+
+ODOMETRY_COLUMNS = (
+    "gps_week", "tow_s", "dx_m", "dy_m", "dz_m", "droll_deg", "dpitch_deg", "dyaw_deg",
+    "quality", "n_scans", "status",
+)  # fmt: skip
+
+
+def write_odometry(
+    out: Path,
+    batch: EpochBatch,
+    drive: DriveSource,
+    ref: EpochSolutions,
+    cfg: Config,
+    progress: bool = False,
+) -> list[RelativePose | None] | None:
+    """odometry.csv: per GNSS epoch the LiDAR odometry since the previous epoch in the body
+    frame of the previous one (dx, dy, dz, droll, dpitch, dyaw), its quality (the lowest
+    share of scan points next to the map among the scans it rests on), how many scans and
+    its status (`ok`, `no_odometry` at the first epoch or without scans, else the first
+    rejection: `poor_fit`, `far_from_prediction`, `few_points`, `disagrees_with_doppler`);
+    returns the graph's
+    relative-pose inputs (None without scans)."""
+    from fgnss.lidar.odometry import rpy_of
+    from fgnss.sources.odometry import drive_odometry
+
+    if progress:
+        from tqdm import tqdm
+
+        tqdm.write(f"{drive.name}: LiDAR odometry over every scan")
+    odo = drive_odometry(drive, batch, ref, cfg)
+    if odo is None:
+        log.warning("graph.lidar_odometry: no LiDAR scan could be read; solved without odometry")
+        return None
+    with atomic_write(out / "odometry.csv") as f:
+        f.write(",".join(ODOMETRY_COLUMNS) + "\n")
+        for e, o in enumerate(odo.epochs):
+            week, tow = int(batch.week[e]), float(batch.tow_s[e])
+            if o is None:
+                f.write(f"{week},{tow:.3f}," + "nan," * 7 + "0,no_odometry\n")
+                continue
+            t, rpy = o.rel[:3, 3], np.degrees(rpy_of(o.rel))
+            f.write(
+                f"{week},{tow:.3f},{t[0]:.4f},{t[1]:.4f},{t[2]:.4f},{rpy[0]:.4f},{rpy[1]:.4f},"
+                f"{rpy[2]:.4f},{o.fitness:.3f},{o.n_scans},{o.status}\n"
+            )
+    n_bad = sum(1 for o in odo.epochs if o is not None and o.status != "ok")
+    if n_bad:
+        log.warning("LiDAR odometry rejected at %d of %d epochs (odometry.csv)", n_bad,
+                    len(odo.epochs))  # fmt: skip
+    return odo.factors(cfg)
 
 
 def spread_epochs(count: npt.NDArray[np.int64], n: int) -> npt.NDArray[np.intp]:

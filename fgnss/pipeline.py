@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from fgnss.config import Config, dump_config
-from fgnss.drive_outputs import plot_gated_skyplots, write_frames_and_detections
+from fgnss.drive_outputs import plot_gated_skyplots, write_frames_and_detections, write_odometry
 from fgnss.errors import ConfigError, FgnssError
 from fgnss.gnss.epoch_solvers import EpochSolutions, solve_epochs
 from fgnss.gnss.frames import ecef_to_geodetic
@@ -56,6 +56,7 @@ from fgnss.outputs import (
 if TYPE_CHECKING:  # imported where used: gtsam, rosbags and scipy.ndimage cost 0.3 s a run
     from fgnss.gating.gate import EpochObstacles
     from fgnss.gating.policy import GateResult
+    from fgnss.graph.factors import RelativePose
     from fgnss.sources.drive import DriveSource
 
 log = logging.getLogger(__name__)
@@ -68,13 +69,16 @@ def solve_batch(
     on_method: Callable[[MethodResult], None] | None = None,
     obstacles: list[EpochObstacles | None] | None = None,
     progress: bool = False,
+    odometry: list[RelativePose | None] | None = None,
+    refs: dict[str, EpochSolutions] | None = None,
 ) -> dict[str, MethodResult]:
     """Run the methods on a prepared batch (no I/O). Gated methods (`-ne`) need the
-    per-epoch `obstacles`; their ungated reference gives the satellites' az/el."""
+    per-epoch `obstacles`; their ungated reference gives the satellites' az/el. `odometry`
+    (per epoch) goes into the drive graphs; `refs` are epoch solutions already computed."""
     opts = {m: epoch_options(m, cfg) for m in METHODS}
     n_excl = np.sum(batch.reason == "user_excluded", axis=1).astype(np.int64)
     out: dict[str, MethodResult] = {}
-    refs: dict[str, EpochSolutions] = {}
+    refs = dict(refs or {})
     gates: dict[str, GateResult] = {}
 
     def ref_of(name: str) -> EpochSolutions:
@@ -114,7 +118,7 @@ def solve_batch(
 
             sol, run = solve_graph(
                 batch, cfg, opts[REFERENCE], ref_of(REFERENCE), mode,
-                None if gate is None else gate.weights, yaw, no_scan, progress, m,
+                None if gate is None else gate.weights, yaw, no_scan, progress, m, odometry,
             )  # fmt: skip
             n_ex = n_excl if gate is None else n_excl + gate.exclude.sum(axis=1)
             res = MethodResult(m, sol, n_ex, time.perf_counter() - t0, gate, run)
@@ -198,12 +202,23 @@ def run_solve(
             write_method(out, batch, r, inputs, list(cfg.output.exports), origin,
                          pos_header(cfg, r.name), cfg.output.tum_time)  # fmt: skip
 
+        refs: dict[str, EpochSolutions] = {}
+        odometry = None
         if drive is not None:
             timings["frames_with_scan"], obstacles = write_frames_and_detections(
                 out, batch, drive, cfg, pairing_tolerance_s, progress
             )
+            if cfg.graph.lidar_odometry:
+                refs[REFERENCE] = solve_epochs(
+                    batch, cfg.gnss, cfg.solver, epoch_options(REFERENCE, cfg)
+                )
+                odometry = write_odometry(out, batch, drive, refs[REFERENCE], cfg, progress)
+        elif cfg.graph.lidar_odometry:
+            log.warning("graph.lidar_odometry: this drive has no LiDAR; solved without odometry")
         try:
-            results = solve_batch(batch, cfg, methods, on_method, obstacles, progress)
+            results = solve_batch(
+                batch, cfg, methods, on_method, obstacles, progress, odometry, refs
+            )
         finally:
             bar.close()
         if obstacles is not None:

@@ -609,8 +609,71 @@ def bench_cli(data: Path, repeat: int) -> dict[str, Any]:
     return out
 
 
+def bench_odometry(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 15: LiDAR odometry per scan (the movable-object filter, KISS-ICP registration
+    and the quality test) on the real 64,672-point UrbanNav HDL-32E frame, registered
+    against a map of itself after known motions, and on the embedded simulated drive's
+    scans; target <= 60 ms per scan."""
+    import numpy as np
+
+    from fgnss.config import load_config
+    from fgnss.gnss.frames import rot_rpy
+    from fgnss.io.pcd import read_pcd
+    from fgnss.lidar.odometry import ScanOdometry, pose_matrix, scan_xyz
+
+    cfg = load_config(None, [])
+    out: dict[str, Any] = {}
+    pcd = data / "lidar" / "urbannav_hk_hdl32e_frame.pcd"
+    if pcd.exists():
+        pts = read_pcd(pcd)
+        xyz, _ = scan_xyz(pts, cfg.odometry, cfg.lidar)
+        times, errs, filt = [], [], []
+        rng = np.random.default_rng(0)
+        for _ in range(max(repeat, 5)):
+            odo = ScanOdometry(cfg.odometry)
+            odo.step(xyz, 0)
+            step_m = np.array([rng.uniform(0.5, 1.5), rng.uniform(-0.3, 0.3), 0.0])
+            motion = pose_matrix(rot_rpy(0, 0, np.radians(rng.uniform(-3, 3))), step_m)
+            moved = pts.copy()
+            inv = np.linalg.inv(motion)
+            p = np.stack([pts["x"], pts["y"], pts["z"]], 1) @ inv[:3, :3].T + inv[:3, 3]
+            moved["x"], moved["y"], moved["z"] = p[:, 0], p[:, 1], p[:, 2]
+            t0 = time.perf_counter()
+            m_xyz, _ = scan_xyz(moved, cfg.odometry, cfg.lidar)
+            filt.append(time.perf_counter() - t0)
+            r = odo.step(m_xyz, 100_000_000, None, motion)
+            times.append(r.seconds)
+            errs.append(float(np.linalg.norm(r.rel[:3, 3] - motion[:3, 3])))
+        out["hdl32e_points"] = len(pts)
+        out["hdl32e_filter_ms_median"] = 1e3 * statistics.median(filt)
+        out["hdl32e_register_ms_median"] = 1e3 * statistics.median(times)
+        out["hdl32e_per_scan_ms_median"] = 1e3 * statistics.median(
+            [a + b for a, b in zip(filt, times, strict=True)]
+        )
+        out["hdl32e_motion_error_m_max"] = max(errs)
+    else:
+        out["hdl32e"] = f"{pcd} not found"
+    from fgnss.datasets import ensure_dataset
+    from fgnss.sources.drive import sim_drive
+
+    d = ensure_dataset("hk_drive_dynamic")
+    odo = ScanOdometry(cfg.odometry)
+    per_scan = []
+    for k, (t_ns, load) in enumerate(sim_drive(d).scans()):
+        if k >= 40:
+            break
+        t0 = time.perf_counter()
+        s_xyz, s_t = scan_xyz(load(), cfg.odometry, cfg.lidar)
+        odo.step(s_xyz, t_ns, s_t)
+        per_scan.append(time.perf_counter() - t0)
+    out["sim_per_scan_ms_median"] = 1e3 * statistics.median(per_scan[1:])
+    out["targets"] = {"hdl32e_per_scan_ms_median": "<= 60", "sim_per_scan_ms_median": "<= 60"}
+    return out
+
+
 SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
     "cli": bench_cli,
+    "odometry": bench_odometry,
     "big_files": bench_big_files,
     "gating": bench_gating,
     "detection": bench_detection,

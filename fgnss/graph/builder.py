@@ -12,7 +12,8 @@ and delays, the antenna lever arm `extrinsics.antenna_xyz_m`, robust kernels per
 always last. Epochs without enough satellites are bridged by the motion model (status
 `bridged`); receiver clock jumps seen in the WLS clocks cut the clock link (`clock_jump`); a
 time gap longer than `graph.max_gap_s` starts a new segment at the next WLS fix
-(`gap_restart`).
+(`gap_restart`). With `graph.lidar_odometry`, a BetweenFactorPose3 links consecutive poses
+with the LiDAR odometry's relative pose.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from fgnss.gnss.epoch_solvers import min_satellites
 from fgnss.gnss.frames import rot_rpy, rotation_to_quat_xyzw
 from fgnss.graph.factors import (
     EpochMeasurements,
+    RelativePose,
     attitude_prior,
     clock_factor,
     cv_factor,
@@ -38,6 +40,7 @@ from fgnss.graph.factors import (
     key_pose,
     key_vel,
     nonholonomic_factor,
+    odometry_factor,
     pseudorange_factors,
     zero_velocity_factor,
 )
@@ -61,6 +64,7 @@ class EpochInput:
     stationary: bool = False  # add a zero-velocity factor
     yaw_rad: float | None = None  # INS yaw (ENU, counter-clockwise from East)
     v0_ecef_mps: FloatArray | None = None  # Doppler velocity: the batch modes' first guess
+    odometry: RelativePose | None = None  # LiDAR odometry from the previous epoch
 
 
 @dataclass(frozen=True)
@@ -272,6 +276,8 @@ class DriveGraphBuilder:
         values.insert(key_drift(k), float(self.drift))
         if linked:
             self._clock_links(graph, values, k, dt, jump)
+            if inp.odometry is not None:
+                graph.add(odometry_factor(k, inp.odometry))
         self.prev_values = values
         self.prev_clk_s, self.prev_drift = self.clk_s.copy(), float(self.drift)
         n_meas = self._pseudoranges(graph, inp, k, robust_mask)

@@ -307,3 +307,21 @@ def clock_factor(
     ]
     r0 = None if lp is None else np.array([clk_s - clk_prev_s - drift_prev * dt])
     return linear_factor(terms, w, lp, r0)
+
+
+@dataclass(frozen=True)
+class RelativePose:
+    """A measured body motion from the previous epoch (4x4: previous <- this) with its
+    sigmas (rotation rad, translation m), for a BetweenFactorPose3."""
+
+    rel: FloatArray
+    sigma_rot_rad: float
+    sigma_m: float
+
+
+def odometry_factor(k: int, odo: RelativePose) -> gtsam.NonlinearFactor:
+    """BetweenFactorPose3 from p_{k-1} to p_k (GTSAM's tangent order: rotation, translation)."""
+    sigmas = np.r_[np.full(3, odo.sigma_rot_rad), np.full(3, odo.sigma_m)]
+    return gtsam.BetweenFactorPose3(
+        key_pose(k - 1), key_pose(k), gtsam.Pose3(odo.rel), gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+    )

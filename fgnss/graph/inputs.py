@@ -17,7 +17,7 @@ from fgnss.gnss.observables import EpochBatch
 from fgnss.gnss.velocity import DopplerVelocity, doppler_velocity
 from fgnss.gnss.weighting import ObsWeights
 from fgnss.graph.builder import EpochInput
-from fgnss.graph.factors import EpochMeasurements
+from fgnss.graph.factors import EpochMeasurements, RelativePose
 from fgnss.graph.guards import StopDetector
 
 FloatArray = npt.NDArray[np.float64]
@@ -81,6 +81,7 @@ def drive_inputs(
     weights: ObsWeights | None = None,
     yaw_rad: FloatArray | None = None,
     last_fix_m: FloatArray | None = None,
+    odometry: list[RelativePose | None] | None = None,
 ) -> DriveInputs:
     """Measurements of every epoch under the gate's `weights`, evaluated at the WLS fix
     `ref` (or, without one, at the last fix: the elevation mask and delays hardly move over
@@ -123,6 +124,7 @@ def drive_inputs(
                 bool(stationary[e]),
                 yaw,
                 vel.v_ecef_mps[e].copy() if np.all(np.isfinite(vel.v_ecef_mps[e])) else None,
+                None if odometry is None else odometry[e],
             )
         )
         mask = None  # None: the kernel on all

@@ -14,6 +14,7 @@ from fgnss.gnss.epoch_solvers import EpochSolutions, finalize
 from fgnss.gnss.model import EpochSolverOptions
 from fgnss.gnss.observables import EpochBatch
 from fgnss.gnss.weighting import ObsWeights
+from fgnss.graph.factors import RelativePose
 from fgnss.graph.guards import yaw_verdict
 from fgnss.graph.inputs import drive_inputs
 from fgnss.graph.smoothers import GraphRun, solve_batch_graph, solve_online
@@ -35,11 +36,13 @@ def solve_graph(
     no_scan: BoolArray | None = None,
     progress: bool = False,
     name: str = "",
+    odometry: list[RelativePose | None] | None = None,
 ) -> tuple[EpochSolutions, GraphRun | None]:
     """One graph mode (`epoch`, `batch`, `gnc`, `isam2`, `fixed-lag`) on the batch under
     the gate's `weights` (None: ungated). Fixes at epochs the gate could not see (`no_scan`)
     or without a yaw get the statuses `ok_no_scan` / `ok_no_yaw`: their pseudoranges went in
-    ungated / without heading."""
+    ungated / without heading. `odometry` (per epoch, from the previous one) adds the LiDAR
+    odometry's relative-pose factors."""
     if mode == "epoch":
         from fgnss.graph.epoch import solve_epoch_graphs
 
@@ -48,7 +51,7 @@ def solve_graph(
     name = name or mode
 
     def run_mode(yaw: FloatArray | None) -> GraphRun:
-        inp = drive_inputs(batch, cfg, opts, ref, weights, yaw)
+        inp = drive_inputs(batch, cfg, opts, ref, weights, yaw, odometry=odometry)
         if mode in ("batch", "gnc"):
             return solve_batch_graph(inp, cfg, n_clk, mode == "gnc", progress, name)
         return solve_online(inp, cfg, n_clk, mode, progress, name)

@@ -5,9 +5,10 @@ motion, judged by a quality test; the scan poses chained and read at the GNSS ep
 Seeds come from the caller (the GNSS Doppler velocity and the INS attitude change, so that
 1 Hz scans 10 m apart still register); without one the last relative motion is repeated, as
 KISS-ICP does. Scans with a per-point time field are deskewed with the seed. A registration
-is rejected (its seed stands in for it and the map is not updated) when fewer than
-`odometry.min_fitness` of its points lie next to the map after alignment (`poor_fit`) or when
-it lands farther from the seed than `odometry.max_deviation_*` (`far_from_prediction`).
+is rejected, and the map not updated from it, when fewer than `odometry.min_fitness` of its
+points lie next to the map after alignment (`poor_fit`: the seed stands in for it) or when it
+lands farther from the seed than `odometry.max_deviation_*` (`far_from_prediction`: the chain
+follows the map, the epochs around it get no odometry).
 
 Frames: `lidar_T_*` are LiDAR-frame poses, `body_T_lidar` the extrinsics; relative poses are
 `inv(T_prev) @ T_cur` (4x4, the current frame seen from the previous one).
@@ -209,13 +210,16 @@ class ScanOdometry:
             )
             if too_far or rotation_angle_deg(dev) > cfg.max_deviation_deg:
                 status = FAR
-        if status != OK:  # the prediction stands in; the map keeps what it knew
+        if status == POOR_FIT:  # the registration is not to be trusted: the prediction is
             rel = motion
             new = self.pose @ motion
-        else:
+        elif status == OK:
             self.threshold._update_model_deviation(np.linalg.inv(guess) @ new)
             self.map._update(kp._Vector3dVector(down), new)
             self.last_delta = rel
+        # far_from_prediction: the scan agrees with the map but not with the seed; the chain
+        # follows the map (else every later scan would disagree with its seed too) and the
+        # epochs around it get no odometry; the map is not updated from it
         self.pose = new
         return ScanResult(t_ns, new.copy(), rel.copy(), status, fitness, len(frame),
                           time.perf_counter() - t0)  # fmt: skip
