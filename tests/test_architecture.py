@@ -106,3 +106,12 @@ def test_module_sizes() -> None:
     assert sizes["fgnss.pipeline"] <= 300, sizes["fgnss.pipeline"]
     big = {m: n for m, n in sizes.items() if n > 510 and m not in DECODERS}
     assert not big, big
+
+
+def test_every_public_name_resolves() -> None:
+    """`fgnss.<name>` for every name in `fgnss.__all__` (the lazy exports point at modules
+    that moved before)."""
+    import fgnss
+
+    for name in fgnss.__all__:
+        assert getattr(fgnss, name) is not None, name
