@@ -18,17 +18,13 @@ BoolArray = npt.NDArray[np.bool_]
 class ObsWeights:
     """Per-observation weights (E, S) over a batch's epochs and slots, as the NLOS gate's
     policy (`fgnss.gating.policy`) sets them and every solver takes them: observations
-    dropped, variance factors of the rest, and which pseudoranges a graph's robust kernel
-    wraps (`robust`: None = all of them)."""
+    dropped, variance factors of the rest, and which pseudoranges `gating.policy: robust`
+    marks for a graph's robust kernel (`robust`: None = none marked; `graph.robust_all`
+    puts the kernel on every pseudorange regardless)."""
 
     exclude: BoolArray
     var_scale: FloatArray
     robust: BoolArray | None = None
-
-    @classmethod
-    def neutral(cls, shape: tuple[int, int]) -> ObsWeights:
-        """Nothing dropped, nothing scaled."""
-        return cls(np.zeros(shape, bool), np.ones(shape))
 
     def rows(self, idx: npt.ArrayLike) -> ObsWeights:
         """The weights of epochs `idx` (a sub-batch's rows)."""
@@ -42,11 +38,6 @@ class ObsWeights:
 
     def with_scale(self, var_scale: FloatArray) -> ObsWeights:
         return ObsWeights(self.exclude, var_scale, self.robust)
-
-
-def rows_of(w: ObsWeights | None, idx: npt.ArrayLike) -> ObsWeights | None:
-    """`w.rows(idx)`, None staying None."""
-    return None if w is None else w.rows(idx)
 
 
 RTKLIB_ERR_CBIAS_M = 0.3  # code bias error std

@@ -106,11 +106,15 @@ def sanitize(points: npt.NDArray[Any], cfg: LidarConfig) -> tuple[FloatArray, li
     return xyz, warn
 
 
+def in_ego_box(xyz: FloatArray, box_m: tuple[float, float, float, float]) -> npt.NDArray[np.bool_]:
+    """Points inside the ego-vehicle box x0, x1, y0, y1 (LiDAR frame, m)."""
+    x0, x1, y0, y1 = box_m
+    return np.asarray((xyz[:, 0] > x0) & (xyz[:, 0] < x1) & (xyz[:, 1] > y0) & (xyz[:, 1] < y1))
+
+
 def crop(xyz: FloatArray, cfg: LidarConfig) -> FloatArray:
     r = np.hypot(xyz[:, 0], xyz[:, 1])
-    x0, x1, y0, y1 = cfg.ego_box_m
-    ego = (xyz[:, 0] > x0) & (xyz[:, 0] < x1) & (xyz[:, 1] > y0) & (xyz[:, 1] < y1)
-    keep = (r >= cfg.min_range_m) & (r <= cfg.max_range_m) & ~ego
+    keep = (r >= cfg.min_range_m) & (r <= cfg.max_range_m) & ~in_ego_box(xyz, cfg.ego_box_m)
     out = xyz[keep]
     if cfg.voxel_m > 0 and out.shape[0]:
         key = np.floor(out / cfg.voxel_m).astype(np.int64)

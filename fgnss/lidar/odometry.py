@@ -25,7 +25,7 @@ import numpy.typing as npt
 
 from fgnss.config import LidarConfig, OdometryConfig
 from fgnss.gnss.frames import rot_rpy
-from fgnss.lidar.detect import movable_mask
+from fgnss.lidar.detect import in_ego_box, movable_mask
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -94,8 +94,7 @@ def scan_xyz(
     names = points.dtype.names or ()
     xyz = np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float64)
     keep = np.all(np.isfinite(xyz), axis=1)
-    x0, x1, y0, y1 = lidar.ego_box_m
-    keep &= ~((xyz[:, 0] > x0) & (xyz[:, 0] < x1) & (xyz[:, 1] > y0) & (xyz[:, 1] < y1))
+    keep &= ~in_ego_box(xyz, lidar.ego_box_m)
     if odo.movable_top_m > 0:
         idx = np.flatnonzero(keep)
         keep[idx[movable_mask(xyz[idx], lidar, odo.movable_size_m, odo.movable_top_m)]] = False

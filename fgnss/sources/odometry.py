@@ -60,6 +60,16 @@ class DriveOdometry:
         return out
 
 
+def _nav_r_body(att: Attitude | None, t_ns: int) -> FloatArray:
+    """Body -> nav (ENU) rotation from the INS at a time; identity without a yaw there."""
+    if att is None:
+        return np.eye(3)
+    roll, pitch, yaw = (float(a[0]) for a in att.at(np.array([t_ns])))
+    if not np.isfinite(yaw):
+        return np.eye(3)
+    return np.asarray(rot_rpy(np.nan_to_num(roll), np.nan_to_num(pitch), yaw))
+
+
 def velocity_seed(batch: EpochBatch, ref: EpochSolutions) -> Callable[[int], FloatArray | None]:
     """The ENU velocity (m/s) at a time (GPST ns) from the WLS fixes' Doppler velocities
     (linear between epochs; None farther than 1.5 s from any)."""
@@ -103,11 +113,7 @@ def drive_odometry(
         except Exception as err:  # a damaged scan costs itself only (status in frames.csv)
             log.debug("odometry: scan at %d not decoded: %s", t_ns, err)
             continue
-        r_nav_body = np.eye(3)
-        if att is not None:
-            roll, pitch, yaw = (float(a[0]) for a in att.at(np.array([t_ns])))
-            if np.isfinite(yaw):
-                r_nav_body = rot_rpy(np.nan_to_num(roll), np.nan_to_num(pitch), yaw)
+        r_nav_body = _nav_r_body(att, t_ns)
         seed = None
         if prev is not None:
             v = vel_at(t_ns)
@@ -144,11 +150,7 @@ def _check_against_doppler(
         v0, v1 = vel_at(int(t_ns[k - 1])), vel_at(int(t_ns[k]))
         if v0 is None or v1 is None:
             continue
-        r0 = np.eye(3)
-        if att is not None:
-            roll, pitch, yaw = (float(a[0]) for a in att.at(t_ns[k - 1 : k]))
-            if np.isfinite(yaw):
-                r0 = rot_rpy(np.nan_to_num(roll), np.nan_to_num(pitch), yaw)
+        r0 = _nav_r_body(att, int(t_ns[k - 1]))
         d = r0.T @ (0.5 * (v0 + v1) * (t_ns[k] - t_ns[k - 1]) * 1e-9)
         gap = float(np.linalg.norm(e.rel[:3, 3] - d))
         if gap > o.max_doppler_gap_m + o.max_doppler_gap_frac * float(np.linalg.norm(d)):
