@@ -151,30 +151,18 @@ def solve(
     cfg = _config(config, sets)
     navs = [nav] if isinstance(nav, str | Path) else list(nav)
     meths = list(methods) if methods is not None else list(cfg.output.methods)
-    drive: Any = None
-    if bag is not None:
-        from fgnss.sources.drive import BagDrive
+    from fgnss.sources.drive import open_files
 
-        drive = BagDrive(Path(obs), [Path(p) for p in navs], Path(bag), lidar_topic, imu_topic)
-    elif pcd_dir is not None or yaw_csv is not None:
-        from fgnss.sources.drive import FilesDrive
-
-        drive = FilesDrive(
-            Path(obs),
-            [Path(p) for p in navs],
-            None if pcd_dir is None else Path(pcd_dir),
-            None if yaw_csv is None else Path(yaw_csv),
-        )
-    tr = _truth(truth)
+    drive = open_files(
+        obs, navs, truth=_truth(truth), bag=bag, lidar_topic=lidar_topic, imu_topic=imu_topic,
+        pcd_dir=pcd_dir, yaw_csv=yaw_csv, obstacles=obstacles,
+    )  # fmt: skip
     if out is None:
         cfg = cfg.model_copy(update={"output": cfg.output.model_copy(update={"report": False})})
         with tempfile.TemporaryDirectory(prefix="fgnss-") as tmp:
-            res = run_solve(obs, navs, cfg, meths, Path(tmp) / "run", tr, drive=drive,
-                            obstacles_path=obstacles)  # fmt: skip
+            res = run_solve(drive, cfg, meths, Path(tmp) / "run")
     else:
-        res = run_solve(
-            obs, navs, cfg, meths, out, tr, drive=drive, obstacles_path=obstacles, force=force
-        )
+        res = run_solve(drive, cfg, meths, out, force=force)
     b = res.batch
     sols = {
         m: MethodSolution(

@@ -18,7 +18,6 @@ if TYPE_CHECKING:
     from rich.table import Table
 
     from fgnss.methods import SolveResult
-    from fgnss.sources.drive import DriveSource
 
 # plain (click) help and usage errors: rich's formatting costs 0.15 s on every `--help`
 HELP = (
@@ -197,29 +196,14 @@ def solve(
             sets.append(f"gnss.exclude=[{','.join(sats)}]")
         cfg = load_config(config, sets)
         meths = [m.strip() for m in methods.split(",")] if methods else cfg.output.methods
-        tr = _truth(truth, truth_ecef, truth_llh)
-        drive: DriveSource | None = None
-        if bag is not None:
-            from fgnss.sources.drive import BagDrive
+        from fgnss.sources.drive import open_files
 
-            drive = BagDrive(obs, list(nav or []), bag, lidar_topic, imu_topic)
-        elif pcd_dir is not None or yaw_csv is not None:
-            from fgnss.sources.drive import FilesDrive
-
-            drive = FilesDrive(obs, list(nav or []), pcd_dir, yaw_csv)
-        res = run_solve(
-            obs,
-            list(nav or []),
-            cfg,
-            meths,
-            out,
-            tr,
-            rtklib_pos,
-            drive,
-            obstacles_path=obstacles,
-            force=force,
-            progress=sys.stderr.isatty(),
-        )
+        drive = open_files(
+            obs, list(nav or []), truth=_truth(truth, truth_ecef, truth_llh), bag=bag,
+            lidar_topic=lidar_topic, imu_topic=imu_topic, pcd_dir=pcd_dir, yaw_csv=yaw_csv,
+            obstacles=obstacles, rtklib_pos=rtklib_pos,
+        )  # fmt: skip
+        res = run_solve(drive, cfg, meths, out, force=force, progress=sys.stderr.isatty())
     except FgnssError as err:
         _fail(err)
     n = res.batch.n_epochs
@@ -297,21 +281,17 @@ def _demo_drives(out: Path, index: list[str]) -> None:
     from fgnss.datasets import DATASETS, ensure_dataset
     from fgnss.eval.report import PAPER_MAE_M
     from fgnss.io.results import write_text
-    from fgnss.io.truth import read_truth
     from fgnss.pipeline import run_solve
-    from fgnss.sources.drive import sim_drive
+    from fgnss.sources.drive import simulated
 
     for name, spec in DATASETS.items():
         cfg = load_config(None, ["gating.detector=bus-ray", *spec.solve_sets])
         d = ensure_dataset(name, progress=sys.stderr.isatty())
         res = run_solve(
-            d / "rover.obs",
-            [d / "rover.nav"],
+            simulated(d, name),
             cfg,
             DEMO_METHODS,
             out / name,
-            read_truth(d / "truth.csv"),
-            drive=sim_drive(d),
             report_title=f"{name}: {spec.description}",
             paper_mae_m=PAPER_MAE_M.get(name),
             progress=sys.stderr.isatty(),

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import zlib
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -211,7 +212,7 @@ def pos_header(cfg: Config, method: str) -> PosHeader:
     )
 
 
-def run_record(batch: EpochBatch, nav: NavData, inputs: list[str | Path]) -> dict[str, Any]:
+def run_record(batch: EpochBatch, nav: NavData, inputs: Sequence[str | Path]) -> dict[str, Any]:
     """run.json: the inputs, the ionosphere each system used and where its coefficients came
     from, the ephemerides per system, the epochs and the warnings of the measurement model."""
     eph = {str(s): int(np.sum(nav.kepler.sys == s)) for s in np.unique(nav.kepler.sys)}

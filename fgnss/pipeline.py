@@ -13,7 +13,7 @@ import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -29,7 +29,6 @@ from fgnss.io.results import (
     write_json,
     write_text,
 )
-from fgnss.io.truth import Truth
 from fgnss.methods import (
     METHODS,
     REFERENCE,
@@ -57,7 +56,7 @@ if TYPE_CHECKING:  # imported where used: gtsam, rosbags and scipy.ndimage cost 
     from fgnss.gating.gate import EpochObstacles
     from fgnss.gating.policy import GateResult
     from fgnss.graph.factors import RelativePose
-    from fgnss.sources.drive import DriveSource
+    from fgnss.sources.drive import Drive
 
 log = logging.getLogger(__name__)
 
@@ -142,109 +141,121 @@ def solve_batch(
 
 
 def run_solve(
-    obs_path: str | Path,
-    nav_paths: list[str | Path],
+    drive: Drive,
     cfg: Config,
     methods: list[str],
     out_dir: str | Path,
-    truth: Truth | None = None,
-    rtklib_pos: str | Path | None = None,
-    drive: DriveSource | None = None,
-    pairing_tolerance_s: float = 0.05,
-    obstacles_path: str | Path | None = None,
-    report_title: str | None = None,
-    paper_mae_m: dict[str, float] | None = None,
+    *,
     force: bool = False,
     progress: bool = False,
+    report_title: str | None = None,
+    paper_mae_m: dict[str, float] | None = None,
 ) -> SolveResult:
-    """Read the inputs, solve every method, write all outputs to `out_dir`."""
-    check_methods(methods, cfg, drive is not None or obstacles_path is not None)
-    if drive is not None:
-        drive.validate()
+    """Read the drive, solve every method, write all outputs to `out_dir` (each method's files
+    as soon as it is done)."""
+    check_methods(methods, cfg, drive.lidar is not None or drive.obstacles is not None)
+    drive.validate()
     out = Path(out_dir)
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    obs, nav, ubx = read_inputs(Path(obs_path), [Path(p) for p in nav_paths])
-    timings["read_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    batch = prepare_epochs(obs, nav, cfg.gnss)
-    timings["model_s"] = time.perf_counter() - t0
+    batch, nav, ubx, timings = _read_drive(drive, cfg)
     obstacles: list[EpochObstacles | None] | None = None
-    if obstacles_path is not None:
-        obstacles = read_obstacles_file(Path(obstacles_path), batch.n_epochs)
-    rtk_subset = None if rtklib_pos is None else rtklib_epochs(Path(rtklib_pos), batch.t_ns)
+    if drive.obstacles is not None:
+        obstacles = read_obstacles_file(drive.obstacles, batch.n_epochs)
+    rtk_subset = None if drive.rtklib_pos is None else rtklib_epochs(drive.rtklib_pos, batch.t_ns)
     with prepare_out_dir(out, force):  # only once every input has been read
         for w in batch.warnings:
             log.warning(w)
         write_text(out / "config.yaml", dump_config(cfg))
-        write_json(out / "run.json", run_record(batch, nav, [obs_path, *nav_paths]))
+        write_json(out / "run.json", run_record(batch, nav, drive.paths))
         if ubx is not None:
             write_receiver_outputs(out, ubx)
-        inputs = [str(obs_path)] + [str(p) for p in nav_paths]
-        truth_llh = truth_at_epochs(truth, batch, cfg)
-        origin = export_origin(batch, truth_llh)
-        write_truth_tum(out, batch, truth_llh, origin, cfg)
-
-        from tqdm import tqdm
-
-        drive_name = Path(obs_path).name
-        bar = tqdm(
-            total=len(methods), desc=f"{drive_name}: methods", unit="method", disable=not progress
-        )
-
-        def on_method(r: MethodResult) -> None:
-            nonlocal origin
-            bar.set_postfix_str(r.name)
-            bar.update()
-            fixed = fixes(r.sol)
-            if origin is None and np.any(fixed):
-                origin = ecef_to_geodetic(r.sol.x_ecef_m[fixed][0])
-            write_method(out, batch, r, inputs, list(cfg.output.exports), origin,
-                         pos_header(cfg, r.name), cfg.output.tum_time)  # fmt: skip
-
+        truth_llh = truth_at_epochs(drive.truth, batch, cfg)
+        writer = _MethodWriter(out, batch, cfg, drive, len(methods), progress)
+        writer.origin = export_origin(batch, truth_llh)
+        write_truth_tum(out, batch, truth_llh, writer.origin, cfg)
         refs: dict[str, EpochSolutions] = {}
         odometry = None
-        if drive is not None:
+        if drive.lidar is not None:
             timings["frames_with_scan"], obstacles = write_frames_and_detections(
-                out, batch, drive, cfg, pairing_tolerance_s, progress
+                out, batch, drive.lidar, cfg, drive.pairing_tolerance_s, progress
             )
             if cfg.graph.lidar_odometry:
                 refs[REFERENCE] = solve_epochs(
                     batch, cfg.gnss, cfg.solver, epoch_options(REFERENCE, cfg)
                 )
-                odometry = write_odometry(out, batch, drive, refs[REFERENCE], cfg, progress)
+                odometry = write_odometry(out, batch, drive.lidar, refs[REFERENCE], cfg, progress)
         elif cfg.graph.lidar_odometry:
             log.warning("graph.lidar_odometry: this drive has no LiDAR; solved without odometry")
-        try:
-            results = solve_batch(
-                batch, cfg, methods, on_method, obstacles, progress, odometry, refs
-            )
-        finally:
-            bar.close()
+        with writer:
+            results = solve_batch(batch, cfg, methods, writer, obstacles, progress, odometry, refs)
         if obstacles is not None:
             plot_gated_skyplots(out, batch, results, obstacles)
-        for m, r in results.items():
-            timings[f"{m}_s"] = r.seconds
+        timings.update({f"{m}_s": r.seconds for m, r in results.items()})
         write_satellites_csv(out / "satellites.csv", batch, results)
         consistency = online_consistency(results)
         if consistency:
             write_json(out / "online_consistency.json", consistency)
         res = SolveResult(batch, results, timings_s=timings)
-        if truth is not None:
+        if drive.truth is not None:
             res.metrics, res.metrics_rtklib_subset = write_metrics(
-                out, batch, results, truth, cfg, rtk_subset
+                out, batch, results, drive.truth, cfg, rtk_subset
             )
-        solved = any(np.any(fixes(r.sol)) for r in results.values())
-        # (a run that solved nothing is the caller's to report: it knows why)
-        scored = (
-            not solved or truth is None or any(m.get("n_solved", 0) for m in res.metrics.values())
-        )
         if cfg.output.report:
-            report(out, res, truth_llh, obstacles, inputs, consistency, report_title,
-                   paper_mae_m, origin)  # fmt: skip
-    if not scored:
-        src = truth.source if truth else ""
-        raise FgnssError(
-            f"nothing was scored: no fix at an epoch with truth ({src}); results in {out}"
-        )
+            report(out, res, truth_llh, obstacles, [str(p) for p in drive.paths], consistency,
+                   report_title, paper_mae_m, writer.origin)  # fmt: skip
+    _check_scored(res, drive, out)
     return res
+
+
+def _read_drive(drive: Drive, cfg: Config) -> tuple[EpochBatch, Any, Any, dict[str, float]]:
+    """The drive's GNSS files through the measurement model, with the time each step took."""
+    t0 = time.perf_counter()
+    obs, nav, ubx = read_inputs(drive.obs, drive.navs)
+    t1 = time.perf_counter()
+    batch = prepare_epochs(obs, nav, cfg.gnss)
+    return batch, nav, ubx, {"read_s": t1 - t0, "model_s": time.perf_counter() - t1}
+
+
+class _MethodWriter:
+    """Writes each method's files as it finishes (solve_batch's `on_method`), with a progress
+    bar over the methods; the export origin is the first fix when there is no truth."""
+
+    def __init__(
+        self, out: Path, batch: EpochBatch, cfg: Config, drive: Drive, n: int, progress: bool
+    ) -> None:
+        from tqdm import tqdm
+
+        self.out, self.batch, self.cfg = out, batch, cfg
+        self.origin: Any = None  # geodetic (lat, lon, h) of the exports' local frame
+        self.inputs = [str(p) for p in drive.paths]
+        self.bar = tqdm(
+            total=n, desc=f"{drive.label}: methods", unit="method", disable=not progress
+        )
+
+    def __call__(self, r: MethodResult) -> None:
+        self.bar.set_postfix_str(r.name)
+        self.bar.update()
+        fixed = fixes(r.sol)
+        if self.origin is None and np.any(fixed):
+            self.origin = ecef_to_geodetic(r.sol.x_ecef_m[fixed][0])
+        cfg = self.cfg
+        write_method(self.out, self.batch, r, self.inputs, list(cfg.output.exports), self.origin,
+                     pos_header(cfg, r.name), cfg.output.tum_time)  # fmt: skip
+
+    def __enter__(self) -> _MethodWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.bar.close()
+
+
+def _check_scored(res: SolveResult, drive: Drive, out: Path) -> None:
+    """A run with fixes and truth that scored no epoch is an error (the truth covers another
+    time or place); a run that solved nothing is the caller's to report: it knows why."""
+    solved = any(np.any(fixes(r.sol)) for r in res.methods.values())
+    if not solved or drive.truth is None:
+        return
+    if not any(m.get("n_solved", 0) for m in res.metrics.values()):
+        raise FgnssError(
+            f"nothing was scored: no fix at an epoch with truth ({drive.truth.source}); "
+            f"results in {out}"
+        )

@@ -205,14 +205,12 @@ def test_live_replay_with_the_bag_equals_the_batch_pipeline(tmp_path: Path) -> N
     and iSAM2 per epoch) gives the batch pipeline's isam2-ne fixes: one set of stages."""
     from fgnss.datasets import ensure_dataset
     from fgnss.pipeline import run_solve
-    from fgnss.sources.drive import sim_drive
+    from fgnss.sources.drive import sim_drive, simulated
 
     d = ensure_dataset("hk_drive_dynamic")
     sets = ["gating.detector=bus-ray", "graph.stationary_detection=false", "output.report=false"]
     cfg = load_config(None, sets)
-    res = run_solve(
-        d / "rover.obs", [d / "rover.nav"], cfg, ["isam2-ne"], tmp_path / "b", drive=sim_drive(d)
-    )
+    res = run_solve(simulated(d), cfg, ["isam2-ne"], tmp_path / "b")
     epochs = iter_epochs(str(d / "rover.obs"), [d / "rover.nav"], pace=0, drive=sim_drive(d))
     s = run_live(LivePositioner(cfg), epochs, tmp_path / "l", name="isam2-ne")
     assert s["n_fixes"] == res.batch.n_epochs
@@ -279,7 +277,7 @@ def test_batch_replay_and_live_give_identical_statuses(tmp_path: Path) -> None:
     from fgnss.pipeline import run_solve
     from fgnss.sim.run import simulate
     from fgnss.sim.scenario import load_scenario
-    from fgnss.sources.drive import sim_drive
+    from fgnss.sources.drive import sim_drive, simulated
     from fgnss.sources.obstacles import FrameObstacles
 
     sc = load_scenario("dynamic_drive", duration_s=60.0)
@@ -288,9 +286,7 @@ def test_batch_replay_and_live_give_identical_statuses(tmp_path: Path) -> None:
     simulate(sc, 7, d, progress=False)
     sets = ["gating.detector=bus-ray", "output.report=false"]
     cfg = load_config(None, sets)
-    res = run_solve(
-        d / "rover.obs", [d / "rover.nav"], cfg, ["isam2-ne"], tmp_path / "b", drive=sim_drive(d)
-    )
+    res = run_solve(simulated(d), cfg, ["isam2-ne"], tmp_path / "b")
     batch_status = [str(s) for s in res.methods["isam2-ne"].sol.status]
     epochs = iter_epochs(str(d / "rover.obs"), [d / "rover.nav"], pace=0, drive=sim_drive(d))
     run_live(LivePositioner(cfg), epochs, tmp_path / "l", name="isam2-ne")

@@ -145,13 +145,16 @@ def test_odometry_on_a_drive_without_lidar_changes_nothing(tmp_path, caplog) -> 
     from pathlib import Path
 
     from fgnss.pipeline import run_solve
+    from fgnss.sources.drive import open_files
 
     d = Path(__file__).resolve().parent.parent / "datasets" / "geonet0759"
     runs = []
     for on in ("false", "true"):
         cfg = load_config(None, ["gnss.systems=[G]", "output.report=false",
                                  f"graph.lidar_odometry={on}"])  # fmt: skip
-        res = run_solve(d / "07590920.05o", [d / "07590920.05n"], cfg, ["fgo"], tmp_path / on)
+        res = run_solve(
+            open_files(d / "07590920.05o", [d / "07590920.05n"]), cfg, ["fgo"], tmp_path / on
+        )
         runs.append(res.methods["fgo"].sol.x_ecef_m)
     np.testing.assert_array_equal(runs[0], runs[1])
     assert "no LiDAR" in caplog.text
@@ -166,16 +169,14 @@ def test_odometry_in_the_graph_on_the_simulated_drive(tmp_path) -> None:  # type
     import csv
 
     from fgnss.datasets import ensure_dataset
-    from fgnss.io.truth import read_truth
     from fgnss.pipeline import run_solve
-    from fgnss.sources.drive import sim_drive
+    from fgnss.sources.drive import simulated
 
     d = ensure_dataset("hk_drive_dynamic")
     mae = {}
     for on in ("false", "true"):
         cfg = load_config(None, ["output.report=false", f"graph.lidar_odometry={on}"])
-        res = run_solve(d / "rover.obs", [d / "rover.nav"], cfg, ["fgo-ne"], tmp_path / on,
-                        truth=read_truth(d / "truth.csv"), drive=sim_drive(d))  # fmt: skip
+        res = run_solve(simulated(d), cfg, ["fgo-ne"], tmp_path / on)
         mae[on] = res.metrics["fgo-ne"]["mae_3d_m"]
     rows = list(csv.DictReader((tmp_path / "true" / "odometry.csv").open()))
     assert len(rows) == res.batch.n_epochs

@@ -7,7 +7,7 @@ decoded only when it is paired, so an hour-long bag never sits in memory.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -236,6 +236,79 @@ def open_drive(kind: str, *args: Any, **kwargs: Any) -> DriveSource:
     if kind not in REGISTRY:
         raise InputError(None, f"unknown dataset kind {kind!r}; known: {', '.join(REGISTRY)}")
     return REGISTRY[kind](*args, **kwargs)
+
+
+@dataclass
+class Drive:
+    """Everything one solve reads: the GNSS files, and what comes with them (truth, a LiDAR
+    source of scans and attitude, a file of static obstacles, an RTKLIB .pos to also score on
+    its epochs). `fgnss solve`, `fgnss.solve()`, the demo and sweeps all build one."""
+
+    obs: Path
+    navs: list[Path]
+    truth: Truth | None = None
+    lidar: DriveSource | None = None
+    obstacles: Path | None = None
+    rtklib_pos: Path | None = None
+    pairing_tolerance_s: float = 0.05  # a scan pairs with an epoch within this (s)
+    name: str = ""
+
+    @property
+    def label(self) -> str:
+        """The name in progress bars and messages (the observation file's without one)."""
+        return self.name or self.obs.name
+
+    @property
+    def paths(self) -> list[Path]:
+        """The GNSS input files (run.json's `inputs`)."""
+        return [self.obs, *self.navs]
+
+    def validate(self) -> None:
+        """Raise InputError now (before any output is written) if an input is unusable."""
+        for p in (self.obstacles, self.rtklib_pos):
+            if p is not None and not p.exists():
+                raise InputError(p, "not found")
+        if self.lidar is not None:
+            self.lidar.validate()
+
+
+def open_files(
+    obs: str | Path,
+    navs: Sequence[str | Path] = (),
+    *,
+    truth: Truth | None = None,
+    bag: str | Path | None = None,
+    lidar_topic: str = "/velodyne_points",
+    imu_topic: str | None = "/imu/data",
+    pcd_dir: str | Path | None = None,
+    yaw_csv: str | Path | None = None,
+    obstacles: str | Path | None = None,
+    rtklib_pos: str | Path | None = None,
+    name: str = "",
+) -> Drive:
+    """A Drive from file names: a ROS bag (`bag`, its PointCloud2 and IMU topics) or a PCD
+    folder and yaw CSV as its LiDAR source, or none."""
+    o, ns = Path(obs), [Path(p) for p in navs]
+    lidar: DriveSource | None = None
+    if bag is not None:
+        lidar = BagDrive(o, ns, Path(bag), lidar_topic, imu_topic)
+    elif pcd_dir is not None or yaw_csv is not None:
+        lidar = FilesDrive(
+            o, ns, None if pcd_dir is None else Path(pcd_dir),
+            None if yaw_csv is None else Path(yaw_csv),
+        )  # fmt: skip
+    return Drive(
+        o, ns, truth, lidar,
+        None if obstacles is None else Path(obstacles),
+        None if rtklib_pos is None else Path(rtklib_pos),
+        name=name,
+    )  # fmt: skip
+
+
+def simulated(folder: str | Path, name: str = "") -> Drive:
+    """A folder written by `fgnss simulate` (or an embedded dataset) with its truth."""
+    lidar = sim_drive(folder)
+    return Drive(lidar.obs, lidar.navs, lidar.truth(), lidar, name=name or Path(folder).name)
 
 
 @dataclass
