@@ -404,6 +404,42 @@ def live(
     )
 
 
+@app.command()
+def sweep(
+    manifest: Annotated[Path, typer.Argument(help="The sweep manifest (docs/sweep.md).")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for the runs and the table.")],
+    workers: Annotated[
+        int | None, typer.Option("--workers", help="Local worker processes (default: cores).")
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option("--scheduler", help="A running Dask scheduler, e.g. tcp://host:8786."),
+    ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Write into an --out folder holding other files.")
+    ] = False,
+) -> None:
+    """Solve every drive with every setting of a manifest on Dask (a local cluster, or a
+    running one by address): DIR/<drive>/<setting>/, results.csv/.parquet, report.html.
+    Finished runs are skipped on a re-run; a failing run is recorded and the rest go on."""
+    from fgnss.sweep.runner import check_sweep_args, run_sweep
+
+    try:
+        check_sweep_args(workers, scheduler)
+        res = run_sweep(manifest, out, workers, scheduler, force, progress=sys.stderr.isatty())
+    except FgnssError as err:
+        _fail(err)
+    failed = [r for r in res.records if r["status"] != "ok"]
+    _print(
+        f"{len(res.records)} runs ({res.skipped} finished before, {len(failed)} failed) in "
+        f"{res.wall_s:.1f} s; table in {out / 'results.csv'}, report in {out / 'report.html'}"
+    )
+    for r in failed[:10]:
+        _print(f"failed: {r['drive']}/{r['setting_id']}: {r['error'][:160]}")
+    if failed and len(failed) == len(res.records):
+        raise typer.Exit(1)
+
+
 def main() -> None:
     """The `fgnss` entry point: an unexpected error is one line (the traceback with --debug)."""
     debug = "--debug" in sys.argv[1:]

@@ -6,6 +6,7 @@ carries a hash of the scenario, the seed and the fgnss version, so a change rege
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -88,9 +89,15 @@ def ensure_dataset(name: str, progress: bool = False) -> Path:
     path = cache_root() / dataset_key(spec)
     if (path / "scene.json").exists():
         return path
-    tmp = path.with_name(path.name + ".part")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    simulate(spec.scenario(), spec.seed, tmp, progress=progress)
-    tmp.replace(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # one generator per machine: parallel sweep workers wait for the first one's files
+    with open(path.with_name(path.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if (path / "scene.json").exists():
+            return path
+        tmp = path.with_name(path.name + ".part")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        simulate(spec.scenario(), spec.seed, tmp, progress=progress)
+        tmp.replace(path)
     return path

@@ -12,7 +12,7 @@ PKG = Path(__file__).resolve().parent.parent / "fgnss"
 # top to bottom; a module may import from its own layer or below
 LAYERS: list[tuple[str, ...]] = [
     ("fgnss.cli",),
-    ("fgnss.api", "fgnss.live", "fgnss.datasets"),
+    ("fgnss.api", "fgnss.live", "fgnss.datasets", "fgnss.sweep"),
     ("fgnss.pipeline",),
     ("fgnss.outputs", "fgnss.drive_outputs", "fgnss.inputs"),
     ("fgnss.methods",),
