@@ -194,3 +194,19 @@ def test_sweep_on_two_workers_matches_serial_runs_and_survives_a_failure(tmp_pat
     assert (again.table["status"] == "ok").all()
     log = [json.loads(x) for x in (out / "runs.jsonl").read_text().splitlines()]
     assert len(log) == 7  # six from the first sweep, the repaired one from the second
+
+
+def test_cli_sweep_refuses_a_bad_manifest_in_one_line(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from fgnss.cli import app
+
+    man = _manifest(tmp_path, {"drives": [_geonet_drive()], "methods": ["wls-ef"],
+                               "grid": {"gnss.elevation_mask_deg": [10, 95]}})  # fmt: skip
+    r = CliRunner().invoke(app, ["sweep", str(man), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2
+    assert "setting elevation_mask_deg=95" in r.output and "elevation_mask_deg" in r.output
+    assert not (tmp_path / "o").exists()  # nothing written before the manifest is valid
+    r = CliRunner().invoke(app, ["sweep", str(man), "--out", "o", "--workers", "2",
+                                 "--scheduler", "tcp://x:8786"])  # fmt: skip
+    assert r.exit_code == 2 and "not both" in r.output

@@ -671,7 +671,50 @@ def bench_odometry(data: Path, repeat: int) -> dict[str, Any]:
     return out
 
 
+def bench_sweep(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 17: a 2-drive x 4-setting sweep (the embedded datasets, wls-ef and wls-ef-ne,
+    four elevation masks) on a LocalCluster of 2 workers against the same 8 runs one after
+    the other in this process; the datasets are generated before either is timed."""
+    import tempfile
+
+    import yaml
+
+    from fgnss.datasets import ensure_dataset
+    from fgnss.sweep.manifest import expand, load_manifest
+    from fgnss.sweep.runner import run_one, run_sweep
+
+    names = ["busstop_static", "hk_drive_dynamic"]
+    for n in names:
+        ensure_dataset(n)
+    doc = {
+        "drives": [{"name": n, "dataset": n} for n in names],
+        "methods": ["wls-ef", "wls-ef-ne"],
+        "grid": {"gnss.elevation_mask_deg": [10, 15, 20, 25]},
+    }
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        man = Path(tmp) / "sweep.yaml"
+        man.write_text(yaml.safe_dump(doc))
+        m, root = load_manifest(man)
+        t0 = time.perf_counter()
+        for r in expand(m, root, Path(tmp) / "serial"):
+            rec = run_one(r.__dict__)
+            assert rec["status"] == "ok", rec["error"]
+        out["serial_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        res = run_sweep(man, Path(tmp) / "sweep", workers=2)
+        out["sweep_2_workers_s"] = time.perf_counter() - t0
+        assert all(r["status"] == "ok" for r in res.records)
+        t0 = time.perf_counter()
+        run_sweep(man, Path(tmp) / "sweep", workers=2)
+        out["resume_all_finished_s"] = time.perf_counter() - t0
+    out["runs"] = 8
+    out["speedup_vs_serial"] = out["serial_s"] / out["sweep_2_workers_s"]
+    return out
+
+
 SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
+    "sweep": bench_sweep,
     "cli": bench_cli,
     "odometry": bench_odometry,
     "big_files": bench_big_files,

@@ -64,6 +64,24 @@ class _Warnings(logging.Handler):
         self.messages.append(record.getMessage())
 
 
+def _restore_malloc() -> None:
+    """On a worker started with MALLOC_TRIM_THRESHOLD_ (a `dask worker` with Dask's default
+    config), raise glibc's mmap and trim thresholds to what its adaptive rule reaches for
+    our arrays (32 MB), so that arrays are not mmapped and unmapped one by one."""
+    if "MALLOC_TRIM_THRESHOLD_" not in os.environ or getattr(_restore_malloc, "done", False):
+        return
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_threshold = -1, -3
+        libc.mallopt(m_mmap_threshold, 32 << 20)
+        libc.mallopt(m_trim_threshold, 64 << 20)
+    except (OSError, AttributeError):
+        return  # not glibc: nothing to undo
+    _restore_malloc.done = True  # type: ignore[attr-defined]
+
+
 def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     """Solve one (drive, setting) into its folder: the task a worker runs. Never raises: a
     failure is a record with `status: failed` and the error."""
@@ -72,10 +90,12 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     from fgnss.pipeline import run_solve
 
     t0 = time.perf_counter()
+    _restore_malloc()
     rec: dict[str, Any] = {
         "drive": spec["drive"], "setting_id": spec["setting_id"], "swept": spec["swept"],
         "methods": spec["methods"], "out_dir": spec["out_dir"], "status": "ok", "error": "",
         "metrics": {}, "n_fixes": {}, "n_epochs": 0, "warnings": [], "host": os.uname().nodename,
+        "pid": os.getpid(), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }  # fmt: skip
     catcher = _Warnings()
     root = logging.getLogger("fgnss")
@@ -179,6 +199,13 @@ def _client(workers: int | None, scheduler: str | None, n_tasks: int) -> Any:
         logging.getLogger(name).setLevel(logging.WARNING)
     if scheduler is not None:
         return Client(scheduler, timeout="30s")
+    import dask
+
+    # Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536 in their workers, which turns glibc's
+    # adaptive mmap threshold off: every numpy array above 128 kB becomes an mmap/munmap
+    # pair, and a run takes 1.5x as long (hk_drive_dynamic: 27 s instead of 18 s, 7 s of it
+    # in the kernel). Keep one thread per library (OMP etc.), drop the trim setting.
+    dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None})
     n = workers or min(os.cpu_count() or 1, max(n_tasks, 1))
     cluster = LocalCluster(
         n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
