@@ -201,6 +201,7 @@ class GraphConfig(_Model):
     nonholonomic: bool = True  # with a yaw: the lateral velocity is ~0
     heading_lateral_mps: Pos = 0.3  # its sigma: lateral velocity in the yaw's frame (m/s)
     lidar_odometry: bool = False  # LiDAR drives: KISS-ICP relative-pose factors (odometry.*)
+    tdcp: bool = False  # carrier-phase displacement factors between epochs (tdcp.*)
     stationary_detection: bool = True  # dynamic drives: zero velocity where the car stands
     stationary_speed_mps: NonNeg = 0.2  # Doppler speed below this ...
     stationary_min_s: NonNeg = 3.0  # ... for at least this long is a stop
@@ -254,10 +255,26 @@ class OdometryConfig(_Model):
     max_chain_s: Pos = 2.0  # epochs farther apart than this get no odometry factor (s)
 
 
+class TdcpConfig(_Model):
+    """Time-differenced carrier phase: displacements between epochs, their slip tests and
+    their graph factor (`graph.tdcp`)."""
+
+    sigma_m: Pos = 0.01  # carrier-phase sigma at zenith per epoch (m; / sin(el))
+    cn0_ref_dbhz: NonNeg = 45.0  # below this C/N0 the sigma grows by the amplitude ratio
+    max_dt_s: Pos = 5.0  # epochs farther apart than this are not differenced (s)
+    doppler_slip_m: Pos = 3.0  # a phase change this far from the Doppler's is a slip (m)
+    residual_k: Pos = 4.0  # normalised residual above which a difference is left out
+    max_variance_factor: Pos = 25.0  # a pair with a larger a-posteriori variance factor: none
+    min_redundancy: PosInt = 2  # satellites beyond the unknowns (3 + one per clock) a pair needs
+    doppler_gate_m: Pos = 1.5  # a displacement this far from the Doppler's (same satellites): none
+    huber_k: Pos = 1.345  # the displacement factor's Huber kernel (sigma units)
+
+
 class Config(_Model):
     gnss: GnssConfig = Field(default_factory=GnssConfig)
     lidar: LidarConfig = Field(default_factory=LidarConfig)
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
+    tdcp: TdcpConfig = Field(default_factory=TdcpConfig)
     solver: SolverConfig = Field(default_factory=SolverConfig)
     gating: GatingConfig = Field(default_factory=GatingConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)

@@ -27,6 +27,7 @@ from fgnss.gnss.epoch_solvers import ref_fixes, solve_epochs
 from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.obsdata import ObsData
 from fgnss.gnss.observables import prepare_epochs
+from fgnss.gnss.tdcp import PhaseEpoch
 from fgnss.gnss.time import week_tow
 from fgnss.graph.guards import StopDetector, YawGuard
 from fgnss.graph.inputs import drive_inputs
@@ -72,6 +73,7 @@ class LivePositioner:
         self.yaw_seen = False  # a yaw came with an epoch (later ones without: ok_no_yaw)
         self.last_fix_m: FloatArray | None = None  # the last WLS fix: x, y, z, clocks (m)
         self.last_t_ns: int | None = None  # the last epoch taken (later ones only)
+        self.last_phase: PhaseEpoch | None = None  # graph.tdcp: the last epoch's phases
 
     def _stationary(self, t_ns: int, speed_mps: float) -> bool:
         """Causal stop detection (the batch modes' `StopDetector`, without their backfill of
@@ -97,6 +99,7 @@ class LivePositioner:
         try:
             batch = prepare_epochs(obs, nav, self.cfg.gnss)
         except FgnssError:  # e.g. no ephemeris decoded yet on a fresh stream
+            self.last_phase = None
             return LiveFix(t_ns, nan3, nan3, "no_ephemeris", 0, 0.0)
         ref = solve_epochs(batch, self.cfg.gnss, self.cfg.solver, self.opts)
         weights = yaw = None
@@ -104,7 +107,9 @@ class LivePositioner:
             weights = gate_drive(batch, ref, [obstacles], self.cfg).weights
             if self.cfg.graph.heading_factor and not self.yaw_rejected:
                 yaw = np.array([obstacles.yaw_rad])
-        inputs = drive_inputs(batch, self.cfg, self.opts, ref, weights, yaw, self.last_fix_m)
+        inputs = drive_inputs(batch, self.cfg, self.opts, ref, weights, yaw, self.last_fix_m,
+                              prev_phase=self.last_phase)  # fmt: skip
+        self.last_phase = inputs.last_phase
         if ref_fixes(ref)[0]:
             self.last_fix_m = np.concatenate([ref.x_ecef_m[0], np.nan_to_num(ref.clock_m[0])])
         inp, mask = inputs.epochs[0], inputs.robust_masks[0]

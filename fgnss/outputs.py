@@ -38,6 +38,7 @@ from fgnss.methods import (
 
 if TYPE_CHECKING:  # annotations only (the gate and the drives are imported where used)
     from fgnss.gating.gate import EpochObstacles
+    from fgnss.gnss.tdcp import PairResult
 
 
 log = logging.getLogger(__name__)
@@ -424,3 +425,36 @@ def report(out: Path, res: SolveResult, *args: Any) -> None:
         raise
     except Exception as err:  # a figure must not lose the results
         log.warning("report not written: %s: %s", type(err).__name__, err)
+
+
+TDCP_COLUMNS = (
+    "gps_week", "tow_s", "de_m", "dn_m", "du_m", "sigma_e_m", "sigma_n_m", "sigma_u_m",
+    "n_common", "n_used", "n_slips", "rms_m", "status",
+)  # fmt: skip
+
+
+def write_tdcp(
+    path: Path, batch: EpochBatch, pairs: list[PairResult], origin_llh: npt.ArrayLike
+) -> None:
+    """tdcp.csv: per epoch the carrier-phase displacement from the previous epoch (ENU at the
+    exports' origin, m) with its sigmas, the satellites both epochs had, those used, those
+    left out as slips, the residual RMS and the pair's status (docs/outputs.md)."""
+    from fgnss.gnss.frames import enu_rotation
+
+    o = np.asarray(origin_llh, dtype=np.float64)
+    rot = enu_rotation(o[0], o[1])
+    with atomic_write(path) as f:
+        f.write(",".join(TDCP_COLUMNS) + "\n")
+        for e, p in enumerate(pairs):
+            d = s = np.full(3, np.nan)
+            n_used, rms = 0, float("nan")
+            if p.disp is not None:
+                d = rot @ p.disp.d_ecef_m
+                s = np.sqrt(np.diag(rot @ p.disp.cov_ecef_m2 @ rot.T))
+                n_used, rms = p.disp.n_used, p.disp.rms_m
+            nums = ",".join("" if not np.isfinite(v) else f"{v:.4f}" for v in (*d, *s))
+            f.write(
+                f"{int(batch.week[e])},{float(batch.tow_s[e]):.3f},{nums},{p.n_common},"
+                f"{n_used},{len(p.dropped)},{'' if not np.isfinite(rms) else f'{rms:.4f}'},"
+                f"{p.status}\n"
+            )

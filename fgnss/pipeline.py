@@ -49,6 +49,7 @@ from fgnss.outputs import (
     write_metrics,
     write_receiver_outputs,
     write_satellites_csv,
+    write_tdcp,
     write_truth_tum,
 )
 
@@ -226,6 +227,7 @@ class _MethodWriter:
 
         self.out, self.batch, self.cfg = out, batch, cfg
         self.origin: Any = None  # geodetic (lat, lon, h) of the exports' local frame
+        self.tdcp_written = False
         self.inputs = [str(p) for p in drive.paths]
         self.bar = tqdm(
             total=n, desc=f"{drive.label}: methods", unit="method", disable=not progress
@@ -240,6 +242,11 @@ class _MethodWriter:
         cfg = self.cfg
         write_method(self.out, self.batch, r, self.inputs, list(cfg.output.exports), self.origin,
                      pos_header(cfg, r.name), cfg.output.tum_time)  # fmt: skip
+        tdcp = None if r.graph is None else r.graph.tdcp
+        if tdcp is not None and not self.tdcp_written and self.origin is not None:
+            # every graph method has the same pairs (one reference): written once
+            write_tdcp(self.out / "tdcp.csv", self.batch, tdcp, self.origin)
+            self.tdcp_written = True
 
     def __enter__(self) -> _MethodWriter:
         return self

@@ -713,7 +713,72 @@ def bench_sweep(data: Path, repeat: int) -> dict[str, Any]:
     return out
 
 
+def bench_tdcp(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 18: on tst2019 GC, batch fgo with and without the carrier-phase factors (time
+    and accuracy in the same run), and the TDCP displacements against the truth's between
+    consecutive epochs that both have truth."""
+    import numpy as np
+
+    from fgnss.config import load_config
+    from fgnss.eval.metrics import compute_metrics, enu_errors
+    from fgnss.gnss.epoch_solvers import ref_fixes, solve_epochs
+    from fgnss.gnss.frames import geodetic_to_ecef
+    from fgnss.gnss.observables import prepare_epochs
+    from fgnss.gnss.rinex import read_obs
+    from fgnss.gnss.rinex_nav import read_navs
+    from fgnss.gnss.tdcp import drive_tdcp
+    from fgnss.io.truth import read_truth
+    from fgnss.methods import epoch_options, fixes
+    from fgnss.pipeline import solve_batch
+
+    d = data / "tst2019"
+    obs = d / "COM3_190428_124409.obs"
+    if not obs.exists():
+        return {"skipped": f"{obs} not found"}
+    truth = read_truth(d / "groundTruth_TST.csv")
+    out: dict[str, Any] = {}
+    for on in (False, True):
+        cfg = load_config(None, ["gnss.systems=[G,C]", f"graph.tdcp={str(on).lower()}"])
+        b = prepare_epochs(read_obs(obs), read_navs([d / "hksc1180.19n", d / "hksc1180.19b"]),
+                           cfg.gnss)  # fmt: skip
+        llh = truth.at(b.t_ns)
+        has = np.all(np.isfinite(llh), axis=1)
+        t, res = _median_time(lambda: solve_batch(b, cfg, ["fgo", "isam2"]), max(1, min(repeat, 2)))  # noqa: B023
+        key = "with_tdcp" if on else "without"
+        out[f"fgo_isam2_s_{key}"] = t  # fgo and isam2 together
+        for m in ("fgo", "isam2"):
+            sol = res[m].sol
+            met = compute_metrics(enu_errors(sol.x_ecef_m, llh), has, fixes(sol), res[m].n_excluded)
+            out[f"{m}_{key}"] = {k: met[k] for k in ("mae_3d_m", "rmse_h_m", "rmse_v_m")}
+        if on:
+            ref = solve_epochs(b, cfg.gnss, cfg.solver, epoch_options("wls-ef", cfg))
+            ok = ref_fixes(ref)
+            last = np.maximum.accumulate(np.where(ok, np.arange(b.n_epochs), -1))
+            x = np.where((last >= 0)[:, None], ref.x_ecef_m[np.maximum(last, 0)], np.nan)
+            pairs = drive_tdcp(b, x, ok, cfg.gnss, cfg.tdcp).pairs
+            xt = geodetic_to_ecef(llh)
+            errs = []
+            for k in range(1, b.n_epochs):
+                disp = pairs[k].disp
+                if disp is not None and has[k] and has[k - 1]:
+                    errs.append(float(np.linalg.norm(disp.d_ecef_m - (xt[k] - xt[k - 1]))))
+            out["tdcp_pairs_ok"] = sum(p.disp is not None for p in pairs)
+            out["tdcp_pairs_with_truth"] = len(errs)
+            out["tdcp_displacement_error_m"] = {
+                "median": float(np.median(errs)), "p90": float(np.percentile(errs, 90)),
+            }  # fmt: skip
+    out["time_ratio_tdcp"] = out["fgo_isam2_s_with_tdcp"] / out["fgo_isam2_s_without"]
+    out["targets"] = {
+        "time_ratio_tdcp": "<= 1.5",
+        "tdcp_displacement_error_m.median": "<= 0.10",
+        "fgo_with_tdcp.rmse_h_m": "<= 5",
+        "fgo_with_tdcp.mae_3d_m": "<= 8",
+    }
+    return out
+
+
 SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
+    "tdcp": bench_tdcp,
     "sweep": bench_sweep,
     "cli": bench_cli,
     "odometry": bench_odometry,

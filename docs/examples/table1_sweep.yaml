@@ -6,5 +6,5 @@ drives:
 methods: [wls-ef, wls-ef-ne]
 set: ["gating.detector=bus"]
 grid:
-  gating.s_threshold: [5, 10, 20]
-  gnss.snr_threshold_dbhz: [40, 45, 50]
+  gating.s_threshold: [10, 300, 1000]     # deg^2 of skyplot area beyond the bus edge
+  gnss.snr_threshold_dbhz: [35, 40, 45]   # C/N0 at or above: taken as LOS

@@ -49,6 +49,9 @@ class ObsData:
     types: list[str]
     values: npt.NDArray[np.float64]
     warnings: list[str] = field(default_factory=list)
+    # per row and type, for the phase (L) columns; None when the source has none:
+    lli: npt.NDArray[np.int8] | None = None  # RINEX loss-of-lock indicator (bit 0: slip)
+    lock_s: npt.NDArray[np.float64] | None = None  # u-blox lock time (s), NaN if unknown
 
     @property
     def n_epochs(self) -> int:
@@ -70,6 +73,8 @@ class ObsData:
             self.sat_line[rows],
             self.types,
             self.values[rows],
+            lli=None if self.lli is None else self.lli[rows],
+            lock_s=None if self.lock_s is None else self.lock_s[rows],
         )
 
     def column(self, obs_type: str) -> npt.NDArray[np.float64]:
@@ -154,4 +159,6 @@ def order_epochs(obs: ObsData) -> ObsData:
         sat_line=obs.sat_line[rows],
         values=obs.values[rows],
         warnings=warnings,
+        lli=None if obs.lli is None else obs.lli[rows],
+        lock_s=None if obs.lock_s is None else obs.lock_s[rows],
     )

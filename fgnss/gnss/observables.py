@@ -56,6 +56,8 @@ class SignalTable:
     doppler_hz: FloatArray
     carrier_cyc: FloatArray
     freq_hz: FloatArray
+    phase_lli: npt.NDArray[np.int8]  # the phase's loss-of-lock indicator (0 without one)
+    lock_s: FloatArray  # the phase's lock time (s; u-blox), NaN where the source has none
 
 
 def _companion(code: str, kind: str) -> str:
@@ -138,6 +140,8 @@ def select_signals(obs: ObsData, codes: dict[str, list[str]], glo_k: FloatArray)
         doppler_hz=np.full(n, np.nan),
         carrier_cyc=np.full(n, np.nan),
         freq_hz=np.full(n, np.nan),
+        phase_lli=np.zeros(n, dtype=np.int8),
+        lock_s=np.full(n, np.nan),
     )
     for sys, prio in codes.items():
         rows = obs.sat_sys == sys
@@ -154,7 +158,14 @@ def select_signals(obs: ObsData, codes: dict[str, list[str]], glo_k: FloatArray)
             out.pr_m[take] = pr[take]
             out.cn0_dbhz[take] = obs.column(_companion(code, "S"))[take]
             out.doppler_hz[take] = obs.column(_companion(code, "D"))[take]
-            out.carrier_cyc[take] = obs.column(_companion(code, "L"))[take]
+            phase = _companion(code, "L")
+            out.carrier_cyc[take] = obs.column(phase)[take]
+            if phase in obs.types:
+                col = obs.types.index(phase)
+                if obs.lli is not None:
+                    out.phase_lli[take] = obs.lli[take, col]
+                if obs.lock_s is not None:
+                    out.lock_s[take] = obs.lock_s[take, col]
             f = _band_freq_hz(sys, code, glo_k)
             out.freq_hz[take] = f[take] if isinstance(f, np.ndarray) else f
     return out
@@ -234,6 +245,9 @@ class EpochBatch:
     cn0_dbhz: FloatArray
     doppler_hz: FloatArray
     freq_hz: FloatArray
+    carrier_cyc: FloatArray  # the selected signal's carrier phase (cycles), NaN without one
+    phase_lli: npt.NDArray[np.int8]  # its loss-of-lock indicator (bit 0 slip, 1 half cycle)
+    lock_s: FloatArray  # its lock time (s; u-blox), NaN where the source has none
     var_eph_m2: FloatArray
     iono_model: npt.NDArray[np.int8]
     iono_scale: FloatArray
@@ -460,6 +474,9 @@ def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
         cn0_dbhz=pad(sig.cn0_dbhz, np.nan),
         doppler_hz=pad(sig.doppler_hz, np.nan),
         freq_hz=pad(f, np.nan),
+        carrier_cyc=pad(sig.carrier_cyc, np.nan),
+        phase_lli=pad(sig.phase_lli, 0),
+        lock_s=pad(sig.lock_s, np.nan),
         var_eph_m2=pad(np.nan_to_num(st.var_eph_m2), 0.0),
         iono_model=pad(iono_model, 0),
         iono_scale=pad(np.nan_to_num(iono_scale), 0.0),

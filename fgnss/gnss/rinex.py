@@ -118,6 +118,9 @@ class _ObsBuilder:
         self.sat_prn = array("h")
         self.sat_line = array("i")
         self.values = array("d")
+        # loss-of-lock indicators of the phase columns (RINEX: the digit after each value)
+        self.phase_cols = {c for c, t in enumerate(self.types) if t.startswith("L")}
+        self.lli = array("b")
         self.warnings: list[str] = []
 
     def add_epoch(self, t_ns: int, flag: int, line_no: int, status: str = "") -> int:
@@ -134,6 +137,7 @@ class _ObsBuilder:
             self.sat_prn.pop()
             self.sat_line.pop()
             del self.values[len(self.values) - self.n_types :]
+            del self.lli[len(self.lli) - self.n_types :]
 
     def build(self, path: Path, hdr: ObsHeader) -> ObsData:
         values = (
@@ -155,13 +159,26 @@ class _ObsBuilder:
             types=self.types,
             values=values,
             warnings=self.warnings,
+            lli=(
+                np.frombuffer(self.lli, dtype=np.int8).reshape(-1, self.n_types).copy()
+                if self.phase_cols and len(self.lli)
+                else None
+            ),
         )
 
 
 def _values(
-    path: Path, line: str, line_no: int, start: int, cols: list[int], n_types: int, row: list[float]
+    path: Path,
+    line: str,
+    line_no: int,
+    start: int,
+    cols: list[int],
+    row: list[float],
+    phase_cols: set[int],
+    lli: list[int],
 ) -> None:
-    """Parse 16-column observation fields of `line` from `start` into row[cols[k]]."""
+    """Parse 16-column observation fields of `line` from `start` into row[cols[k]], and the
+    loss-of-lock digit of the phase columns into lli[cols[k]]."""
     for k, c in enumerate(cols):
         s = line[start + 16 * k : start + 16 * k + 14]
         if s and not s.isspace():
@@ -171,6 +188,10 @@ def _values(
                 raise RinexError(
                     path, f"observation field {k + 1} {s.strip()!r} is not a number", line_no
                 ) from err
+            if c in phase_cols:
+                flag = line[start + 16 * k + 14 : start + 16 * k + 15]
+                if flag.isdigit():
+                    lli[c] = int(flag)
 
 
 def _time_from_rinex3(line: str) -> int:
@@ -242,8 +263,9 @@ def _parse_obs3(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
             if cols is None:
                 continue  # a system without declared observation types (e.g. SBAS)
             row = [_NAN] * b.n_types
+            lli = [0] * b.n_types
             try:
-                _values(path, sl, j + 1, 3, cols, b.n_types, row)
+                _values(path, sl, j + 1, 3, cols, row, b.phase_cols, lli)
             except RinexError as err:
                 bad = str(err)
                 break
@@ -252,6 +274,7 @@ def _parse_obs3(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
             b.sat_prn.append(prn)
             b.sat_line.append(j + 1)
             b.values.extend(row)
+            b.lli.extend(lli)
         if bad:
             b.drop_rows_of(ep)
             b.epoch_status[ep] = f"corrupt_record: {path.name}:{i + 1}"
@@ -364,6 +387,7 @@ def _parse_obs2(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
                 bad = f"file ends inside the epoch of line {i + 1} (truncated file)"
                 break
             row = [_NAN] * b.n_types
+            lli = [0] * b.n_types
             cols = b.col_of.get(sys, b.col_of["G"])
             try:
                 for m in range(lines_per_sat):
@@ -375,7 +399,7 @@ def _parse_obs2(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
                             f"a new epoch starts here",
                             j + m + 1,
                         )
-                    _values(path, ol, j + m + 1, 0, cols[5 * m : 5 * m + 5], b.n_types, row)
+                    _values(path, ol, j + m + 1, 0, cols[5 * m : 5 * m + 5], row, b.phase_cols, lli)
             except RinexError as err:
                 bad = str(err)
                 break
@@ -384,6 +408,7 @@ def _parse_obs2(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
             b.sat_prn.append(prn)
             b.sat_line.append(j + 1)
             b.values.extend(row)
+            b.lli.extend(lli)
             j += lines_per_sat
         if bad:
             b.drop_rows_of(ep)

@@ -28,12 +28,14 @@ from fgnss.config import Config
 from fgnss.gnss.constants import CLIGHT_MPS
 from fgnss.gnss.epoch_solvers import min_satellites
 from fgnss.gnss.frames import rot_rpy, rotation_to_quat_xyzw
+from fgnss.gnss.tdcp import Displacement
 from fgnss.graph.factors import (
     EpochMeasurements,
     RelativePose,
     attitude_prior,
     clock_factor,
     cv_factor,
+    displacement_factor,
     doppler_factors,
     key_clk,
     key_drift,
@@ -65,6 +67,7 @@ class EpochInput:
     yaw_rad: float | None = None  # INS yaw (ENU, counter-clockwise from East)
     v0_ecef_mps: FloatArray | None = None  # Doppler velocity: the batch modes' first guess
     odometry: RelativePose | None = None  # LiDAR odometry from the previous epoch
+    tdcp: Displacement | None = None  # carrier-phase displacement from the previous epoch
 
 
 @dataclass(frozen=True)
@@ -194,9 +197,11 @@ class DriveGraphBuilder:
         self.prev_drift = 0.0
         self.prev_pose_lin = gtsam.Pose3()  # the last epoch's linearisation point (motion)
         self.prev_v_lin = np.zeros(3)
+        self.prev_arm = np.zeros(3)  # the last epoch's antenna offset in nav (m)
         self.lever_m = np.asarray(cfg.extrinsics.antenna_xyz_m, dtype=float)
         self.att_sigma_rad = np.radians(np.asarray(cfg.graph.attitude_sigma_deg, dtype=float))
         self.jumps = ClockJumpDetector(cfg.graph.clock_jump_m)
+        self.tdcp_huber_k = cfg.tdcp.huber_k
 
     @property
     def started(self) -> bool:
@@ -267,7 +272,9 @@ class DriveGraphBuilder:
         else:
             self._start_segment(graph, k, inp)
         status = "gap_restart" if restart else "clock_jump" if jump else "ok"
+        rot_prev, arm_prev = np.asarray(self.prev_pose_lin.rotation().matrix()), self.prev_arm
         rot = nav_r_body(inp.yaw_rad)
+        self.prev_arm = self._arm_nav(inp.yaw_rad)
         v_lin = self._motion(graph, k, inp, rot, dt, linked and not jump)
         values.insert(key_pose(k), gtsam.Pose3(gtsam.Rot3(rot), gtsam.Point3(*self.x)))
         values.insert(key_vel(k), v_lin)
@@ -278,6 +285,10 @@ class DriveGraphBuilder:
             self._clock_links(graph, values, k, dt, jump)
             if inp.odometry is not None:
                 graph.add(odometry_factor(k, inp.odometry))
+            if inp.tdcp is not None:
+                graph.add(
+                    self._displacement(k, inp.tdcp, (rot_prev, rot), (arm_prev, self.prev_arm))
+                )
         self.prev_values = values
         self.prev_clk_s, self.prev_drift = self.clk_s.copy(), float(self.drift)
         n_meas = self._pseudoranges(graph, inp, k, robust_mask)
@@ -287,6 +298,21 @@ class DriveGraphBuilder:
         self.k, self.t_prev = k, inp.t_s
         self.prev_stationary = inp.stationary
         return EpochUpdate(graph, values, keys, status, n_meas)
+
+    def _displacement(
+        self,
+        k: int,
+        disp: Displacement,
+        rots: tuple[FloatArray, FloatArray],
+        arms: tuple[FloatArray, FloatArray],
+    ) -> gtsam.NonlinearFactor:
+        """The carrier-phase displacement of the antenna from the last epoch, as the body's
+        (the lever arm's turn taken off), in the nav frame."""
+        assert self.frame is not None
+        r = self.frame.ecef_r_nav
+        d_nav = r.T @ disp.d_ecef_m - (arms[1] - arms[0])
+        cov_nav = r.T @ disp.cov_ecef_m2 @ r
+        return displacement_factor(k, d_nav, cov_nav, rots, self.tdcp_huber_k)
 
     def _min_sats(self, meas: EpochMeasurements) -> int:
         used = np.ones((1, len(meas.pr_m)), bool)

@@ -325,3 +325,31 @@ def odometry_factor(k: int, odo: RelativePose) -> gtsam.NonlinearFactor:
     return gtsam.BetweenFactorPose3(
         key_pose(k - 1), key_pose(k), gtsam.Pose3(odo.rel), gtsam.noiseModel.Diagonal.Sigmas(sigmas)
     )
+
+
+LOOSE_ROT_SIGMA_RAD = 10.0  # a displacement factor leaves the attitude to its priors
+
+
+def displacement_factor(
+    k: int,
+    d_nav_m: FloatArray,
+    cov_nav_m2: FloatArray,
+    rots: tuple[FloatArray, FloatArray],
+    huber_k: float,
+) -> gtsam.NonlinearFactor:
+    """A measured displacement of the body from epoch k-1 to k (nav m, covariance m^2; the
+    carrier phase's) as a BetweenFactorPose3 whose translation is it in p_{k-1}'s axes and
+    whose rotation is the change between the attitudes `rots` (nav <- body at k-1 and k)
+    with a loose sigma; the covariance is taken into the error's frame (p_k's axes), and a
+    Huber kernel wraps the whole."""
+    r0, r1 = rots
+    rel = np.eye(4)
+    rel[:3, :3] = r0.T @ r1
+    rel[:3, 3] = r0.T @ d_nav_m
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = np.eye(3) * LOOSE_ROT_SIGMA_RAD**2
+    cov[3:, 3:] = r1.T @ cov_nav_m2 @ r1
+    noise = gtsam.noiseModel.Robust.Create(
+        gtsam.noiseModel.mEstimator.Huber.Create(huber_k), gtsam.noiseModel.Gaussian.Covariance(cov)
+    )
+    return gtsam.BetweenFactorPose3(key_pose(k - 1), key_pose(k), gtsam.Pose3(rel), noise)

@@ -14,6 +14,7 @@ from fgnss.gnss.constants import CLIGHT_MPS
 from fgnss.gnss.epoch_solvers import EpochSolutions, ref_fixes
 from fgnss.gnss.model import EpochSolverOptions, Evaluation, evaluate
 from fgnss.gnss.observables import EpochBatch
+from fgnss.gnss.tdcp import PairResult, PhaseEpoch, drive_tdcp
 from fgnss.gnss.velocity import DopplerVelocity, doppler_velocity
 from fgnss.gnss.weighting import ObsWeights
 from fgnss.graph.builder import EpochInput
@@ -71,6 +72,8 @@ class DriveInputs:
     epochs: list[EpochInput]
     robust_masks: list[BoolArray | None]
     ref: EpochSolutions
+    tdcp: list[PairResult] | None = None  # graph.tdcp: each epoch's pair from the last
+    last_phase: PhaseEpoch | None = None  # the batch's last epoch (the next one's previous)
 
 
 def drive_inputs(
@@ -82,12 +85,15 @@ def drive_inputs(
     yaw_rad: FloatArray | None = None,
     last_fix_m: FloatArray | None = None,
     odometry: list[RelativePose | None] | None = None,
+    prev_phase: PhaseEpoch | None = None,
 ) -> DriveInputs:
     """Measurements of every epoch under the gate's `weights`, evaluated at the WLS fix
     `ref` (or, without one, at the last fix: the elevation mask and delays hardly move over
     an outage; `last_fix_m` = (x, y, z, clocks) in m is the last fix before this batch, for
     live epoch-by-epoch use). The robust kernel wraps every pseudorange under
-    `graph.robust_all`, else only those the weights mark (`gating.policy: robust`)."""
+    `graph.robust_all`, else only those the weights mark (`gating.policy: robust`). With
+    `graph.tdcp`, each epoch's carrier-phase displacement from the one before (`prev_phase`:
+    the epoch before the batch) at the same reference positions."""
     t0 = int(batch.t_ns[0])
     ok = ref_fixes(ref)
     # the model is evaluated at each epoch's WLS fix, or the last one before it
@@ -110,6 +116,11 @@ def drive_inputs(
             meas_of[e] = m
     vel = doppler_velocity(batch, ref.x_ecef_m, ok)
     stationary = stationary_epochs(batch, ref, cfg, vel)
+    tdcp = None
+    if cfg.graph.tdcp:
+        x_ref = np.full((batch.n_epochs, 3), np.nan)
+        x_ref[idx] = x_eval[:, :3]
+        tdcp = drive_tdcp(batch, x_ref, ok, cfg.gnss, cfg.tdcp, prev_phase)
     out: list[EpochInput] = []
     masks: list[BoolArray | None] = []
     for e in range(batch.n_epochs):
@@ -125,13 +136,16 @@ def drive_inputs(
                 yaw,
                 vel.v_ecef_mps[e].copy() if np.all(np.isfinite(vel.v_ecef_mps[e])) else None,
                 None if odometry is None else odometry[e],
+                None if tdcp is None else tdcp.pairs[e].disp,
             )
         )
         mask = None  # None: the kernel on all
         if meas is not None and not cfg.graph.robust_all:
             mask = np.zeros(len(meas.pr_m), bool) if marked is None else marked[e, meas.slots]
         masks.append(mask)
-    return DriveInputs(out, masks, ref)
+    if tdcp is None:
+        return DriveInputs(out, masks, ref)
+    return DriveInputs(out, masks, ref, tdcp.pairs, tdcp.last)
 
 
 def stationary_epochs(

@@ -15,6 +15,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import Config
+from fgnss.gnss.tdcp import PairResult
 from fgnss.graph.builder import DriveGraphBuilder, EpochInput, Fix
 from fgnss.graph.factors import key_pose
 from fgnss.graph.inputs import DriveInputs
@@ -41,6 +42,7 @@ class GraphRun:
     fixes: list[Fix] = field(default_factory=list)
     quat_nav_body: FloatArray | None = None  # (E, 4) x, y, z, w: the estimated attitude
     ecef_r_nav: FloatArray | None = None  # the nav (local ENU) frame's axes in ECEF
+    tdcp: list[PairResult] | None = None  # graph.tdcp: each epoch's carrier-phase pair
 
 
 def _empty(n_ep: int, n_clk: int) -> GraphRun:

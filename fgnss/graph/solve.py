@@ -42,7 +42,8 @@ def solve_graph(
     the gate's `weights` (None: ungated). Fixes at epochs the gate could not see (`no_scan`)
     or without a yaw get the statuses `ok_no_scan` / `ok_no_yaw`: their pseudoranges went in
     ungated / without heading. `odometry` (per epoch, from the previous one) adds the LiDAR
-    odometry's relative-pose factors."""
+    odometry's relative-pose factors; `graph.tdcp` the carrier-phase displacements (kept in
+    the run's `tdcp`)."""
     if mode == "epoch":
         from fgnss.graph.epoch import solve_epoch_graphs
 
@@ -53,8 +54,11 @@ def solve_graph(
     def run_mode(yaw: FloatArray | None) -> GraphRun:
         inp = drive_inputs(batch, cfg, opts, ref, weights, yaw, odometry=odometry)
         if mode in ("batch", "gnc"):
-            return solve_batch_graph(inp, cfg, n_clk, mode == "gnc", progress, name)
-        return solve_online(inp, cfg, n_clk, mode, progress, name)
+            r = solve_batch_graph(inp, cfg, n_clk, mode == "gnc", progress, name)
+        else:
+            r = solve_online(inp, cfg, n_clk, mode, progress, name)
+        r.tdcp = inp.tdcp
+        return r
 
     run = run_mode(yaw_rad)
     if yaw_rad is not None:

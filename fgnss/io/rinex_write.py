@@ -61,6 +61,7 @@ class ObsRecord:
 
     sat: str  # e.g. "G05"
     values: list[float]  # NaN = blank
+    lli: list[int] | None = None  # per value: the loss-of-lock digit (0: none written)
 
 
 def write_obs(
@@ -103,8 +104,10 @@ def write_obs(
                 f"{sec:11.7f}  0{len(recs):3d}\n"
             )
             for r in recs:
+                lli = r.lli or [0] * len(r.values)
                 fields = "".join(
-                    f"{v:14.3f}  " if np.isfinite(v) else " " * 16 for v in r.values
+                    f"{v:14.3f}{str(f) if f else ' '} " if np.isfinite(v) else " " * 16
+                    for v, f in zip(r.values, lli, strict=True)
                 ).rstrip()
                 body.append(f"{r.sat}{fields}\n")
             n += 1

@@ -492,6 +492,8 @@ def _obs_from_rawx(
     key = (ep.astype(np.int64) * 256 + sys_code) * 1024 + prn
     uniq, row = np.unique(key, return_inverse=True)
     values = np.full((uniq.size, len(union)), np.nan)
+    lli = np.zeros((uniq.size, len(union)), dtype=np.int8)
+    lock_s = np.full((uniq.size, len(union)), np.nan)
     trk = meas["trk"].astype(np.int64)
     for c in np.unique(code):
         for s_ in np.unique(sys[code == c]):
@@ -501,6 +503,11 @@ def _obs_from_rawx(
             cp = np.where(trk[m] & 0x02, meas["cp"][m], np.nan)
             values[r, col["C" + c]] = pr
             values[r, col["L" + c]] = cp
+            # trkStat bit 2: half cycle resolved (else LLI bit 1, half-cycle ambiguity);
+            # bit 3: half a cycle subtracted (our bit 3: a change between epochs is a jump)
+            lc = col["L" + c]
+            lli[r, lc] = np.where(trk[m] & 0x04, 0, 2) | np.where(trk[m] & 0x08, 8, 0)
+            lock_s[r, lc] = meas["lock"][m] / 1000.0
             values[r, col["D" + c]] = meas["do"][m]
             values[r, col["S" + c]] = meas["cno"][m]
     first = np.unique(row, return_index=True)[1]
@@ -523,5 +530,7 @@ def _obs_from_rawx(
         types=union,
         values=values,
         warnings=[f"{p}: {resets} receiver clock resets (RXM-RAWX recStat)"] if resets else [],
+        lli=lli,
+        lock_s=lock_s,
     )
     return obs, resets

@@ -38,6 +38,8 @@ class EpochObs:
     sats: list[str]
     values: list[list[float]]  # per satellite, OBS_TYPES order
     labels: list[tuple[str, str, float, int, float, float]]  # sat, label, delay, blocker, az, el
+    lli: list[int] = field(default_factory=list)  # per satellite: the phase's LLI (1: slip)
+    slips: list[tuple[str, int, bool]] = field(default_factory=list)  # sat, cycles, flagged
 
 
 @dataclass
@@ -63,6 +65,8 @@ class GnssSimulator:
         self.iono_factor = 1.0 + self.cfg.iono_error + self.rng.normal(0, 0.05, n)
         self.mp = np.zeros(n)
         self.amb = self.rng.integers(-1000000, 1000000, n).astype(np.float64)
+        # slips draw from their own stream: the other observables do not depend on them
+        self.rng_slip = np.random.default_rng(self.seed + 11)
         self.clk_s = self.cfg.clock_bias_s
         self.drift = self.cfg.clock_drift_sps
         self.origin_llh = np.array(self.scene.scenario.origin_llh)
@@ -222,9 +226,21 @@ class GnssSimulator:
         rate = np.sum((vel - v_ecef) * e_ecef, axis=1)
         _, _, dts2 = kepler_at(self.kep, idx, t_arr, -self.clk_s - tau + 1.0)
         dop = -(rate + k.CLIGHT_MPS * (self.drift - (dts2 - dts))) / lam
-        carrier = (rho + k.CLIGHT_MPS * (self.clk_s - dts) - iono + tropo + delay) / lam + self.amb
-        carrier += self.rng.normal(0, 0.01, idx.size)
-        sats, values, labels = [], [], []
+        slipped = np.zeros(idx.size, dtype=bool)
+        flagged = np.zeros(idx.size, dtype=bool)
+        if cfg.slip_prob > 0:
+            draw = self.rng_slip.random((3, idx.size))
+            slipped = tracked & (draw[0] < cfg.slip_prob)
+            size = 1 + np.floor(draw[1] * cfg.slip_max_cycles)
+            cycles = np.where(draw[2] < 0.5, -size, size)
+            self.amb = self.amb + np.where(slipped, cycles, 0.0)
+            flagged = slipped & (self.rng_slip.random(idx.size) < cfg.slip_flagged_frac)
+        phase_mp = cfg.phase_multipath_m * np.minimum(1.0 / sin_el, 5.0) * self.mp
+        carrier = (
+            rho + k.CLIGHT_MPS * (self.clk_s - dts) - iono + tropo + delay + phase_mp
+        ) / lam + self.amb
+        carrier += self.rng.normal(0, 1, idx.size) * cfg.phase_noise_cyc
+        sats, values, labels, lli, slips = [], [], [], [], []
         order = np.lexsort((prn, sys == "C"))
         for j in order:
             if not tracked[j]:
@@ -237,7 +253,10 @@ class GnssSimulator:
             labels.append(
                 (name, str(label[j]), float(delay[j]), int(blk_id[j]), float(az[j]), float(el[j]))
             )
-        return EpochObs(t_ns, sats, values, labels)
+            lli.append(int(flagged[j]))
+            if slipped[j]:
+                slips.append((name, int(cycles[j]), bool(flagged[j])))
+        return EpochObs(t_ns, sats, values, labels, lli, slips)
 
 
 def gnss_rate_times(duration_s: float, rate_hz: float) -> FloatArray:

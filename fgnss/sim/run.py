@@ -3,8 +3,9 @@
 Writes `rover.obs` (RINEX 3.04), `rover.nav`, `drive.bag` (ROS1: /velodyne_points
 PointCloud2 x y z intensity ring in the LiDAR frame, /imu/data Imu with orientation
 body->ENU, stamps UTC), `truth.csv` (week,SOW,lat,lon,h of the antenna), `labels.csv` (per
-observation: los | nlos_bus | nlos_building and the extra delay), `objects.csv` (per scan the
-true bus boxes in the LiDAR frame) and `scene.json`. Deterministic for a seed.
+observation: los | nlos_bus | nlos_building and the extra delay), `slips.csv` (the cycle slips
+injected, and whether LLI flags them), `objects.csv` (per scan the true bus boxes in the LiDAR
+frame) and `scene.json`. Deterministic for a seed.
 """
 
 from __future__ import annotations
@@ -76,6 +77,7 @@ def simulate(
     imu_times = np.arange(0.0, sc.duration_s + 1e-9, 1.0 / IMU_RATE_HZ)
 
     labels_rows: list[str] = []
+    slip_rows: list[str] = []
     truth_rows: list[str] = []
     epochs: list[tuple[int, list[ObsRecord]]] = []
     counts: dict[str, int] = {}
@@ -90,8 +92,16 @@ def simulate(
         ep = gsim.epoch(float(t), t_ns)
         if f.drop_epoch_prob > 0 and rng.random() < f.drop_epoch_prob:
             continue
-        recs = [ObsRecord(s, v) for s, v in zip(ep.sats, ep.values, strict=True)]
+        phase_col = [t.startswith("L") for t in OBS_TYPES["G"]]  # the same layout per system
+        recs = [
+            ObsRecord(s, v, [f if ph else 0 for ph in phase_col])
+            for s, v, f in zip(ep.sats, ep.values, ep.lli, strict=True)
+        ]
         epochs.append((t_ns, recs))
+        for sat, cycles, flagged in ep.slips:
+            slip_rows.append(
+                f"{int(week)},{float(tow):.3f},{sat[0]},{int(sat[1:])},{cycles},{int(flagged)}\n"
+            )
         for sat, lab, delay, blk, az, el in ep.labels:
             labels_rows.append(
                 f"{int(week)},{float(tow):.3f},{sat[0]},{int(sat[1:])},{lab},{delay:.3f},{blk},"
@@ -111,6 +121,9 @@ def simulate(
     with atomic_write(out / "labels.csv") as fh:
         fh.write("gps_week,tow_s,sys,prn,label,extra_delay_m,blocker_id,az_deg,el_deg\n")
         fh.writelines(labels_rows)
+    with atomic_write(out / "slips.csv") as fh:  # the cycle slips injected (truth)
+        fh.write("gps_week,tow_s,sys,prn,cycles,lli_flagged\n")
+        fh.writelines(slip_rows)
 
     # bag: scans and IMU interleaved in time
     note_written(out / "drive.bag")

@@ -96,6 +96,12 @@ class GnssSimConfig(_M):
     noise_m_at_45dbhz: float = 0.3
     multipath_m: float = 0.4
     nlos_cn0_loss_dbhz: tuple[float, float] = (6.0, 12.0)
+    # carrier phase: white noise, multipath (the code's multipath process scaled), cycle slips
+    phase_noise_cyc: float = 0.01
+    phase_multipath_m: float = 0.005
+    slip_prob: float = 0.0  # per tracked satellite and epoch
+    slip_max_cycles: int = 20  # a slip is 1..this many cycles, either sign
+    slip_flagged_frac: float = 0.5  # the share of slips the receiver flags (LLI bit 0)
 
 
 class FaultConfig(_M):

@@ -3,6 +3,7 @@
 table and its report page (`table`). Above the pipeline, beside the API."""
 
 from fgnss.sweep.manifest import Manifest, RunSpec, expand, load_manifest
-from fgnss.sweep.runner import SweepResult, run_sweep
+from fgnss.sweep.runner import run_sweep
+from fgnss.sweep.table import SweepResult
 
 __all__ = ["Manifest", "RunSpec", "SweepResult", "expand", "load_manifest", "run_sweep"]

@@ -12,13 +12,14 @@ import json
 import logging
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from fgnss.errors import FgnssError, OutputError
 from fgnss.io.results import RUN_MARKER, write_text
 from fgnss.sweep.manifest import RunSpec, expand, load_manifest
+from fgnss.sweep.table import SweepResult, build_table, write_sweep_report
 
 log = logging.getLogger(__name__)
 
@@ -183,15 +184,6 @@ def _old_records(out: Path) -> dict[tuple[str, str], dict[str, Any]]:
     return recs
 
 
-@dataclass
-class SweepResult:
-    records: list[dict[str, Any]]
-    table: Any  # pandas DataFrame: one row per drive x setting x method
-    out: Path
-    skipped: int
-    wall_s: float
-
-
 def _client(workers: int | None, scheduler: str | None, n_tasks: int) -> Any:
     from dask.distributed import Client, LocalCluster
 
@@ -225,8 +217,6 @@ def run_sweep(
     """Run every (drive, setting) of the manifest not finished before; write results.csv,
     results.parquet and the report page to `out`."""
     from tqdm import tqdm
-
-    from fgnss.sweep.table import build_table, write_sweep_report
 
     t_start = time.perf_counter()
     out = Path(out)

@@ -4,15 +4,23 @@ against each swept setting per drive, the best setting per drive and overall."""
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from fgnss.sweep.manifest import Manifest, direction
 
-if TYPE_CHECKING:
-    from fgnss.sweep.runner import SweepResult
+
+@dataclass
+class SweepResult:
+    records: list[dict[str, Any]]
+    table: Any  # pandas DataFrame: one row per drive x setting x method
+    out: Path
+    skipped: int
+    wall_s: float
+
 
 LEAD = ["drive", "setting_id"]
 TAIL = ["method", "status", "error", "wall_s", "n_epochs", "n_fixes"]
@@ -68,7 +76,7 @@ def best_settings(df: Any, metric: str) -> tuple[Any, Any]:
     d[metric] = pd.to_numeric(d[metric], errors="coerce")
     per_drive = (
         d.dropna(subset=[metric])
-        .sort_values(metric, ascending=asc)
+        .sort_values(metric, ascending=asc, kind="stable")
         .groupby(["drive", "method"], sort=True)
         .head(1)
         .sort_values(["drive", "method"])
@@ -84,8 +92,8 @@ def best_settings(df: Any, metric: str) -> tuple[Any, Any]:
                 "method": meth, "setting_id": sid, "mean_rank": float(ranks.loc[sid].mean()),
                 "mean_metric": float(vals.mean()), "drives": int(vals.notna().sum()),
             })  # fmt: skip
-    overall = pd.DataFrame(rows).sort_values(
-        ["method", "mean_rank", "mean_metric"], ascending=[True, True, asc]
+    overall = pd.DataFrame(rows).sort_values(  # ties: the manifest's order
+        ["method", "mean_rank", "mean_metric"], ascending=[True, True, asc], kind="stable"
     )
     overall = overall.groupby("method", sort=True).head(1)
     return per_drive.reset_index(drop=True), overall.reset_index(drop=True)

@@ -1,0 +1,179 @@
+"""Carrier phase: LLI and lock time read from RINEX and UBX, the slip tests, the TDCP
+displacements against the simulator's truth (slips injected), and TDCP in the graph, batch
+and live alike."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fgnss.config import load_config
+from fgnss.gnss.epoch_solvers import ref_fixes, solve_epochs
+from fgnss.gnss.frames import geodetic_to_ecef
+from fgnss.gnss.observables import prepare_epochs
+from fgnss.gnss.rinex import read_obs
+from fgnss.gnss.rinex_nav import read_navs
+from fgnss.gnss.tdcp import PhaseEpoch, _slip_reason, drive_tdcp
+from fgnss.io.truth import read_truth
+from fgnss.methods import epoch_options
+
+
+@pytest.fixture(scope="module")
+def slipped_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 90 s simulated drive with cycle slips (0.4 % of phases, half of them flagged) and
+    sparse scans (the LiDAR plays no part here)."""
+    from fgnss.sim.run import simulate
+    from fgnss.sim.scenario import load_scenario
+
+    sc = load_scenario("dynamic_drive", duration_s=90.0)
+    sc = sc.model_copy(
+        update={
+            "gnss": sc.gnss.model_copy(update={"slip_prob": 0.004}),
+            "lidar": sc.lidar.model_copy(update={"rate_hz": 0.2}),
+        }
+    )
+    out = tmp_path_factory.mktemp("slips")
+    simulate(sc, 5, out, progress=False)
+    return out
+
+
+def _tdcp(d: Path, sets: list[str] | None = None):  # type: ignore[no-untyped-def]
+    cfg = load_config(None, sets or [])
+    b = prepare_epochs(read_obs(d / "rover.obs"), read_navs([d / "rover.nav"]), cfg.gnss)
+    ref = solve_epochs(b, cfg.gnss, cfg.solver, epoch_options("wls-ef", cfg))
+    ok = ref_fixes(ref)
+    x = np.where(ok[:, None], ref.x_ecef_m, np.nan)
+    return b, drive_tdcp(b, x, ok, cfg.gnss, cfg.tdcp)
+
+
+def test_lli_digits_survive_the_rinex_round_trip(slipped_drive: Path) -> None:
+    """The simulator writes LLI 1 on the flagged slips; the reader puts them on the L column."""
+    obs = read_obs(slipped_drive / "rover.obs")
+    assert obs.lli is not None
+    rows = csv.DictReader((slipped_drive / "slips.csv").open())
+    flagged = {(r["sys"], int(r["prn"]), r["tow_s"]) for r in rows if r["lli_flagged"] == "1"}
+    assert flagged
+    from fgnss.gnss.time import week_tow
+
+    tow = week_tow(obs.epoch_time_ns)[1][obs.sat_epoch]
+    got = set()
+    for c, t in enumerate(obs.types):
+        if t.startswith("L"):
+            for i in np.flatnonzero(obs.lli[:, c] & 1):
+                got.add((str(obs.sat_sys[i]), int(obs.sat_prn[i]), f"{tow[i]:.3f}"))
+        else:
+            assert not obs.lli[:, c].any()  # only phase columns carry one
+    assert got == flagged
+
+
+def test_every_injected_slip_is_found_and_the_chain_stays_within_half_a_percent(
+    slipped_drive: Path,
+) -> None:
+    b, t = _tdcp(slipped_drive)
+    slips = list(csv.DictReader((slipped_drive / "slips.csv").open()))
+    assert len(slips) >= 5
+    tow = np.round(b.tow_s, 3)
+    for r in slips:
+        k = int(np.flatnonzero(np.isclose(tow, float(r["tow_s"])))[0])
+        slot = np.flatnonzero((b.sys[k] == r["sys"]) & (b.prn[k] == int(r["prn"])))
+        assert slot.size
+        # never inside a displacement: flagged by a test, or its satellite was not differenced
+        assert int(slot[0]) not in t.pairs[k].used, r
+        if r["lli_flagged"] == "1" and int(slot[0]) in t.pairs[k].dropped:
+            assert t.pairs[k].dropped[int(slot[0])] == "lli"
+    truth = geodetic_to_ecef(read_truth(slipped_drive / "truth.csv").at(b.t_ns))
+    step = np.diff(truth, axis=0)
+    ok = [k for k, p in enumerate(t.pairs) if p.disp is not None]
+    assert len(ok) >= 0.9 * (b.n_epochs - 1)
+    err = np.array([t.pairs[k].disp.d_ecef_m - step[k - 1] for k in ok])
+    assert np.median(np.linalg.norm(err, axis=1)) < 0.03
+    dist = float(np.sum(np.linalg.norm(step[np.array(ok) - 1], axis=1)))
+    drift = np.linalg.norm(err.sum(axis=0))  # TDCP alone over every pair it gave
+    assert drift < 0.005 * dist, (drift, dist)
+
+
+def _phase(lli: int = 0, lock: float = np.nan) -> PhaseEpoch:
+    z = np.zeros(1)
+    return PhaseEpoch(0, np.zeros(1, np.int64), np.array(["C1C"]), np.ones(1, bool), z,
+                      np.array([lli], np.int8), np.array([lock]), np.zeros((1, 3)), z, z, z, z,
+                      z, np.zeros(1, np.intp), np.zeros(3), True)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("prev", "cur", "why"),
+    [
+        (_phase(), _phase(lli=1), "lli"),
+        (_phase(lli=1), _phase(), ""),  # LLI at the earlier epoch: its own pair's business
+        (_phase(lli=2), _phase(lli=2), ""),  # an unresolved half cycle that stays
+        (_phase(lli=2), _phase(), "half_cycle"),  # resolved in between: maybe half a cycle
+        (_phase(), _phase(lli=8), "half_cycle"),  # u-blox took half a cycle off
+        (_phase(lock=30.0), _phase(lock=0.4), "lock"),  # the lock restarted
+        (_phase(lock=0.3), _phase(lock=0.8), "lock"),  # locked for less than the interval
+        (_phase(lock=30.0), _phase(lock=31.0), ""),
+        (_phase(lock=64.5), _phase(lock=64.5), ""),  # u-blox's lock time saturates
+    ],
+)
+def test_receiver_slip_flags(prev: PhaseEpoch, cur: PhaseEpoch, why: str) -> None:
+    assert _slip_reason(prev, cur, 0, 0, 1.0) == why
+
+
+def test_ubx_phases_carry_lock_time_and_give_displacements(data_dir: Path) -> None:
+    """The F9P log: lock times on every phase, and TDCP pairs from RAWX alone (its own
+    ephemerides) that pass their tests with millimetre residuals."""
+    from fgnss.inputs import read_inputs
+
+    p = data_dir / "ubx" / "f9p_rawx_sfrbx.ubx"
+    if not p.exists():
+        pytest.skip(f"{p} not found")
+    obs, nav, _ = read_inputs(p, [])
+    assert obs.lock_s is not None
+    cols = [c for c, t in enumerate(obs.types) if t.startswith("L")]
+    have = np.isfinite(obs.values[:, cols])
+    assert np.all(np.isfinite(obs.lock_s[:, cols][have]))
+    cfg = load_config(None, ["gnss.systems=[G,E,C]"])
+    b = prepare_epochs(obs, nav, cfg.gnss)
+    ref = solve_epochs(b, cfg.gnss, cfg.solver, epoch_options("wls-ef", cfg))
+    ok = ref_fixes(ref)
+    t = drive_tdcp(b, np.where(ok[:, None], ref.x_ecef_m, np.nan), ok, cfg.gnss, cfg.tdcp)
+    good = [p.disp for p in t.pairs if p.disp is not None]
+    assert len(good) >= 0.5 * b.n_epochs
+    assert np.median([d.rms_m for d in good]) < 0.02
+
+
+@pytest.mark.slow
+def test_tdcp_in_the_graph_batch_and_live_alike(slipped_drive: Path, tmp_path: Path) -> None:
+    """fgo with TDCP on the slipped drive: its epoch-to-epoch motion at least 2x closer to the
+    truth's than without (the absolute error is not asserted: ungated, the NLOS bias of this
+    street grows with a rigid trajectory, docs/tdcp.md); tdcp.csv has a row per epoch; the
+    live engine (phases chained epoch to epoch) gives batch isam2's fixes (stops off: the
+    batch detector backfills a stop's start, the live one cannot)."""
+    from fgnss.live import LivePositioner, run_live
+    from fgnss.pipeline import run_solve
+    from fgnss.sources.drive import open_files
+    from fgnss.sources.stream import iter_epochs
+
+    d = slipped_drive
+    drive = open_files(d / "rover.obs", [d / "rover.nav"], truth=read_truth(d / "truth.csv"))
+    step_err = {}
+    for on in ("false", "true"):
+        sets = ["output.report=false", f"graph.tdcp={on}", "graph.stationary_detection=false"]
+        res = run_solve(drive, load_config(None, sets), ["fgo", "isam2"], tmp_path / on)
+        truth = geodetic_to_ecef(drive.truth.at(res.batch.t_ns))
+        steps = np.diff(res.methods["fgo"].sol.x_ecef_m, axis=0) - np.diff(truth, axis=0)
+        step_err[on] = float(np.nanmedian(np.linalg.norm(steps, axis=1)))
+    assert step_err["true"] < step_err["false"] / 2, step_err
+    rows = list(csv.DictReader((tmp_path / "true" / "tdcp.csv").open()))
+    assert len(rows) == res.batch.n_epochs
+    assert sum(r["status"] == "ok" for r in rows) >= 0.9 * len(rows)
+    assert rows[0]["status"] == "first_epoch"
+    cfg = load_config(None, ["graph.tdcp=true", "graph.stationary_detection=false"])
+    run_live(LivePositioner(cfg), iter_epochs(str(d / "rover.obs"), [d / "rover.nav"], pace=0),
+             tmp_path / "live", name="isam2")  # fmt: skip
+    a = np.genfromtxt(tmp_path / "live" / "live-isam2.csv", delimiter=",", names=True,
+                      dtype=None, encoding=None)  # fmt: skip
+    x = np.stack([a["x_ecef_m"], a["y_ecef_m"], a["z_ecef_m"]], axis=1)
+    dd = np.linalg.norm(x - res.methods["isam2"].sol.x_ecef_m, axis=1)
+    assert np.nanmax(dd) < 1e-3
