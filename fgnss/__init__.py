@@ -2,7 +2,8 @@
 
 The public API (docs/api.md): `solve()` a drive into per-method results (`.to_pandas()`),
 `Positioner` for one epoch at a time, the readers `read_obs`, `read_navs`, `read_ubx`,
-`read_truth`, and `load_config`. Names are imported on first use, so `import fgnss` is light.
+`read_truth`, `load_config`, and `run_sweep` (`fgnss sweep`). Names are imported on first
+use, so `import fgnss` is light.
 """
 
 from importlib import import_module
@@ -23,6 +24,7 @@ _LAZY = {
     "load_config": "fgnss.config",
     "Config": "fgnss.config",
     "FgnssError": "fgnss.errors",
+    "run_sweep": "fgnss.sweep.runner",
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -210,3 +210,23 @@ def test_cli_sweep_refuses_a_bad_manifest_in_one_line(tmp_path: Path) -> None:
     r = CliRunner().invoke(app, ["sweep", str(man), "--out", "o", "--workers", "2",
                                  "--scheduler", "tcp://x:8786"])  # fmt: skip
     assert r.exit_code == 2 and "not both" in r.output
+
+
+def test_sweep_on_a_running_cluster_by_address(tmp_path: Path) -> None:
+    """`--scheduler tcp://...`: the runs go to a cluster someone else started (here a
+    one-worker LocalCluster), and land in the same folders and table."""
+    from dask.distributed import LocalCluster
+
+    from fgnss.sweep import run_sweep
+
+    doc = {"drives": [_geonet_drive(set=["gnss.systems=[G]"],
+                                    truth_ecef=[-3976219.5082, 3382372.5671, 3652512.9849])],
+           "methods": ["wls-ef"], "grid": {"gnss.elevation_mask_deg": [10, 15]}}  # fmt: skip
+    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=":0") as cluster:
+        res = run_sweep(
+            _manifest(tmp_path, doc), tmp_path / "out", scheduler=cluster.scheduler_address
+        )
+    assert [r["status"] for r in res.records] == ["ok", "ok"]
+    assert (res.table["mae_3d_m"] < 5).all()
+    for sid in ("elevation_mask_deg=10", "elevation_mask_deg=15"):
+        assert (tmp_path / "out" / "geonet" / sid / "wls-ef.csv").exists()

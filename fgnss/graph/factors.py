@@ -4,6 +4,7 @@ per-epoch pseudorange factors that use exactly the numpy WLS measurement model."
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import gtsam
 import numpy as np
@@ -178,6 +179,21 @@ def multi_key_factor(
     return gtsam.LinearContainerFactor(jf, lp)
 
 
+@lru_cache(maxsize=256)
+def _cv_sqrt_info(dt: float, q_acc: float) -> FloatArray:
+    """The constant-velocity model's whitening for one interval (the same for most epochs)."""
+    eye = np.eye(3)
+    q = np.block(
+        [
+            [q_acc * dt**3 / 3 * eye, q_acc * dt**2 / 2 * eye],
+            [q_acc * dt**2 / 2 * eye, q_acc * dt * eye],
+        ]
+    )
+    w = _sqrt_info(q)
+    w.setflags(write=False)
+    return w
+
+
 def cv_factor(
     k: int,
     dt: float,
@@ -191,25 +207,23 @@ def cv_factor(
     (t_k - t_{k-1} - dt v_{k-1}, v_k - v_{k-1}) in nav ~ N(0, Q). Linearised at `poses`
     (GTSAM moves a translation along the body axes: t + R dv, exact while the rotation stays
     at its attitude prior) and at the velocities `v0_ecef_mps`."""
-    eye, zero = np.eye(3), np.zeros((3, 3))
-    q = np.block(
-        [
-            [q_acc * dt**3 / 3 * eye, q_acc * dt**2 / 2 * eye],
-            [q_acc * dt**2 / 2 * eye, q_acc * dt * eye],
-        ]
-    )
-    w = _sqrt_info(q)
+    w = _cv_sqrt_info(dt, q_acc)
     nav_r_ecef = ecef_r_nav.T
     (p0, p1), (u0, u1) = poses, v0_ecef_mps
     r_prev = np.asarray(p0.rotation().matrix())
     r_cur = np.asarray(p1.rotation().matrix())
     t0, t1 = np.asarray(p0.translation()), np.asarray(p1.translation())
     r0 = np.r_[t1 - t0 - dt * nav_r_ecef @ u0, nav_r_ecef @ (u1 - u0)]
+    # w @ [[0, -R_prev], [0, 0]] etc., without the zero blocks (the tangent is (rot, trans))
+    w_t, w_v = w[:, :3], w[:, 3:]
+    a_prev, a_cur = np.zeros((6, 6)), np.zeros((6, 6))
+    a_prev[:, 3:] = -(w_t @ r_prev)
+    a_cur[:, 3:] = w_t @ r_cur
     terms = [
-        (key_pose(k - 1), w @ np.block([[zero, -r_prev], [zero, zero]])),
-        (key_vel(k - 1), w @ np.vstack([-dt * nav_r_ecef, -nav_r_ecef])),
-        (key_pose(k), w @ np.block([[zero, r_cur], [zero, zero]])),
-        (key_vel(k), w @ np.vstack([zero, nav_r_ecef])),
+        (key_pose(k - 1), a_prev),
+        (key_vel(k - 1), -(dt * w_t + w_v) @ nav_r_ecef),
+        (key_pose(k), a_cur),
+        (key_vel(k), w_v @ nav_r_ecef),
     ]
     lp = gtsam.Values()
     lp.insert(key_pose(k - 1), p0)

@@ -18,7 +18,7 @@ from typing import Any
 
 from fgnss.errors import FgnssError, OutputError
 from fgnss.io.results import RUN_MARKER, write_text
-from fgnss.sweep.manifest import RunSpec, expand, load_manifest
+from fgnss.sweep.manifest import Manifest, RunSpec, expand, load_manifest
 from fgnss.sweep.table import SweepResult, build_table, write_sweep_report
 
 log = logging.getLogger(__name__)
@@ -195,14 +195,14 @@ def _client(workers: int | None, scheduler: str | None, n_tasks: int) -> Any:
 
     # Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536 in their workers, which turns glibc's
     # adaptive mmap threshold off: every numpy array above 128 kB becomes an mmap/munmap
-    # pair, and a run takes 1.5x as long (hk_drive_dynamic: 27 s instead of 18 s, 7 s of it
-    # in the kernel). Keep one thread per library (OMP etc.), drop the trim setting.
-    dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None})
+    # pair, and a run takes 1.7x as long (hk_drive_dynamic: 27.9 s instead of 16.6 s, 7 s of
+    # it in the kernel). Keep one thread per library (OMP etc.), drop the trim setting.
     n = workers or min(os.cpu_count() or 1, max(n_tasks, 1))
-    cluster = LocalCluster(
-        n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-        silence_logs=logging.ERROR,
-    )  # fmt: skip
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        cluster = LocalCluster(
+            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+            silence_logs=logging.ERROR,
+        )  # fmt: skip
     return Client(cluster)
 
 
@@ -243,15 +243,32 @@ def run_sweep(
         bar = tqdm(total=len(runs), initial=skipped, desc="sweep", unit="run", disable=not progress)
         try:
             _submit(todo, workers, scheduler, records, out / RUNS_LOG, bar)
+        except KeyboardInterrupt:  # the table of what finished, then stop
+            _write_results(out, m, runs, records, skipped, t_start)
+            raise
         finally:
             bar.close()
+    res = _write_results(out, m, runs, records, skipped, t_start)
+    _warn_stale(out, runs)
+    return res
+
+
+def _write_results(
+    out: Path,
+    m: Manifest,
+    runs: list[RunSpec],
+    records: dict[tuple[str, str], dict[str, Any]],
+    skipped: int,
+    t_start: float,
+) -> SweepResult:
+    """results.csv, results.parquet and the report of the runs with a record, in manifest
+    order."""
     ordered = [records[(r.drive, r.setting_id)] for r in runs if (r.drive, r.setting_id) in records]
     table = build_table(ordered, list(m.grid) + sorted({k for s in m.settings for k in s}))
     table.to_csv(out / "results.csv", index=False)
     table.to_parquet(out / "results.parquet", index=False)
     res = SweepResult(ordered, table, out, skipped, time.perf_counter() - t_start)
     write_sweep_report(out, res, m)
-    _warn_stale(out, runs)
     return res
 
 
