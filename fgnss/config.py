@@ -255,6 +255,22 @@ class OdometryConfig(_Model):
     max_chain_s: Pos = 2.0  # epochs farther apart than this get no odometry factor (s)
 
 
+class MapConfig(_Model):
+    """The local map of the static scene (LiDAR drives): scans without movable objects placed
+    with a method's fixes and the INS attitude, voxelised, within a radius and an age."""
+
+    enabled: bool = False  # build it (a second pass over the scans after solving)
+    method: str = ""  # whose fixes place the scans ("": the first graph method run, else the first)
+    voxel_m: Pos = 0.2  # voxel edge (m); one centroid per voxel
+    radius_m: Pos = 60.0  # voxels farther from the vehicle (horizontally) are dropped (m)
+    max_age_s: Pos = 120.0  # voxels not seen for this long are dropped (s)
+    max_voxels: PosInt = 2_000_000  # and beyond this many, the least recently seen
+    export_every_s: NonNeg = 0.0  # map_<tow>.ply this often (0: once, at the last epoch)
+    movable_size_m: NonNeg = 1000.0  # objects this long (footprint, m) ...
+    movable_top_m: NonNeg = 4.8  # ... and lower than this above the ground are cut (m)
+    vehicle_margin_m: NonNeg = 0.5  # the tracked vehicles' boxes, grown by this, are cut (m)
+
+
 class TdcpConfig(_Model):
     """Time-differenced carrier phase: displacements between epochs, their slip tests and
     their graph factor (`graph.tdcp`)."""
@@ -275,6 +291,7 @@ class Config(_Model):
     lidar: LidarConfig = Field(default_factory=LidarConfig)
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     tdcp: TdcpConfig = Field(default_factory=TdcpConfig)
+    map: MapConfig = Field(default_factory=MapConfig)
     solver: SolverConfig = Field(default_factory=SolverConfig)
     gating: GatingConfig = Field(default_factory=GatingConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)

@@ -5,6 +5,7 @@ and the gated skyplots; written as the drive is read."""
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -203,3 +204,125 @@ def plot_gated_skyplots(
             gated.gate.gated[e][m],
             ob.boxes,
         )
+
+
+def map_epochs(
+    batch: EpochBatch,
+    drive: DriveSource,
+    x_ecef_m: npt.NDArray[np.float64],
+    cfg: Config,
+    origin_llh: npt.ArrayLike,
+    tolerance_s: float,
+    obstacles: list[EpochObstacles | None] | None = None,
+) -> Iterator[tuple[int, float, npt.NDArray[np.float64], Any]]:
+    """The local map built epoch by epoch (`fgnss.lidar.localmap`): every paired scan, the
+    movable objects, the ego box and the epoch's tracked vehicles (`obstacles`, grown by
+    `map.vehicle_margin_m`) cut out, placed with the antenna fixes `x_ecef_m`, the INS
+    attitude and the extrinsics, in ENU at `origin_llh`; yields (epoch, t_s, the body's ENU
+    position, the map) after each scan placed."""
+    from fgnss.gnss.frames import ecef_to_enu, rot_rpy
+    from fgnss.lidar.localmap import LocalMap
+    from fgnss.lidar.odometry import body_T_lidar, scan_xyz
+    from fgnss.sources.drive import iter_frames
+
+    ex = cfg.extrinsics
+    btl = body_T_lidar(ex.lidar_xyz_m, ex.lidar_rpy_deg)
+    lever = np.asarray(ex.antenna_xyz_m, dtype=np.float64)
+    lm = LocalMap(cfg.map)
+    # every low object goes, whatever its length (a queue of buses is one long cluster)
+    cut = cfg.odometry.model_copy(
+        update={"movable_size_m": cfg.map.movable_size_m, "movable_top_m": cfg.map.movable_top_m}
+    )
+    have = np.all(np.isfinite(x_ecef_m), axis=1)
+    ant_enu = np.full((batch.n_epochs, 3), np.nan)
+    if np.any(have):
+        ant_enu[have] = ecef_to_enu(x_ecef_m[have], origin_llh)
+    t0 = int(batch.t_ns[0])
+    for fr in iter_frames(batch.t_ns, drive.scans(), drive.attitude(), tolerance_s):
+        e = fr.epoch
+        if fr.scan is None or not have[e] or not np.isfinite(fr.yaw_rad):
+            continue
+        r_nav_body = rot_rpy(np.nan_to_num(fr.roll_rad), np.nan_to_num(fr.pitch_rad), fr.yaw_rad)
+        body = ant_enu[e] - r_nav_body @ lever
+        xyz, _ = scan_xyz(fr.scan, cut, cfg.lidar)
+        p_body = xyz @ btl[:3, :3].T + btl[:3, 3]
+        t_s = (int(batch.t_ns[e]) - t0) * 1e-9
+        p_map = p_body @ r_nav_body.T + body
+        ob = None if obstacles is None else obstacles[e]
+        if ob is not None and ob.boxes:
+            p_map = p_map[~_in_boxes(p_map - ant_enu[e], ob.boxes, cfg.map.vehicle_margin_m)]
+        lm.insert(p_map, t_s, body)
+        yield e, t_s, body, lm
+
+
+def _in_boxes(p_enu: npt.NDArray[np.float64], boxes: list[Any], grow_m: float) -> Any:
+    """Points (ENU at the antenna) inside any of the boxes grown by `grow_m`."""
+    inside = np.zeros(len(p_enu), dtype=bool)
+    for b in boxes:
+        c, s = np.cos(b.yaw_rad), np.sin(b.yaw_rad)
+        dx, dy = p_enu[:, 0] - b.center[0], p_enu[:, 1] - b.center[1]
+        u, v = c * dx + s * dy, -s * dx + c * dy
+        inside |= (
+            (np.abs(u) <= b.length_m / 2 + grow_m)
+            & (np.abs(v) <= b.width_m / 2 + grow_m)
+            & (p_enu[:, 2] >= b.z_bottom_m - grow_m)
+            & (p_enu[:, 2] <= b.z_top_m + grow_m)
+        )
+    return inside
+
+
+def write_local_map(
+    out: Path,
+    batch: EpochBatch,
+    drive: DriveSource,
+    x_ecef_m: npt.NDArray[np.float64],
+    cfg: Config,
+    origin_llh: npt.ArrayLike,
+    tolerance_s: float,
+    name: str,
+    progress: bool = False,
+    obstacles: list[EpochObstacles | None] | None = None,
+) -> dict[str, Any]:
+    """The local map (`map_epochs`) placed with method `name`'s fixes: map_<tow>.ply every
+    `map.export_every_s` (else at the last epoch placed) and plots/map_topdown.png; returns
+    map.json's summary."""
+    from tqdm import tqdm
+
+    from fgnss.eval.plots import plot_map_topdown
+    from fgnss.io.pcd import write_ply
+
+    origin = np.asarray(origin_llh, dtype=np.float64)
+    every = cfg.map.export_every_s
+    exports: list[str] = []
+    track: list[npt.NDArray[np.float64]] = []
+    last_export, peak, lm = -np.inf, 0, None
+    tow = ""
+    comment = (
+        f"fgnss local map: ENU (m) at lat {origin[0]:.9f} lon {origin[1]:.9f} h {origin[2]:.3f}"
+    )
+
+    def export(tow: str) -> None:
+        assert lm is not None
+        p = out / f"map_{tow}.ply"
+        write_ply(p, lm.points, f"{comment}\nmethod {name}, epoch tow {tow} s")
+        exports.append(p.name)
+
+    steps = map_epochs(batch, drive, x_ecef_m, cfg, origin, tolerance_s, obstacles)
+    for e, t_s, body, lm in tqdm(steps, total=batch.n_epochs, desc=f"{drive.name}: local map",
+                                 unit="epoch", disable=not progress):  # fmt: skip
+        peak = max(peak, lm.nbytes())
+        track.append(body)
+        tow = f"{float(batch.tow_s[e]):.0f}"
+        if every > 0 and t_s - last_export >= every:
+            export(tow)
+            last_export = t_s
+    if lm is None:
+        log.warning("map.enabled: no scan could be placed (no fix, scan or yaw at any epoch)")
+    else:
+        if not exports or exports[-1] != f"map_{tow}.ply":
+            export(tow)
+        title = f"local map ({len(lm)} voxels of {cfg.map.voxel_m} m), {name}"
+        plot_map_topdown(out / "plots" / "map_topdown.png", lm.points, np.array(track), title)
+    return {"frame": "ENU", "origin_llh": origin.tolist(), "method": name, "epochs_placed":
+            len(track), "voxels": 0 if lm is None else len(lm), "peak_bytes": peak,
+            "exports": exports}  # fmt: skip

@@ -122,6 +122,7 @@ class SolveResult:
     metrics: dict[str, dict[str, Any]] = field(default_factory=dict)
     metrics_rtklib_subset: dict[str, dict[str, Any]] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
+    obstacles: list[Any] | None = None  # per epoch the gate's EpochObstacles (LiDAR drives)
 
 
 __all__ = [

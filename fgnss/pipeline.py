@@ -18,7 +18,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from fgnss.config import Config, dump_config
-from fgnss.drive_outputs import plot_gated_skyplots, write_frames_and_detections, write_odometry
+from fgnss.drive_outputs import (
+    plot_gated_skyplots,
+    write_frames_and_detections,
+    write_local_map,
+    write_odometry,
+)
 from fgnss.errors import ConfigError, FgnssError
 from fgnss.gnss.epoch_solvers import EpochSolutions, solve_epochs
 from fgnss.gnss.frames import ecef_to_geodetic
@@ -190,12 +195,20 @@ def run_solve(
             results = solve_batch(batch, cfg, methods, writer, obstacles, progress, odometry, refs)
         if obstacles is not None:
             plot_gated_skyplots(out, batch, results, obstacles)
+        if cfg.map.enabled and drive.lidar is not None and writer.origin is not None:
+            m = _map_method(results, cfg)
+            fixes_m = results[m].sol.x_ecef_m
+            tol = drive.pairing_tolerance_s
+            summary = write_local_map(
+                out, batch, drive.lidar, fixes_m, cfg, writer.origin, tol, m, progress, obstacles
+            )
+            write_json(out / "map.json", summary)
         timings.update({f"{m}_s": r.seconds for m, r in results.items()})
         write_satellites_csv(out / "satellites.csv", batch, results)
         consistency = online_consistency(results)
         if consistency:
             write_json(out / "online_consistency.json", consistency)
-        res = SolveResult(batch, results, timings_s=timings)
+        res = SolveResult(batch, results, timings_s=timings, obstacles=obstacles)
         if drive.truth is not None:
             res.metrics, res.metrics_rtklib_subset = write_metrics(
                 out, batch, results, drive.truth, cfg, rtk_subset
@@ -205,6 +218,16 @@ def run_solve(
                    report_title, paper_mae_m, writer.origin)  # fmt: skip
     _check_scored(res, drive, out)
     return res
+
+
+def _map_method(results: dict[str, MethodResult], cfg: Config) -> str:
+    """Whose fixes place the map's scans: `map.method`, else the first graph method run."""
+    if cfg.map.method:
+        if cfg.map.method not in results:
+            raise ConfigError(f"map.method {cfg.map.method!r} was not run: add it to --methods")
+        return cfg.map.method
+    graphs = [m for m in results if METHODS[m].family == "graph"]
+    return graphs[0] if graphs else next(iter(results))
 
 
 def _read_drive(drive: Drive, cfg: Config) -> tuple[EpochBatch, Any, Any, dict[str, float]]:

@@ -777,7 +777,71 @@ def bench_tdcp(data: Path, repeat: int) -> dict[str, Any]:
     return out
 
 
+def bench_map(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 15: the local map on the embedded simulated drives, placed with fgo-ne's fixes
+    (batch, smoothed) and seen from the estimated antenna: per epoch the share of true
+    façade surface within 30 m and below 25 m that a map point within 0.3 m covers (median,
+    p10), the share of map points inside true vehicle boxes (max over epochs), the map
+    update time per epoch and its memory."""
+    import tempfile
+
+    import numpy as np
+
+    from fgnss.config import load_config
+    from fgnss.datasets import DATASETS, ensure_dataset
+    from fgnss.drive_outputs import map_epochs
+    from fgnss.eval.mapping import facade_coverage, load_scene_truth, share_in_vehicles
+    from fgnss.gnss.frames import ecef_to_enu, geodetic_to_ecef
+    from fgnss.pipeline import run_solve
+    from fgnss.sources.drive import simulated
+
+    out: dict[str, Any] = {}
+    for name in ("hk_drive_dynamic", "busstop_static"):
+        d = ensure_dataset(name)
+        cfg = load_config(None, ["output.report=false", *DATASETS[name].solve_sets])
+        drive = simulated(d, name)
+        with tempfile.TemporaryDirectory() as tmp:
+            res = run_solve(drive, cfg, ["fgo-ne"], Path(tmp) / "run")
+        assert drive.truth is not None
+        origin = drive.truth.at(res.batch.t_ns[:1])[0]
+        truth = load_scene_truth(d / "scene.json", origin)
+        cover, inside, times, mem = [], [], [], 0
+        x_fix = res.methods["fgo-ne"].sol.x_ecef_m
+        true_enu = ecef_to_enu(geodetic_to_ecef(drive.truth.at(res.batch.t_ns)), origin)
+        est_enu = np.full_like(true_enu, np.nan)
+        ok = np.all(np.isfinite(x_fix), axis=1)
+        est_enu[ok] = ecef_to_enu(x_fix[ok], origin)
+        tol = drive.pairing_tolerance_s
+        steps = map_epochs(res.batch, drive.lidar, x_fix, cfg, origin, tol, res.obstacles)  # type: ignore[arg-type]
+        t_prev = time.perf_counter()
+        for e, t_s, _body, lm in steps:
+            times.append(time.perf_counter() - t_prev)
+            # as the gate sees it: the map about the estimated antenna, the scene about the
+            # true one (the fix's own absolute error is not the map's)
+            pts = lm.points + (true_enu[e] - est_enu[e])
+            cover.append(facade_coverage(pts, truth, true_enu[e]))
+            inside.append(share_in_vehicles(pts, truth, t_s))
+            mem = max(mem, lm.nbytes())
+            t_prev = time.perf_counter()
+        c = np.array(cover)
+        c = c[np.isfinite(c)]
+        out[name] = {
+            "epochs": len(cover),
+            "facade_coverage_median": float(np.median(c)) if c.size else None,
+            "facade_coverage_p10": float(np.percentile(c, 10)) if c.size else None,
+            "map_points_in_vehicles_max": float(np.max(inside)) if inside else None,
+            "map_points_in_vehicles_median": float(np.median(inside)) if inside else None,
+            "map_points_in_vehicles_p95": float(np.percentile(inside, 95)) if inside else None,
+            "worst_epochs": [int(i) for i in np.argsort(inside)[-3:]],
+            "scan_to_map_ms_median": 1e3 * float(np.median(times)),
+            "map_peak_mb": mem / 1e6,
+        }
+    out["targets"] = {"map_points_in_vehicles_max": "<= 0.01"}
+    return out
+
+
 SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
+    "map": bench_map,
     "tdcp": bench_tdcp,
     "sweep": bench_sweep,
     "cli": bench_cli,

@@ -152,3 +152,28 @@ def plot_dop(path: Path, t_s: FloatArray, dops: dict[str, FloatArray], title: st
     fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)
+
+
+def plot_map_topdown(
+    path: Path, xyz_m: npt.NDArray[Any], track_m: npt.NDArray[Any], title: str = ""
+) -> None:
+    """The local map from above (ENU, points coloured by height) with the trajectory."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7.5, 7), dpi=110)
+    if len(xyz_m):
+        z = xyz_m[:, 2]
+        lo, hi = np.percentile(z, [2, 98])
+        sc = ax.scatter(xyz_m[:, 0], xyz_m[:, 1], s=0.3, c=z, cmap="viridis", vmin=lo, vmax=hi,
+                        linewidths=0)  # fmt: skip
+        fig.colorbar(sc, ax=ax, shrink=0.8, label="height (m, ENU up)")
+    if len(track_m):
+        ax.plot(track_m[:, 0], track_m[:, 1], "r-", lw=1.2, label="trajectory")
+        ax.plot(track_m[-1, 0], track_m[-1, 1], "r^", ms=7)
+        ax.legend(loc="upper right", fontsize=8)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title(title)
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)

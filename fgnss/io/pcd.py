@@ -135,3 +135,18 @@ def iter_pcd_folder(folder: str | Path) -> Iterator[tuple[int, Path]]:
     if not files:
         raise InputError(d, "no .pcd files in the folder")
     yield from files
+
+
+def write_ply(path: Path, xyz_m: npt.NDArray[Any], comment: str = "") -> None:
+    """A binary little-endian PLY of float32 x, y, z (open3d, CloudCompare and MeshLab read
+    it), written atomically and noted in the run folder."""
+    from fgnss.io.results import atomic_write_bytes
+
+    pts = np.ascontiguousarray(np.asarray(xyz_m, dtype="<f4").reshape(-1, 3))
+    head = ["ply", "format binary_little_endian 1.0"]
+    head += [f"comment {c}" for c in comment.splitlines() if c]
+    head += [f"element vertex {len(pts)}", "property float x", "property float y",
+             "property float z", "end_header"]  # fmt: skip
+    with atomic_write_bytes(path) as f:
+        f.write(("\n".join(head) + "\n").encode("ascii"))
+        f.write(pts.tobytes())

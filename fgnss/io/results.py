@@ -47,10 +47,23 @@ def atomic_write(path: Path) -> Iterator[IO[str]]:
     """Write `path` through a temporary file renamed on success. A failed write (full
     disk, file-size limit, no permission, a name too long) is an OutputError naming the
     file, and leaves neither the temporary file nor a half-written one."""
+    with _atomic(path, "w") as f:
+        yield f
+
+
+@contextmanager
+def atomic_write_bytes(path: Path) -> Iterator[IO[bytes]]:
+    """`atomic_write` for a binary file."""
+    with _atomic(path, "wb") as f:
+        yield f
+
+
+@contextmanager
+def _atomic(path: Path, mode: str) -> Iterator[IO[Any]]:
     tmp = path.with_name(path.name + ".part")
     note_written(path)
     try:
-        with tmp.open("w", newline="\n") as f:
+        with open(tmp, mode, newline=None if "b" in mode else "\n") as f:
             yield f
             f.flush()
             os.fsync(f.fileno())

@@ -1,0 +1,88 @@
+"""A local map of the static scene (no I/O): scans placed with the drive's poses, voxelised
+(one centroid per voxel), kept within a radius of the vehicle and an age, with a cap on the
+voxel count, so memory stays bounded over any drive. The scans come without the movable
+objects (`lidar.odometry.scan_xyz`: buses and cars, parked or not, are cut out), so a bus
+never becomes a building."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from fgnss.config import MapConfig
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+_BITS = 21  # per axis: +-1e6 voxels (0.2 m voxels: +-200 km around the frame's origin)
+_OFF = 1 << (_BITS - 1)
+
+
+def _keys(xyz: FloatArray, voxel_m: float) -> IntArray:
+    ijk = np.floor(xyz / voxel_m).astype(np.int64) + _OFF
+    ijk = np.clip(ijk, 0, (1 << _BITS) - 1)
+    return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2]
+
+
+class LocalMap:
+    """Voxel centroids (m, the map frame), each with its point count and last time seen."""
+
+    def __init__(self, cfg: MapConfig) -> None:
+        self.cfg = cfg
+        self.keys = np.zeros(0, dtype=np.int64)  # sorted
+        self.sum_xyz = np.zeros((0, 3))
+        self.count = np.zeros(0, dtype=np.int64)
+        self.t_last_s = np.zeros(0)
+
+    def __len__(self) -> int:
+        return int(self.keys.size)
+
+    @property
+    def points(self) -> FloatArray:
+        """The voxel centroids (N, 3)."""
+        return np.asarray(self.sum_xyz / self.count[:, None], dtype=np.float64)
+
+    def insert(self, xyz_map: FloatArray, t_s: float, centre_map: FloatArray) -> None:
+        """Add a scan's points (already in the map frame) seen at `t_s`, then drop voxels
+        farther than `map.radius_m` from `centre_map`, older than `map.max_age_s`, and the
+        oldest beyond `map.max_voxels`."""
+        if xyz_map.size:
+            k = _keys(xyz_map, self.cfg.voxel_m)
+            uk, inv = np.unique(k, return_inverse=True)
+            sums = np.stack([np.bincount(inv, xyz_map[:, a], uk.size) for a in range(3)], 1)
+            cnt = np.bincount(inv, minlength=uk.size).astype(np.int64)
+            pos = np.searchsorted(self.keys, uk)
+            found = pos < self.keys.size
+            found[found] = self.keys[pos[found]] == uk[found]
+            self.sum_xyz[pos[found]] += sums[found]
+            self.count[pos[found]] += cnt[found]
+            self.t_last_s[pos[found]] = t_s
+            new = ~found
+            self.keys = np.concatenate([self.keys, uk[new]])
+            self.sum_xyz = np.concatenate([self.sum_xyz, sums[new]])
+            self.count = np.concatenate([self.count, cnt[new]])
+            self.t_last_s = np.concatenate([self.t_last_s, np.full(int(new.sum()), t_s)])
+            order = np.argsort(self.keys, kind="stable")
+            self._keep(order)
+        self._prune(t_s, centre_map)
+
+    def _keep(self, idx: npt.NDArray[np.intp]) -> None:
+        self.keys, self.sum_xyz = self.keys[idx], self.sum_xyz[idx]
+        self.count, self.t_last_s = self.count[idx], self.t_last_s[idx]
+
+    def _prune(self, t_s: float, centre_map: FloatArray) -> None:
+        c = self.cfg
+        if not self.keys.size:
+            return
+        d = np.linalg.norm(self.points[:, :2] - centre_map[None, :2], axis=1)
+        keep = (d <= c.radius_m) & (t_s - self.t_last_s <= c.max_age_s)
+        idx = np.flatnonzero(keep)
+        if idx.size > c.max_voxels:  # the most recently seen
+            idx = np.sort(idx[np.argsort(-self.t_last_s[idx], kind="stable")[: c.max_voxels]])
+        if idx.size < self.keys.size:
+            self._keep(idx)
+
+    def nbytes(self) -> int:
+        return int(
+            self.keys.nbytes + self.sum_xyz.nbytes + self.count.nbytes + self.t_last_s.nbytes
+        )
