@@ -270,6 +270,9 @@ def write_report(out: Path, r: ReportInputs) -> list[Path]:
         figs.append(("Skyplot with the bus outlines; red: gated satellites", p))
     for p in sorted((out / "plots").glob("scan_*.png")):
         figs.append(("LiDAR scan with the detected tall vehicles", p))
+    if (out / "plots" / "map_topdown.png").exists():  # map.enabled: written before the report
+        figs.append(("The local map from above (height-coloured) with the trajectory",
+                     out / "plots" / "map_topdown.png"))  # fmt: skip
     blocks = build_blocks(r, figs, out)
     write_text(out / "report.md", render_md(blocks))
     write_text(out / "report.html", render_html(blocks, out))
