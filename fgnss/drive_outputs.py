@@ -256,18 +256,14 @@ def map_epochs(
 
 
 def _in_boxes(p_enu: npt.NDArray[np.float64], boxes: list[Any], grow_m: float) -> Any:
-    """Points (ENU at the antenna) inside any of the boxes grown by `grow_m`."""
+    """Points (ENU at the antenna) inside any of the boxes (BoxENU) grown by `grow_m`."""
+    from fgnss.lidar.detect import in_oriented_box
+
     inside = np.zeros(len(p_enu), dtype=bool)
     for b in boxes:
-        c, s = np.cos(b.yaw_rad), np.sin(b.yaw_rad)
-        dx, dy = p_enu[:, 0] - b.center[0], p_enu[:, 1] - b.center[1]
-        u, v = c * dx + s * dy, -s * dx + c * dy
-        inside |= (
-            (np.abs(u) <= b.length_m / 2 + grow_m)
-            & (np.abs(v) <= b.width_m / 2 + grow_m)
-            & (p_enu[:, 2] >= b.z_bottom_m - grow_m)
-            & (p_enu[:, 2] <= b.z_top_m + grow_m)
-        )
+        half = (b.length_m / 2 + grow_m, b.width_m / 2 + grow_m)
+        zr = (b.z_bottom_m - grow_m, b.z_top_m + grow_m)
+        inside |= in_oriented_box(p_enu, (b.center[0], b.center[1]), b.yaw_rad, half, zr)
     return inside
 
 

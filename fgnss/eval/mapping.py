@@ -13,6 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.gnss.frames import ecef_to_enu, enu_to_ecef
+from fgnss.lidar.detect import in_oriented_box
 from fgnss.sim.scene import Box
 
 FloatArray = npt.NDArray[np.float64]
@@ -109,13 +110,7 @@ def share_in_vehicles(
     inside = np.zeros(len(p), dtype=bool)
     moving = [b.at(t_s, truth.street_len_m, truth.slope) for b in truth.moving]
     for b in truth.parked + moving:
-        c, s = np.cos(b.yaw_rad), np.sin(b.yaw_rad)
-        dx, dy = p[:, 0] - b.x_m, p[:, 1] - b.y_m
-        u, v = c * dx + s * dy, -s * dx + c * dy
-        inside |= (
-            (np.abs(u) <= b.length_m / 2 + grow_m)
-            & (np.abs(v) <= b.width_m / 2 + grow_m)
-            & (p[:, 2] >= b.base_z_m + above_m)
-            & (p[:, 2] <= b.base_z_m + b.height_m + grow_m)
-        )
+        half = (b.length_m / 2 + grow_m, b.width_m / 2 + grow_m)
+        zr = (b.base_z_m + above_m, b.base_z_m + b.height_m + grow_m)
+        inside |= in_oriented_box(p, (b.x_m, b.y_m), b.yaw_rad, half, zr)
     return float(np.mean(inside))

@@ -142,9 +142,7 @@ def _slip_reason(prev: PhaseEpoch, cur: PhaseEpoch, ip: int, ic: int, dt: float)
     return ""
 
 
-def tdcp_pair(
-    prev: PhaseEpoch | None, cur: PhaseEpoch | None, cfg: TdcpConfig, n_clk: int
-) -> PairResult:
+def tdcp_pair(prev: PhaseEpoch | None, cur: PhaseEpoch | None, cfg: TdcpConfig) -> PairResult:
     """The displacement from `prev` to `cur` (consecutive epochs)."""
     if cur is None:
         return PairResult("no_reference")
@@ -202,8 +200,8 @@ def tdcp_pair(
         n_par = 3 + len(np.unique(clk[active]))
         if active.sum() < n_par + 1:
             return res
-        d_hat, cov, r, redundancy = _solve(y0[active], sv_c[active], x_p, d, clk[active],
-                                           sigma[active])  # fmt: skip
+        fit = _solve(y0[active], sv_c[active], x_p, d, clk[active], sigma[active])
+        d_hat, cov, r, redundancy = fit
         # Baarda's w-test: residuals standardised by their own sigma (redundancy numbers), so
         # that an outlier the clocks and the height soak up still stands out
         z = np.abs(r) / (sigma[active] * np.sqrt(np.maximum(redundancy, 1e-3)))
@@ -300,9 +298,8 @@ def drive_tdcp(
 ) -> DriveTdcp:
     """Every epoch's displacement from the one before (`prev`: the epoch before the batch)."""
     phases = phase_epochs(batch, x_ref_ecef_m, from_fix, gnss)
-    n_clk = len(batch.clock_systems)
     pairs = []
     for ph in phases:
-        pairs.append(tdcp_pair(prev, ph, cfg, n_clk))
+        pairs.append(tdcp_pair(prev, ph, cfg))
         prev = ph  # an epoch without a reference breaks the chain: pairs are consecutive
     return DriveTdcp(pairs, prev)

@@ -112,6 +112,27 @@ def in_ego_box(xyz: FloatArray, box_m: tuple[float, float, float, float]) -> npt
     return np.asarray((xyz[:, 0] > x0) & (xyz[:, 0] < x1) & (xyz[:, 1] > y0) & (xyz[:, 1] < y1))
 
 
+def in_oriented_box(
+    xyz: FloatArray,
+    centre_xy: tuple[float, float],
+    yaw_rad: float,
+    half_lw: tuple[float, float],
+    z_range: tuple[float, float],
+) -> npt.NDArray[np.bool_]:
+    """Points inside a box: footprint centred at `centre_xy`, long axis at `yaw_rad` (from
+    x), half length and width `half_lw`, between heights `z_range` (all m)."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    dx, dy = xyz[:, 0] - centre_xy[0], xyz[:, 1] - centre_xy[1]
+    u, v = c * dx + s * dy, -s * dx + c * dy
+    z = xyz[:, 2]
+    return np.asarray(
+        (np.abs(u) <= half_lw[0])
+        & (np.abs(v) <= half_lw[1])
+        & (z >= z_range[0])
+        & (z <= z_range[1])
+    )
+
+
 def crop(xyz: FloatArray, cfg: LidarConfig) -> FloatArray:
     r = np.hypot(xyz[:, 0], xyz[:, 1])
     keep = (r >= cfg.min_range_m) & (r <= cfg.max_range_m) & ~in_ego_box(xyz, cfg.ego_box_m)
