@@ -225,6 +225,10 @@ def map_epochs(
     from fgnss.lidar.odometry import body_T_lidar, scan_xyz
     from fgnss.sources.drive import iter_frames
 
+    def xyz_all(points: Any) -> npt.NDArray[np.float64]:
+        p = np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float64)
+        return p[np.all(np.isfinite(p), axis=1) & (np.linalg.norm(p, axis=1) > 1.0)]
+
     ex = cfg.extrinsics
     btl = body_T_lidar(ex.lidar_xyz_m, ex.lidar_rpy_deg)
     lever = np.asarray(ex.antenna_xyz_m, dtype=np.float64)
@@ -251,6 +255,9 @@ def map_epochs(
         ob = None if obstacles is None else obstacles[e]
         if ob is not None and ob.boxes:
             p_map = p_map[~_in_boxes(p_map - ant_enu[e], ob.boxes, cfg.map.vehicle_margin_m)]
+        # the whole scan (vehicles in it too) says where the beams went: carve first
+        r_map_lidar = r_nav_body @ btl[:3, :3]
+        lm.carve(r_nav_body @ btl[:3, 3] + body, r_map_lidar, xyz_all(fr.scan))
         lm.insert(p_map, t_s, body)
         yield e, t_s, body, lm
 

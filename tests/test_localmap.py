@@ -95,3 +95,21 @@ def test_map_of_the_embedded_drive_covers_the_facades(tmp_path: Path) -> None:
         inside.append(share_in_vehicles(pts, truth, t_s))
     assert np.nanmedian(cover) >= 0.5
     assert np.median(inside) <= 0.01
+
+
+def test_carving_drops_what_a_later_beam_passed_through() -> None:
+    """A wall at 20 m and a ghost (a bus that has gone) at 10 m in front of it: a scan that
+    sees the wall carves the ghost and keeps the wall and what lies outside its beams."""
+    m = _map(voxel_m=0.2, carve_margin_m=1.0)
+    y, z = np.meshgrid(np.linspace(-3, 3, 121), np.linspace(-1, 2, 31))  # beams 0.14 deg apart
+    wall = np.stack([np.full(y.size, 20.0), y.ravel(), z.ravel()], 1)
+    ghost = np.stack([np.full(y.size, 10.0), 0.5 * y.ravel(), 0.5 * z.ravel()], 1)
+    aside = np.array([[0.0, 15.0, 0.0]])  # no beam of the scan went there
+    m.insert(np.vstack([wall, ghost, aside]), 0.0, np.zeros(3))
+    n0 = len(m)
+    dropped = m.carve(np.zeros(3), np.eye(3), wall)
+    assert dropped > 0
+    pts = m.points
+    assert not np.any(np.abs(pts[:, 0] - 10.0) < 0.5)  # the ghost is gone
+    assert np.sum(np.abs(pts[:, 0] - 20.0) < 0.5) == n0 - dropped - 1  # the wall stays
+    assert np.any(np.all(np.abs(pts - aside) < 0.2, axis=1))

@@ -24,6 +24,19 @@ def _keys(xyz: FloatArray, voxel_m: float) -> IntArray:
     return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2]
 
 
+def _spherical(p: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r = np.linalg.norm(p, axis=1)
+    az = np.degrees(np.arctan2(p[:, 1], p[:, 0])) % 360.0
+    el = np.degrees(np.arcsin(np.clip(p[:, 2] / np.maximum(r, 1e-9), -1.0, 1.0)))
+    return az, el, r
+
+
+def _cell(az: FloatArray, el: FloatArray, daz: float, del_: float, n_az: int) -> IntArray:
+    return np.floor((el + 90.0) / del_).astype(np.int64) * n_az + np.floor(az / daz).astype(
+        np.int64
+    )
+
+
 class LocalMap:
     """Voxel centroids (m, the map frame), each with its point count and last time seen."""
 
@@ -65,6 +78,35 @@ class LocalMap:
             order = np.argsort(self.keys, kind="stable")
             self._keep(order)
         self._prune(t_s, centre_map)
+
+    def carve(
+        self, sensor_map: FloatArray, r_map_sensor: FloatArray, scan_sensor: FloatArray
+    ) -> int:
+        """Free-space carving: drop the voxels a beam of this scan (points in the sensor
+        frame, the sensor at `sensor_map` with axes `r_map_sensor`) passed through — those
+        that lie in a range-image cell (`map.carve_az_deg` x `map.carve_el_deg`) in front of
+        the cell's nearest return by more than `map.carve_margin_m`. What was a passing bus
+        goes once a later scan sees past where it was. Returns how many were dropped."""
+        c = self.cfg
+        if not self.keys.size or not scan_sensor.size or c.carve_margin_m <= 0:
+            return 0
+        az_s, el_s, r_s = _spherical(scan_sensor)
+        n_az = int(np.ceil(360.0 / c.carve_az_deg))
+        cell_s = _cell(az_s, el_s, c.carve_az_deg, c.carve_el_deg, n_az)
+        order = np.argsort(cell_s, kind="stable")
+        cells, first = np.unique(cell_s[order], return_index=True)
+        nearest = np.minimum.reduceat(r_s[order], first)
+        p = (self.points - sensor_map) @ r_map_sensor  # the map in the sensor frame
+        az_m, el_m, r_m = _spherical(p)
+        cell_m = _cell(az_m, el_m, c.carve_az_deg, c.carve_el_deg, n_az)
+        pos = np.searchsorted(cells, cell_m)
+        hit = pos < cells.size
+        hit[hit] = cells[pos[hit]] == cell_m[hit]
+        free = np.zeros(self.keys.size, dtype=bool)
+        free[hit] = r_m[hit] < nearest[pos[hit]] - c.carve_margin_m
+        if np.any(free):
+            self._keep(np.flatnonzero(~free))
+        return int(free.sum())
 
     def _keep(self, idx: npt.NDArray[np.intp]) -> None:
         self.keys, self.sum_xyz = self.keys[idx], self.sum_xyz[idx]
