@@ -64,7 +64,7 @@ def test_map_of_the_embedded_drive_covers_the_facades(tmp_path: Path) -> None:
     and the top-down figure; seen from the estimated antenna, the map covers half or more
     of the true façade surface within 30 m and below 25 m at the median epoch (0.75
     measured), and the median epoch's map has under 1 % of its points inside true vehicles
-    (0.4 %; passing buses still leave ghosts at some epochs: docs/odometry.md)."""
+    (0.3 %; queued buses still leave ghosts at some epochs: docs/odometry.md)."""
     import json
 
     from fgnss.datasets import ensure_dataset
