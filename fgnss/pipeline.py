@@ -191,11 +191,15 @@ def run_solve(
                 odometry = write_odometry(out, batch, drive.lidar, refs[REFERENCE], cfg, progress)
         elif cfg.graph.lidar_odometry:
             log.warning("graph.lidar_odometry: this drive has no LiDAR; solved without odometry")
+        if cfg.map.enabled and drive.lidar is None:
+            log.warning("map.enabled: this drive has no LiDAR; no map")
         with writer:
             results = solve_batch(batch, cfg, methods, writer, obstacles, progress, odometry, refs)
         if obstacles is not None:
             plot_gated_skyplots(out, batch, results, obstacles)
-        if cfg.map.enabled and drive.lidar is not None and writer.origin is not None:
+        if cfg.map.enabled and drive.lidar is not None and writer.origin is None:
+            log.warning("map.enabled: no fix to place the scans with; no map")
+        elif cfg.map.enabled and drive.lidar is not None:
             m = _map_method(results, cfg)
             fixes_m = results[m].sol.x_ecef_m
             tol = drive.pairing_tolerance_s

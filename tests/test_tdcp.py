@@ -177,3 +177,17 @@ def test_tdcp_in_the_graph_batch_and_live_alike(slipped_drive: Path, tmp_path: P
     x = np.stack([a["x_ecef_m"], a["y_ecef_m"], a["z_ecef_m"]], axis=1)
     dd = np.linalg.norm(x - res.methods["isam2"].sol.x_ecef_m, axis=1)
     assert np.nanmax(dd) < 1e-3
+
+
+def test_tdcp_that_finds_no_pair_says_so(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """geonet0759 logs every 30 s (beyond tdcp.max_dt_s): the graph is solved without TDCP
+    and a warning says why, instead of a feature that quietly does nothing."""
+    from fgnss.pipeline import run_solve
+    from fgnss.sources.drive import open_files
+
+    d = Path(__file__).resolve().parent.parent / "datasets" / "geonet0759"
+    cfg = load_config(None, ["gnss.systems=[G]", "graph.tdcp=true", "output.report=false"])
+    run_solve(open_files(d / "07590920.05o", [d / "07590920.05n"]), cfg, ["fgo"], tmp_path / "o")
+    assert "no carrier-phase pair passed (gap 119" in caplog.text
+    rows = list(csv.DictReader((tmp_path / "o" / "tdcp.csv").open()))
+    assert {r["status"] for r in rows} == {"first_epoch", "gap"}

@@ -77,6 +77,14 @@ def solve_graph(
             run.status = flag_fixes(run.status, no_yaw=yaw_dropouts(yaw_rad), no_scan=no_scan)
     else:
         run.status = flag_fixes(run.status, no_scan=no_scan)
+    if run.tdcp is not None and not any(p.disp is not None for p in run.tdcp):
+        from collections import Counter
+
+        why = ", ".join(f"{k} {v}" for k, v in Counter(p.status for p in run.tdcp).most_common(3))
+        log.warning(
+            "%s: graph.tdcp is on but no carrier-phase pair passed (%s): solved without TDCP",
+            name, why,
+        )  # fmt: skip
     n_jump = int(np.sum(run.status == "clock_jump"))
     if n_jump:
         log.warning(
