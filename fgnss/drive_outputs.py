@@ -222,12 +222,8 @@ def map_epochs(
     position, the map) after each scan placed."""
     from fgnss.gnss.frames import ecef_to_enu, rot_rpy
     from fgnss.lidar.localmap import LocalMap
-    from fgnss.lidar.odometry import body_T_lidar, scan_xyz
+    from fgnss.lidar.odometry import body_T_lidar, cloud_xyz, scan_xyz
     from fgnss.sources.drive import iter_frames
-
-    def xyz_all(points: Any) -> npt.NDArray[np.float64]:
-        p = np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float64)
-        return p[np.all(np.isfinite(p), axis=1) & (np.linalg.norm(p, axis=1) > 1.0)]
 
     ex = cfg.extrinsics
     btl = body_T_lidar(ex.lidar_xyz_m, ex.lidar_rpy_deg)
@@ -257,7 +253,9 @@ def map_epochs(
             p_map = p_map[~_in_boxes(p_map - ant_enu[e], ob.boxes, cfg.map.vehicle_margin_m)]
         # the whole scan (vehicles in it too) says where the beams went: carve first
         r_map_lidar = r_nav_body @ btl[:3, :3]
-        lm.carve(r_nav_body @ btl[:3, 3] + body, r_map_lidar, xyz_all(fr.scan))
+        beams = cloud_xyz(fr.scan)
+        beams = beams[np.all(np.isfinite(beams), axis=1) & (np.linalg.norm(beams, axis=1) > 1.0)]
+        lm.carve(r_nav_body @ btl[:3, 3] + body, r_map_lidar, beams)
         lm.insert(p_map, t_s, body)
         yield e, t_s, body, lm
 

@@ -182,7 +182,7 @@ def tdcp_pair(prev: PhaseEpoch | None, cur: PhaseEpoch | None, cfg: TdcpConfig) 
     for ic in ic_a[jump].tolist():
         res.dropped[int(ic)] = "doppler"
     ok = ~jump
-    ip_a, ic_a, clk, dphi = ip_a[ok], ic_a[ok], clk[ok], dphi[ok]
+    ip_a, ic_a, clk, dphi, pred = ip_a[ok], ic_a[ok], clk[ok], dphi[ok], pred[ok]
     sv_p, sv_c = prev.x_sv_ecef_m[ip_a], cur.x_sv_ecef_m[ic_a]
     x_p = prev.x_ref_ecef_m
     d = cur.x_ref_ecef_m - x_p if cur.from_fix else np.zeros(3)
@@ -218,8 +218,7 @@ def tdcp_pair(prev: PhaseEpoch | None, cur: PhaseEpoch | None, cfg: TdcpConfig) 
         return res
     # the same satellites' Doppler (the mean range rate times dt) give a coarse displacement:
     # a carrier-phase one far from it has an error no residual shows (too few satellites)
-    rr = 0.5 * (cur.range_rate_mps[ic_a] + prev.range_rate_mps[ip_a]) * dt
-    y_dop = y0 - dphi + rr
+    y_dop = y0 - dphi + pred
     fin = active & np.isfinite(y_dop)
     if fin.sum() >= n_par + 1:
         d_dop = _solve(y_dop[fin], sv_c[fin], x_p, d, clk[fin], np.ones(int(fin.sum())))[0]

@@ -85,6 +85,11 @@ class ScanResult:
     seconds: float
 
 
+def cloud_xyz(points: npt.NDArray[Any]) -> FloatArray:
+    """A point cloud's x, y, z (N, 3, m), NaN rows included."""
+    return np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float64)
+
+
 def scan_xyz(
     points: npt.NDArray[Any], odo: OdometryConfig, lidar: LidarConfig
 ) -> tuple[FloatArray, FloatArray | None]:
@@ -92,7 +97,7 @@ def scan_xyz(
     the movable objects (`movable_mask`: moving buses bias ICP towards their own motion), and
     their times within the scan normalised to [0, 1] when the cloud has a time field."""
     names = points.dtype.names or ()
-    xyz = np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float64)
+    xyz = cloud_xyz(points)
     keep = np.all(np.isfinite(xyz), axis=1)
     keep &= ~in_ego_box(xyz, lidar.ego_box_m)
     if odo.movable_top_m > 0:
