@@ -284,7 +284,7 @@ def _demo_drives(out: Path, index: list[str]) -> None:
     from fgnss.pipeline import run_solve
     from fgnss.sources.drive import simulated
 
-    for name, spec in DATASETS.items():
+    for name, spec in ((n, s) for n, s in DATASETS.items() if s.demo):
         cfg = load_config(None, ["gating.detector=bus-ray", *spec.solve_sets])
         d = ensure_dataset(name, progress=sys.stderr.isatty())
         res = run_solve(
@@ -304,7 +304,10 @@ def _demo_drives(out: Path, index: list[str]) -> None:
 @app.command()
 def simulate(
     scenario: Annotated[
-        str, typer.Option("--scenario", help="static_busstop | dynamic_drive | FILE.yaml")
+        str,
+        typer.Option(
+            "--scenario", help="static_busstop | dynamic_drive | narrow_canyon | FILE.yaml"
+        ),
     ],
     out: Annotated[Path, typer.Option("--out", help="Output folder.")],
     seed: Annotated[int, typer.Option("--seed", help="Random seed (same seed, same files).")] = 0,

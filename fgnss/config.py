@@ -149,10 +149,13 @@ class LidarConfig(_Model):
     track_max_missed: NonNegInt = 2  # tracking: scans a track survives undetected
     max_points: PosInt = 2_000_000  # larger scans are thinned to this many points
     units: Literal["m", "mm", "auto"] = "auto"  # point units (auto: mm if the median range > 500)
+    top_beam_deg: Deg90 = 10.67  # the scanner's highest beam above its horizon (HDL-32E: 10.67)
 
 
 class GatingConfig(_Model):
-    detector: Literal["bus", "bus-ray", "panorama", "none"] = "bus-ray"
+    # bus (the paper), bus-ray (exact ray test on the tracked vehicles), panorama (one scan,
+    # Kumar's image), map (the accumulated static map), bus+map (bus-ray + map), none
+    detector: Literal["bus", "bus-ray", "panorama", "map", "bus+map", "none"] = "bus-ray"
     policy: Literal["drop", "robust", "inflate"] = "drop"
     theta_thres_deg: Deg90 = 5.0  # paper criterion: elevation margin above the bus edge (deg)
     s_threshold: NonNeg = 10.0  # paper criterion: S threshold (Table I)
@@ -161,6 +164,20 @@ class GatingConfig(_Model):
     panorama_window_deg: Pos = 2.0  # panorama detector: window about the satellite (deg)
     panorama_threshold: Unit = 0.3  # panorama detector: occupied fraction that means NLOS
     uncertain_as_nlos: bool = True  # gate satellites at an obstacle edge too
+    map_test: Literal["ray", "panorama"] = "ray"  # map detectors: height-map ray test or Kumar
+    facade_extension_m: NonNeg = 60.0  # map: a facade whose top the top beam cut may go this high
+    cn0_slope_db: NonNeg = 12.0  # map: line-of-sight C/N0 rise from horizon to zenith (dB-Hz)
+    cn0_drop_db: NonNeg = 5.0  # map: below its facade's unseen top, NLOS if this far under LOS
+    top_beam_tol_deg: NonNeg = 0.7  # map: points this close below the top beam count as cut
+    map_cell_m: Pos = 0.5  # map ray test: the height map's column (m)
+    map_az_bin_deg: Pos = 0.5  # map ray test: the skyline's azimuth bin (deg)
+    map_range_m: Pos = 60.0  # map ray test: columns farther from the antenna are ignored (m)
+    map_margin_deg: NonNeg = 1.0  # map ray test: +- this about the skyline is `uncertain` (deg)
+    map_pos_sigma_m: NonNeg = 0.3  # map ray test: the map's placement sigma (m) -> margin
+    occlusion_range_m: NonNeg = 8.0  # map: behind a vehicle this close the sky is unknown (0: off)
+    map_min_voxels: NonNegInt = 200  # fewer map voxels in range: the map is not used (no_map)
+    reject_facade_buses: bool = True  # map detectors: a "bus" with the map's facade above is none
+    graph_guard: bool = False  # graph methods keep the geometry guard too (they need not)
     max_pdop: Pos = 10.0  # geometry guard: never drop below 4 + (systems - 1) or above this PDOP
     inflate_factor: Pos = 100.0  # inflate (and the guard): variance factor of gated observations
     huber_k: Pos = 1.345  # robust, epoch solvers: Huber threshold (normalised residual)

@@ -32,6 +32,7 @@ class DatasetSpec:
     overrides: tuple[tuple[str, Any], ...] = ()
     description: str = ""
     solve_sets: tuple[str, ...] = ()  # config overrides to process it (e.g. a static mount)
+    demo: bool = True  # solved by `fgnss demo` (the paper's comparison)
 
     def scenario(self) -> Scenario:
         sc = load_scenario(self.preset, self.duration_s)
@@ -63,6 +64,17 @@ DATASETS = {
         300.0,
         (("lidar.rate_hz", 1.0),),
         "a 300 s Hong Kong-style drive with buses in both directions and at stops",
+    ),
+    "canyon_drive": DatasetSpec(
+        "canyon_drive",
+        "narrow_canyon",
+        5,
+        200.0,
+        (("lidar.rate_hz", 1.0),),
+        "a 200 s drive through a narrow canyon: 22 m facade to facade, 20-60 m towers at the "
+        "kerb, where building NLOS dominates",
+        ("gating.detector=bus+map",),
+        demo=False,  # the map gate's drive: `dataset: canyon_drive` in a sweep manifest
     ),
 }
 

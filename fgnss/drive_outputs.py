@@ -49,23 +49,34 @@ def write_frames_and_detections(
     cfg: Config,
     tolerance_s: float,
     progress: bool = False,
+    ref: EpochSolutions | None = None,
 ) -> tuple[float, list[EpochObstacles | None]]:
     """One pass over the drive: frames.csv (pairing) and detections.csv (tall vehicles per
     paired scan, tracked); a top-down plot of the scan with the most vehicles. Written as it
     goes; returns the fraction of epochs with a scan and the per-epoch obstacles (ENU boxes at
-    the antenna, and the panorama image when `gating.detector: panorama`)."""
+    the antenna, the panorama image or the map's skyline per `gating.detector`).
+    The ungated reference `ref` gives the map detectors' registration seeds: each scan the
+    previous epoch's Doppler velocity, as live has it."""
     from tqdm import tqdm
 
     from fgnss.lidar.plots import plot_scan
     from fgnss.sources.drive import PairingStats, iter_frames
     from fgnss.sources.obstacles import FrameObstacles
 
+    v_enu_mps = None
+    if ref is not None and cfg.gating.detector in ("map", "bus+map"):
+        from fgnss.sources.odometry import epoch_velocities_enu
+
+        v_enu_mps = epoch_velocities_enu(batch, ref)
     per_epoch: list[EpochObstacles | None] = [None] * batch.n_epochs
     stats = PairingStats()
     stage = FrameObstacles(cfg)
     best: tuple[int, Any, Any, str] | None = None
     with atomic_write(out / "frames.csv") as ff, atomic_write(out / "detections.csv") as fd:
-        ff.write("gps_week,tow_s,scan_dt_ms,roll_deg,pitch_deg,yaw_deg,n_vehicles,status\n")
+        ff.write(
+            "gps_week,tow_s,scan_dt_ms,roll_deg,pitch_deg,yaw_deg,n_vehicles,status,"
+            "map_voxels,map_registration,facade_rejected\n"
+        )
         fd.write(",".join(DETECTION_COLUMNS) + "\n")
         frames = iter_frames(batch.t_ns, drive.scans(), drive.attitude(), tolerance_s, stats)
         for fr in tqdm(
@@ -76,7 +87,10 @@ def write_frames_and_detections(
             disable=not progress,
         ):
             week, tow = int(batch.week[fr.epoch]), float(batch.tow_s[fr.epoch])
-            res = stage.step(fr)
+            v_prev = None
+            if v_enu_mps is not None and fr.epoch > 0:
+                v_prev = v_enu_mps[fr.epoch - 1]
+            res = stage.step(fr, v_prev)
             per_epoch[fr.epoch] = res.obstacles
             n_veh = len(res.tracked)
             for o in res.tracked:
@@ -87,10 +101,13 @@ def write_frames_and_detections(
                 )
             if fr.scan is not None and (best is None or n_veh > best[0]):
                 best = (n_veh, fr.scan, res.detection, f"{week} {tow:.1f}")
+            mv = res.map_view
             dt = "nan" if fr.scan_t_ns is None else f"{(fr.scan_t_ns - fr.t_ns) / 1e6:.3f}"
             ff.write(
                 f"{week},{tow:.3f},{dt},{np.degrees(fr.roll_rad):.3f},{np.degrees(fr.pitch_rad):.3f},"
-                f"{np.degrees(fr.yaw_rad):.3f},{n_veh},{res.status}\n"
+                f"{np.degrees(fr.yaw_rad):.3f},{n_veh},{res.status},"
+                f"{'' if mv is None else len(mv.points_lidar)},"
+                f"{'' if mv is None else mv.registration},{res.facade_buses}\n"
             )
     if stats.bad_scans:
         log.warning(
@@ -203,6 +220,7 @@ def plot_gated_skyplots(
             gated.sol.el_deg[e][m],
             gated.gate.gated[e][m],
             ob.boxes,
+            ob.skyline,
         )
 
 

@@ -74,6 +74,8 @@ class LivePositioner:
         self.last_fix_m: FloatArray | None = None  # the last WLS fix: x, y, z, clocks (m)
         self.last_t_ns: int | None = None  # the last epoch taken (later ones only)
         self.last_phase: PhaseEpoch | None = None  # graph.tdcp: the last epoch's phases
+        # the last epoch's Doppler velocity (ENU, m/s): seeds the map detectors' registration
+        self.last_v_enu_mps: FloatArray | None = None
 
     def _stationary(self, t_ns: int, speed_mps: float) -> bool:
         """Causal stop detection (the batch modes' `StopDetector`, without their backfill of
@@ -99,12 +101,17 @@ class LivePositioner:
         try:
             batch = prepare_epochs(obs, nav, self.cfg.gnss)
         except FgnssError:  # e.g. no ephemeris decoded yet on a fresh stream
-            self.last_phase = None
+            self.last_phase = self.last_v_enu_mps = None
             return LiveFix(t_ns, nan3, nan3, "no_ephemeris", 0, 0.0)
         ref = solve_epochs(batch, self.cfg.gnss, self.cfg.solver, self.opts)
+        if self.cfg.gating.detector in ("map", "bus+map"):
+            from fgnss.sources.odometry import epoch_velocities_enu
+
+            v = epoch_velocities_enu(batch, ref)[0]
+            self.last_v_enu_mps = v if np.all(np.isfinite(v)) else None
         weights = yaw = None
         if obstacles is not None:
-            weights = gate_drive(batch, ref, [obstacles], self.cfg).weights
+            weights = gate_drive(batch, ref, [obstacles], self.cfg, graph=True).weights
             if self.cfg.graph.heading_factor and not self.yaw_rejected:
                 yaw = np.array([obstacles.yaw_rad])
         inputs = drive_inputs(batch, self.cfg, self.opts, ref, weights, yaw, self.last_fix_m,
@@ -196,7 +203,7 @@ def run_live(
             t_frame = time.perf_counter()
             if frame is not None:
                 stage = stage or FrameObstacles(pos.cfg)
-                obstacles = stage.step(frame).obstacles
+                obstacles = stage.step(frame, pos.last_v_enu_mps).obstacles
                 if obstacles is None:  # no scan or no yaw: the gate sees nothing here
                     obstacles = EpochObstacles([], available=False)
             fix = pos.step(obs, nav, obstacles)

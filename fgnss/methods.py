@@ -6,6 +6,7 @@ pipeline for them."""
 from __future__ import annotations
 
 import difflib
+import logging
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -77,9 +78,15 @@ def epoch_options(method: str | Method, cfg: Config) -> EpochSolverOptions:
     return EpochSolverOptions(mask, cfg.gnss.weighting if m.weighted else "unit")
 
 
-def check_methods(methods: list[str], cfg: Config, have_obstacles: bool | None = None) -> None:
+def check_methods(
+    methods: list[str],
+    cfg: Config,
+    have_obstacles: bool | None = None,
+    have_lidar: bool | None = None,
+) -> None:
     """Known method names, and a gated method only with a detector that gates and (when
-    `have_obstacles` is known) something to gate with."""
+    `have_obstacles` / `have_lidar` are known) something to gate with: the map detectors
+    need the scans (`map` refuses without; `bus+map` warns and gates with the boxes)."""
     known = list(METHODS)
     for name in methods:
         if name not in METHODS:
@@ -96,6 +103,16 @@ def check_methods(methods: list[str], cfg: Config, have_obstacles: bool | None =
         raise ConfigError(
             f"method '{gated[0]}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) or "
             "--obstacles"
+        )
+    if gated and have_lidar is False and cfg.gating.detector in ("map", "panorama"):
+        raise ConfigError(
+            f"gating.detector {cfg.gating.detector} needs LiDAR scans (--bag or --pcd-dir): "
+            "--obstacles gives boxes only; use gating.detector=bus-ray"
+        )
+    if gated and have_lidar is False and cfg.gating.detector == "bus+map":
+        logging.getLogger(__name__).warning(
+            "gating.detector bus+map: the map part needs LiDAR scans; --obstacles gives boxes "
+            "only, so the boxes alone gate (as bus-ray)"
         )
 
 

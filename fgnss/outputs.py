@@ -58,6 +58,7 @@ def evaluate_methods(
     if subset is not None:
         has_truth &= subset
     out = {}
+    static = _static_point(ref[has_truth])
     for m, r in results.items():
         solved = fixes(r.sol)
         err = np.full((batch.n_epochs, 3), np.nan)
@@ -67,7 +68,22 @@ def evaluate_methods(
         out[m] = compute_metrics(
             err[has_truth], has_truth[has_truth], solved[has_truth], r.n_excluded[has_truth]
         )
+        if static and np.any(rows):  # Kumar et al.'s Tables 3-4 measure, at a static point
+            h = err[rows, :2]
+            out[m]["centroid_msd_h_m2"] = float(np.mean(np.sum((h - h.mean(axis=0)) ** 2, axis=1)))
     return out
+
+
+def _static_point(llh: npt.NDArray[np.float64], tol_m: float = 1.0) -> bool:
+    """Does the truth stay within `tol_m` horizontally (a static experiment)?"""
+    from fgnss.gnss.frames import geodetic_to_ecef
+
+    if not llh.size:
+        return False
+    p = np.nan_to_num(llh)
+    p[:, 2] = 0.0
+    h = enu_errors(geodetic_to_ecef(p), np.repeat(p[:1], len(p), axis=0))[:, :2]
+    return bool(np.ptp(h, axis=0).max() < tol_m)
 
 
 def write_satellites_csv(path: Path, batch: EpochBatch, results: dict[str, MethodResult]) -> None:

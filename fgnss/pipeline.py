@@ -84,7 +84,7 @@ def solve_batch(
     n_excl = np.sum(batch.reason == "user_excluded", axis=1).astype(np.int64)
     out: dict[str, MethodResult] = {}
     refs = dict(refs or {})
-    gates: dict[str, GateResult] = {}
+    gates: dict[tuple[str, bool], GateResult] = {}
 
     def ref_of(name: str) -> EpochSolutions:
         if name not in refs:
@@ -95,16 +95,16 @@ def solve_batch(
             )
         return refs[name]
 
-    def gate_of(m: str, ref_name: str) -> GateResult:
+    def gate_of(m: str, ref_name: str, graph: bool = False) -> GateResult:
         from fgnss.gating.gate import gate_drive
 
         if obstacles is None:
             raise ConfigError(
                 f"method '{m}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) or --obstacles"
             )
-        if ref_name not in gates:
-            gates[ref_name] = gate_drive(batch, ref_of(ref_name), obstacles, cfg)
-        return gates[ref_name]
+        if (ref_name, graph) not in gates:
+            gates[ref_name, graph] = gate_drive(batch, ref_of(ref_name), obstacles, cfg, graph)
+        return gates[ref_name, graph]
 
     order = [m for m in methods if not METHODS[m].gated] + [m for m in methods if METHODS[m].gated]
     for m in order:
@@ -112,7 +112,7 @@ def solve_batch(
         spec = METHODS[m]
         if spec.family == "graph":
             mode, gated = str(spec.graph_mode), spec.gated
-            gate = gate_of(m, REFERENCE) if gated else None
+            gate = gate_of(m, REFERENCE, True) if gated else None
             yaw = None
             if obstacles is not None and cfg.graph.heading_factor:
                 yaw = np.array([np.nan if o is None else o.yaw_rad for o in obstacles])
@@ -159,7 +159,8 @@ def run_solve(
 ) -> SolveResult:
     """Read the drive, solve every method, write all outputs to `out_dir` (each method's files
     as soon as it is done)."""
-    check_methods(methods, cfg, drive.lidar is not None or drive.obstacles is not None)
+    lidar, opts_ref = drive.lidar is not None, epoch_options(REFERENCE, cfg)
+    check_methods(methods, cfg, lidar or drive.obstacles is not None, lidar)
     drive.validate()
     out = Path(out_dir)
     batch, nav, ubx, timings = _read_drive(drive, cfg)
@@ -180,15 +181,13 @@ def run_solve(
         write_truth_tum(out, batch, truth_llh, writer.origin, cfg)
         refs: dict[str, EpochSolutions] = {}
         odometry = None
-        if drive.lidar is not None:
+        if drive.lidar is not None:  # the reference also seeds the map's and odometry's scans
+            ref = refs[REFERENCE] = solve_epochs(batch, cfg.gnss, cfg.solver, opts_ref)
             timings["frames_with_scan"], obstacles = write_frames_and_detections(
-                out, batch, drive.lidar, cfg, drive.pairing_tolerance_s, progress
+                out, batch, drive.lidar, cfg, drive.pairing_tolerance_s, progress, ref
             )
             if cfg.graph.lidar_odometry:
-                refs[REFERENCE] = solve_epochs(
-                    batch, cfg.gnss, cfg.solver, epoch_options(REFERENCE, cfg)
-                )
-                odometry = write_odometry(out, batch, drive.lidar, refs[REFERENCE], cfg, progress)
+                odometry = write_odometry(out, batch, drive.lidar, ref, cfg, progress)
         elif cfg.graph.lidar_odometry:
             log.warning("graph.lidar_odometry: this drive has no LiDAR; solved without odometry")
         if cfg.map.enabled and drive.lidar is None:

@@ -118,7 +118,7 @@ def test_failed_epochs_are_rows_with_status(tmp_path: Path) -> None:
         (["--truth-llh", "22,114,1e9"], "height 1000000000.0 m out of range"),
         (["--truth-ecef", "1,2,3"], "not on the ground"),
         (["--set", "gnss.systems=[]"], "'gnss.systems': List should have at least 1 item"),
-        (["--config", "rtklibb"], "presets: default, online, paper, rtklib, urbannav"),
+        (["--config", "rtklibb"], "presets: default, kumar, online, paper, rtklib, urbannav"),
     ],
 )
 def test_user_mistakes_are_one_line_errors(tmp_path: Path, args: list[str], message: str) -> None:

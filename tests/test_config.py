@@ -67,7 +67,7 @@ def test_configuration_reference_is_current() -> None:
     assert not [r for r in rows if r.rstrip().endswith("|  |")]
 
 
-@pytest.mark.parametrize("name", ["default", "paper", "rtklib", "urbannav", "online"])
+@pytest.mark.parametrize("name", ["default", "paper", "rtklib", "urbannav", "online", "kumar"])
 def test_every_preset_loads(name: str) -> None:
     cfg = load_config(name)
     assert cfg.output.methods
@@ -124,7 +124,9 @@ def test_presets_before_paths_and_a_wrong_preset_lists_them(
     (tmp_path / "rtklib").mkdir()
     monkeypatch.chdir(tmp_path)
     assert load_config("rtklib").gnss.compat == "rtklib"
-    with pytest.raises(ConfigError, match="presets: default, online, paper, rtklib, urbannav"):
+    with pytest.raises(
+        ConfigError, match="presets: default, kumar, online, paper, rtklib, urbannav"
+    ):
         load_config("rtklibb")
     with pytest.raises(ConfigError, match="a folder, not a YAML file"):
         load_config("rtklib/")

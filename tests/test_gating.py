@@ -42,12 +42,13 @@ def test_paper_criterion_fig4_like_decisions() -> None:
     lab, why = paper_criterion(
         az, el, cn0, [bus], s_threshold=10.0, theta_thres_deg=5.0, snr_threshold_dbhz=45.0
     )
-    assert list(lab) == ["nlos", "los", "nlos", "uncertain", "los", "los"]
+    assert list(lab) == ["nlos_bus", "los", "nlos_bus", "uncertain", "los", "los"]
     assert list(why) == ["bus_edge", "", "edge_beam", "near_edge", "", "snr_high"]
     # the published chord's weakness: due east the true top edge is at 40.9 deg, the chord at
     # 59.2 deg, so a satellite at 50 deg is called NLOS although it clears the bus
     assert (
-        paper_criterion(np.array([90.0]), np.array([50.0]), np.array([35.0]), [bus])[0][0] == "nlos"
+        paper_criterion(np.array([90.0]), np.array([50.0]), np.array([35.0]), [bus])[0][0]
+        == "nlos_bus"
     )
     assert ray_criterion(np.array([90.0]), np.array([50.0]), [bus])[0][0] == "los"
 
@@ -58,10 +59,10 @@ def test_ray_criterion_blocked_above_and_margin() -> None:
     az = np.array([90.0, 90.0, 90.0, 270.0])
     el = np.array([30.0, el_top + 5.0, el_top + 0.05, 30.0])
     lab, why = ray_criterion(az, el, [bus], yaw_sigma_deg=0.2, margin_m=0.05)
-    assert list(lab) == ["nlos", "los", "uncertain", "los"] and why[0] == "bus_box"
+    assert list(lab) == ["nlos_bus", "los", "uncertain", "los"] and why[0] == "bus_box"
     # the exact test sees past the bus's end where the paper's chord does not
     past_end = np.array([180.0 - 70.0]), np.array([25.0])  # south-east, beyond the south end
-    assert ray_criterion(*past_end, [bus])[0][0] in ("los", "nlos")
+    assert ray_criterion(*past_end, [bus])[0][0] in ("los", "nlos_bus")
 
 
 def test_panorama_wall_hides_the_sky_below_its_top() -> None:
@@ -69,7 +70,7 @@ def test_panorama_wall_hides_the_sky_below_its_top() -> None:
     wall = np.column_stack([np.full(ys.size, 5.0), ys.ravel(), zs.ravel()])  # 5 m east
     img = panorama_image(wall)
     lab, _ = panorama_criterion(img, np.array([90.0, 90.0, 270.0]), np.array([20.0, 50.0, 20.0]))
-    assert list(lab) == ["nlos", "los", "los"]
+    assert list(lab) == ["nlos_building", "los", "los"]
 
 
 def test_lidar_to_enu_projection_uses_yaw_and_extrinsics() -> None:

@@ -269,11 +269,13 @@ def test_live_yaw_guard_rejects_a_heading_from_north() -> None:
 
 
 @pytest.mark.slow
-def test_batch_replay_and_live_give_identical_statuses(tmp_path: Path) -> None:
+@pytest.mark.parametrize("detector", ["bus-ray", "bus+map"])
+def test_batch_replay_and_live_give_identical_statuses(tmp_path: Path, detector: str) -> None:
     """One drive with dropped scans and dropped epochs through the three paths: the batch
     pipeline's isam2-ne, `run_live` replaying the files, and the live API stepped by hand
     with each epoch's frame. Every epoch's status is the same in all three, and the scan
-    drop-outs are flagged (`ok_no_scan`), not silently solved ungated."""
+    drop-outs are flagged (`ok_no_scan`), not silently solved ungated. With the map gate
+    (causal in batch too: the same registrations, map and labels) the fixes agree to 1 mm."""
     from fgnss.pipeline import run_solve
     from fgnss.sim.run import simulate
     from fgnss.sim.scenario import load_scenario
@@ -284,7 +286,7 @@ def test_batch_replay_and_live_give_identical_statuses(tmp_path: Path) -> None:
     sc = sc.model_copy(update={"faults": sc.faults.model_copy(update={"drop_scan_prob": 0.15})})
     d = tmp_path / "sim"
     simulate(sc, 7, d, progress=False)
-    sets = ["gating.detector=bus-ray", "output.report=false"]
+    sets = [f"gating.detector={detector}", "output.report=false"]
     cfg = load_config(None, sets)
     res = run_solve(simulated(d), cfg, ["isam2-ne"], tmp_path / "b")
     batch_status = [str(s) for s in res.methods["isam2-ne"].sol.status]
@@ -297,9 +299,13 @@ def test_batch_replay_and_live_give_identical_statuses(tmp_path: Path) -> None:
     pos, stage, live_status = LivePositioner(cfg), FrameObstacles(cfg), []
     for obs, nav, frame in iter_epochs(str(d / "rover.obs"), [d / "rover.nav"], pace=0,
                                        drive=sim_drive(d)):  # fmt: skip
-        ob = None if frame is None else stage.step(frame).obstacles
+        ob = None if frame is None else stage.step(frame, pos.last_v_enu_mps).obstacles
         ob = ob if ob is not None else EpochObstacles([], available=False)
         live_status.append(pos.step(obs, nav, ob).status)
     assert batch_status == replay_status == live_status
+    x_live = np.column_stack([a["x_ecef_m"], a["y_ecef_m"], a["z_ecef_m"]])
+    x_batch = res.methods["isam2-ne"].sol.x_ecef_m
+    both = np.all(np.isfinite(x_live), axis=1) & np.all(np.isfinite(x_batch), axis=1)
+    assert both.sum() >= 30 and np.abs(x_live[both] - x_batch[both]).max() < 1e-3
     assert batch_status.count("ok_no_scan") >= 3
     assert batch_status.count("ok") >= 30

@@ -840,8 +840,138 @@ def bench_map(data: Path, repeat: int) -> dict[str, Any]:
     return out
 
 
+def bench_mapgate(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 16: the map gate on the three embedded simulated drives: building and bus NLOS
+    precision / recall against labels.csv (above the 15 deg mask), false-bus scans, MAE of
+    wls-ef-ne and fgo-ne with bus-ray and bus+map, fgo on the LOS-only observations (the
+    perfect gate), and the map gate's time per epoch (skyline + labels)."""
+    import csv
+    import tempfile
+
+    import numpy as np
+
+    from fgnss.config import load_config
+    from fgnss.datasets import DATASETS, ensure_dataset
+    from fgnss.eval.gating import gating_scores, los_only
+    from fgnss.eval.metrics import enu_errors
+    from fgnss.gating.skyline import skyline, skyline_criterion
+    from fgnss.gnss.observables import prepare_epochs
+    from fgnss.inputs import read_inputs
+    from fgnss.outputs import truth_at_epochs
+    from fgnss.pipeline import run_solve, solve_batch
+    from fgnss.sources.drive import simulated
+
+    out: dict[str, Any] = {}
+    tmp = Path(tempfile.mkdtemp(prefix="fgnss-mapgate-"))
+    for name in ("canyon_drive", "hk_drive_dynamic", "busstop_static"):
+        d = ensure_dataset(name)
+        drive = simulated(d, name)
+        sets = list(DATASETS[name].solve_sets)
+        row: dict[str, Any] = {}
+        for det in ("bus-ray", "bus+map"):
+            cfg = load_config(None, [*sets, f"gating.detector={det}"])
+            o = tmp / f"{name}-{det}"
+            t0 = time.perf_counter()
+            res = run_solve(drive, cfg, ["wls-ef-ne", "fgo", "fgo-ne"], o, force=True)
+            s = gating_scores(o / "satellites.csv", d / "labels.csv", 15.0)
+            frames = list(csv.DictReader((o / "frames.csv").open()))
+            row[det] = {
+                "wall_s": round(time.perf_counter() - t0, 1),
+                **{
+                    k: s[k]
+                    for k in (
+                        "precision_building",
+                        "recall_building",
+                        "precision_bus",
+                        "recall_bus",
+                        "precision_any_nlos",
+                        "recall_any_nlos",
+                    )
+                },
+                "facade_rejected": sum(int(f["facade_rejected"] or 0) for f in frames),
+                "mae_m": {m: round(v["mae_3d_m"], 2) for m, v in res.metrics.items()},
+            }
+        cfg = load_config(None, sets)
+        obs, nav, _ = read_inputs(drive.obs, drive.navs)
+        batch = los_only(prepare_epochs(obs, nav, cfg.gnss), d / "labels.csv")
+        sol = solve_batch(batch, cfg, ["fgo"])["fgo"].sol
+        llh = truth_at_epochs(drive.truth, batch, cfg)
+        assert llh is not None
+        err = np.linalg.norm(enu_errors(sol.x_ecef_m, llh), axis=1)
+        row["fgo_los_only_mae_m"] = round(float(np.nanmean(err)), 2)
+        ratio = row["bus+map"]["mae_m"]["fgo-ne"] / row["fgo_los_only_mae_m"]
+        row["fgo-ne_bus+map_vs_los_only"] = round(ratio, 2)
+        out[name] = row
+    # Kumar et al.'s system (`--config kumar`) at the static point, with their Table 3-4
+    # measure: the fixes' mean square horizontal distance from their centroid (m^2)
+    d = ensure_dataset("busstop_static")
+    cfg = load_config("kumar", list(DATASETS["busstop_static"].solve_sets))
+    res = run_solve(simulated(d, "busstop_static"), cfg, list(cfg.output.methods),
+                    tmp / "kumar", force=True)  # fmt: skip
+    out["kumar_busstop_static"] = {
+        m: {
+            "mae_3d_m": round(v["mae_3d_m"], 2),
+            "centroid_msd_h_m2": round(v["centroid_msd_h_m2"], 2),
+        }
+        for m, v in res.metrics.items()
+    }
+    # the gate's own cost per epoch on the canyon's real maps: the skyline of the map seen from
+    # the antenna and the labels of the epoch's satellites; and the map stage per scan
+    # (registration, carving, insertion, the view in the scan's frame)
+    from fgnss.gating.skyplot import to_enu
+    from fgnss.gnss.epoch_solvers import solve_epochs
+    from fgnss.methods import REFERENCE, epoch_options
+    from fgnss.sources.drive import iter_frames
+    from fgnss.sources.obstacles import FrameObstacles
+    from fgnss.sources.odometry import epoch_velocities_enu
+
+    d = ensure_dataset("canyon_drive")
+    drive = simulated(d, "canyon_drive")
+    cfg = load_config(None, ["gating.detector=bus+map"])
+    obs, nav, _ = read_inputs(drive.obs, drive.navs)
+    batch = prepare_epochs(obs, nav, cfg.gnss)
+    ref = solve_epochs(batch, cfg.gnss, cfg.solver, epoch_options(REFERENCE, cfg))
+    v = epoch_velocities_enu(batch, ref)
+    stage = FrameObstacles(cfg)
+    assert drive.lidar is not None
+    g = cfg.gating
+    gate_ms, stage_ms, n_vox, n_sat = [], [], [], []
+    for fr in iter_frames(batch.t_ns, drive.lidar.scans(), drive.lidar.attitude(), 0.05):
+        t0 = time.perf_counter()
+        res = stage.step(fr, v[fr.epoch - 1] if fr.epoch else None)
+        stage_ms.append(1e3 * (time.perf_counter() - t0))
+        if res.map_view is None or not np.isfinite(fr.yaw_rad):
+            continue
+        r, t = stage.extr.lidar_to_antenna_enu(fr.roll_rad, fr.pitch_rad, fr.yaw_rad)
+        p_enu = to_enu(res.map_view.points_lidar, r, t)
+        m = batch.valid[fr.epoch] & np.isfinite(ref.el_deg[fr.epoch])
+        az, el, cn0 = ref.az_deg[fr.epoch, m], ref.el_deg[fr.epoch, m], batch.cn0_dbhz[fr.epoch, m]
+        t1 = time.perf_counter()
+        sky = skyline(p_enu, res.map_view.cut, g.map_cell_m, g.facade_extension_m,
+                      g.map_az_bin_deg, g.map_range_m)  # fmt: skip
+        skyline_criterion(az, el, cn0, sky, g.yaw_sigma_deg, g.map_pos_sigma_m, g.map_margin_deg,
+                          g.cn0_slope_db, g.cn0_drop_db)  # fmt: skip
+        gate_ms.append(1e3 * (time.perf_counter() - t1))
+        n_vox.append(len(p_enu))
+        n_sat.append(int(m.sum()))
+    out["map_gate_ms_per_epoch"] = {
+        "median": round(float(np.median(gate_ms)), 2),
+        "p95": round(float(np.percentile(gate_ms, 95)), 2),
+        "max": round(float(np.max(gate_ms)), 2),
+        "map_voxels_median": int(np.median(n_vox)),
+        "satellites_median": int(np.median(n_sat)),
+    }
+    out["frame_stage_ms_per_scan_with_map"] = {
+        "median": round(float(np.median(stage_ms)), 1),
+        "p95": round(float(np.percentile(stage_ms, 95)), 1),
+    }
+    out["targets"] = {"map_gate_ms_per_epoch": "<= 20", "fgo-ne_bus+map_vs_los_only": "<= 1.5"}
+    return out
+
+
 SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
     "map": bench_map,
+    "mapgate": bench_mapgate,
     "tdcp": bench_tdcp,
     "sweep": bench_sweep,
     "cli": bench_cli,

@@ -1,5 +1,6 @@
 """Per-satellite NLOS decisions from obstacles (no I/O): the paper's criterion, an exact ray
-test, and the panorama method. Labels: "los", "nlos", "uncertain"."""
+test, and the panorama method. Labels: "los", "nlos_bus" (a vehicle), "nlos_building"
+(the panorama of one scan: the static scene), "uncertain"."""
 
 from __future__ import annotations
 
@@ -83,7 +84,7 @@ def paper_criterion(
     more; strong reflections can exceed the SNR threshold and pass as LOS.
     """
     n = az_deg.shape[0]
-    label = np.full(n, "los", dtype="<U9")
+    label = np.full(n, "los", dtype="<U13")
     reason = np.full(n, "", dtype="<U12")
     s = skyplot_xy(az_deg, el_deg)
     o = np.zeros(2)
@@ -101,9 +102,9 @@ def paper_criterion(
         edge_el = np.minimum(ee[0], ee[1])
         beyond = np.where(in_core, d_s > s_threshold, el_deg < edge_el)
         near = np.where(in_core, np.abs(d_s) <= s_threshold, False)
-        nlos = in_sector & beyond & (label != "nlos")
+        nlos = in_sector & beyond & (label != "nlos_bus")
         unc = in_sector & near & (label == "los")
-        label[nlos] = "nlos"
+        label[nlos] = "nlos_bus"
         reason[nlos] = np.where(in_core[nlos], "bus_edge", "edge_beam")
         label[unc] = "uncertain"
         reason[unc] = "near_edge"
@@ -149,7 +150,7 @@ def ray_criterion(
     grown by the uncertainty (margin + distance x yaw sigma) but misses it shrunk by the same
     amount is `uncertain`."""
     n = az_deg.shape[0]
-    label = np.full(n, "los", dtype="<U9")
+    label = np.full(n, "los", dtype="<U13")
     reason = np.full(n, "", dtype="<U12")
     if not boxes:
         return label, reason
@@ -158,12 +159,41 @@ def ray_criterion(
     u = margin_m + dist * np.radians(yaw_sigma_deg)
     hit_in = ray_hits(dirs, boxes, -u).any(axis=1)
     hit_out = ray_hits(dirs, boxes, u).any(axis=1)
-    label[hit_in] = "nlos"
+    label[hit_in] = "nlos_bus"
     reason[hit_in] = "bus_box"
     unc = hit_out & ~hit_in
     label[unc] = "uncertain"
     reason[unc] = "box_margin"
     return label, reason
+
+
+def box_corners(b: BoxENU) -> FloatArray:
+    """The four top corners of a box (4, 3; ENU at the antenna, m)."""
+    c, s = np.cos(b.yaw_rad), np.sin(b.yaw_rad)
+    hl, hw = b.length_m / 2, b.width_m / 2
+    uv = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
+    return np.column_stack(
+        [b.center[0] + c * uv[:, 0] - s * uv[:, 1], b.center[1] + s * uv[:, 0] + c * uv[:, 1],
+         np.full(4, b.z_top_m)]
+    )  # fmt: skip
+
+
+def box_points(b: BoxENU, step_m: float = 0.3) -> FloatArray:
+    """Points on the faces of a box (ENU at the antenna, `step_m` apart): to render a
+    vehicle's extended box into a panorama the scanner saw only the lower part of."""
+    u = np.arange(-b.length_m / 2, b.length_m / 2 + 1e-9, step_m)
+    v = np.arange(-b.width_m / 2, b.width_m / 2 + 1e-9, step_m)
+    z = np.arange(b.z_bottom_m, b.z_top_m + 1e-9, step_m)
+    faces = [np.stack(np.meshgrid(u, v, [b.z_top_m]), -1).reshape(-1, 3)]
+    for vv in (v[0], v[-1]):
+        faces.append(np.stack(np.meshgrid(u, [vv], z), -1).reshape(-1, 3))
+    for uu in (u[0], u[-1]):
+        faces.append(np.stack(np.meshgrid([uu], v, z), -1).reshape(-1, 3))
+    p = np.concatenate(faces)
+    c, s = np.cos(b.yaw_rad), np.sin(b.yaw_rad)
+    return np.column_stack(
+        [b.center[0] + c * p[:, 0] - s * p[:, 1], b.center[1] + s * p[:, 0] + c * p[:, 1], p[:, 2]]
+    )
 
 
 def panorama_image(
@@ -195,7 +225,7 @@ def panorama_criterion(
     n_el, n_az = img.shape
     cell = 360.0 / n_az
     w = round(window_deg / cell)
-    label = np.full(az_deg.shape[0], "los", dtype="<U9")
+    label = np.full(az_deg.shape[0], "los", dtype="<U13")
     reason = np.full(az_deg.shape[0], "", dtype="<U12")
     for i, (a_, e_) in enumerate(zip(az_deg, el_deg, strict=True)):
         ie = int(np.clip(np.floor(e_ / cell), 0, n_el - 1))
@@ -203,6 +233,6 @@ def panorama_criterion(
         rows = img[max(ie - w, 0) : ie + w + 1]
         cols = [(ia + k) % n_az for k in range(-w, w + 1)]
         if rows.size and float(rows[:, cols].mean()) > threshold:
-            label[i] = "nlos"
+            label[i] = "nlos_building"
             reason[i] = "panorama"
     return label, reason

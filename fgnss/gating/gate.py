@@ -11,19 +11,22 @@ import numpy.typing as npt
 from fgnss.config import Config
 from fgnss.gating.criteria import BoxENU, panorama_criterion, paper_criterion, ray_criterion
 from fgnss.gating.policy import GateResult, apply_policy
+from fgnss.gating.skyline import Skyline, skyline_criterion
 from fgnss.gnss.epoch_solvers import EpochSolutions
 from fgnss.gnss.observables import EpochBatch
 
 
 @dataclass
 class EpochObstacles:
-    """What the gate knows at one epoch: boxes (ENU at the antenna) and, for the panorama
-    method, the scan points in that frame."""
+    """What the gate knows at one epoch: boxes (ENU at the antenna), the panorama image
+    (of the scan, or of the map with `gating.map_test: panorama`) and the map's skyline."""
 
     boxes: list[BoxENU]
     panorama: npt.NDArray[np.bool_] | None = None  # elevation x azimuth occupancy (1 deg)
     available: bool = True  # False: no scan or no attitude at this epoch
     yaw_rad: float = float("nan")  # INS yaw (ENU, counter-clockwise from East) at the epoch
+    skyline: Skyline | None = None  # map detectors: the static scene's top per azimuth
+    map_ok: bool = False  # map detectors: the map was there to test against
 
 
 def label_epochs(
@@ -32,8 +35,8 @@ def label_epochs(
     """Labels for every observation, with satellite az/el from a reference (ungated) solution."""
     g = cfg.gating
     n_ep, n_sl = batch.valid.shape
-    label = np.full((n_ep, n_sl), "unknown", dtype="<U9")
-    reason = np.full((n_ep, n_sl), "", dtype="<U12")
+    label = np.full((n_ep, n_sl), "unknown", dtype="<U13")
+    reason = np.full((n_ep, n_sl), "", dtype="<U14")
     for e in range(n_ep):
         ob = obstacles[e] if e < len(obstacles) else None
         m = batch.valid[e] & np.isfinite(ref.el_deg[e])
@@ -52,15 +55,50 @@ def label_epochs(
             lab, why = panorama_criterion(
                 ob.panorama, az, el, g.panorama_window_deg, g.panorama_threshold
             )
+        elif g.detector in ("map", "bus+map"):
+            lab, why = map_labels(az, el, cn0, ob, cfg)
+            if g.detector == "bus+map":
+                b_lab, b_why = ray_criterion(az, el, ob.boxes, g.yaw_sigma_deg, g.margin_m)
+                bus = (b_lab == "nlos_bus") | ((b_lab == "uncertain") & (lab == "los"))
+                bus |= lab == "unknown"  # no map here: the vehicles' labels alone
+                lab, why = np.where(bus, b_lab, lab), np.where(bus, b_why, why)
         else:
             continue
         label[e, m], reason[e, m] = lab, why
     return label, reason
 
 
+def map_labels(
+    az: npt.NDArray[np.float64],
+    el: npt.NDArray[np.float64],
+    cn0: npt.NDArray[np.float64],
+    ob: EpochObstacles,
+    cfg: Config,
+) -> tuple[npt.NDArray[np.str_], npt.NDArray[np.str_]]:
+    """The static map's labels at one epoch (`unknown` / `no_map` without a map there)."""
+    g = cfg.gating
+    if not ob.map_ok:
+        return np.full(az.shape, "unknown", dtype="<U13"), np.full(az.shape, "no_map", "<U12")
+    if g.map_test == "panorama" and ob.panorama is not None:
+        lab, why = panorama_criterion(
+            ob.panorama, az, el, g.panorama_window_deg, g.panorama_threshold
+        )
+        return np.where(lab == "los", lab, "nlos_building"), np.where(
+            lab == "los", why, "map_panorama"
+        )
+    assert ob.skyline is not None
+    return skyline_criterion(az, el, cn0, ob.skyline, g.yaw_sigma_deg, g.map_pos_sigma_m,
+                             g.map_margin_deg, g.cn0_slope_db, g.cn0_drop_db)  # fmt: skip
+
+
 def gate_drive(
-    batch: EpochBatch, ref: EpochSolutions, obstacles: list[EpochObstacles | None], cfg: Config
+    batch: EpochBatch,
+    ref: EpochSolutions,
+    obstacles: list[EpochObstacles | None],
+    cfg: Config,
+    graph: bool = False,
 ) -> GateResult:
-    """The gate of a drive (or of one live epoch): labels, then the policy's weights."""
+    """The gate of a drive (or of one live epoch): labels, then the policy's weights (for a
+    graph without the geometry guard unless `gating.graph_guard`)."""
     label, reason = label_epochs(batch, ref, obstacles, cfg)
-    return apply_policy(batch, label, reason, ref, cfg)
+    return apply_policy(batch, label, reason, ref, cfg, not graph or cfg.gating.graph_guard)

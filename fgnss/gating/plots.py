@@ -11,6 +11,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.gating.criteria import BoxENU
+from fgnss.gating.skyline import Skyline
 from fgnss.gnss.frames import enu_to_azel
 
 
@@ -37,7 +38,10 @@ def plot_skyplot(
     el_deg: npt.NDArray[np.float64],
     excluded: npt.NDArray[np.bool_],
     boxes: list[BoxENU],
+    skyline: Skyline | None = None,
 ) -> None:
+    """One epoch's skyplot; with the map gate's `skyline`, the static scene's top as seen
+    (grey, filled) and where a facade's unseen top was raised (dashed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -48,6 +52,14 @@ def plot_skyplot(
     ax.set_theta_zero_location("N")
     ax.set_theta_direction(-1)
     ax.set_rlim(90, 0)
+    if skyline is not None:
+        th = np.radians(
+            (np.arange(skyline.el_deg.size + 1) % skyline.el_deg.size) * skyline.bin_deg
+        )
+        seen = np.clip(np.r_[skyline.el_deg, skyline.el_deg[:1]], 0.0, 90.0)
+        up = np.clip(np.r_[skyline.raised_deg, skyline.raised_deg[:1]], 0.0, 90.0)
+        ax.fill_between(th, 0.0, seen, color="0.55", alpha=0.35, lw=0)
+        ax.plot(th, up, color="0.3", lw=0.8, ls="--")
     for b in boxes:
         a, e = _box_outline_azel(b)
         ax.fill(np.radians(a), e, color="tab:orange", alpha=0.25)
@@ -66,6 +78,11 @@ def plot_skyplot(
         Line2D([], [], marker="o", ls="", color="tab:green", label="used"),
         Line2D([], [], marker="o", ls="", color="tab:red", label="gated (NLOS)"),
     ]
+    if skyline is not None:
+        handles += [
+            Patch(color="0.55", alpha=0.35, label="map skyline (seen)"),
+            Line2D([], [], color="0.3", lw=0.8, ls="--", label="facade top raised"),
+        ]
     if boxes:
         handles += [
             Patch(color="tab:orange", alpha=0.25, label="vehicle (bus) outline"),

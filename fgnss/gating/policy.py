@@ -25,7 +25,7 @@ class GateResult:
     """A drive's gate: per observation (E, S) its label and reason, the weights the solvers
     take, which observations were gated; per epoch (E,) where the geometry guard stepped in."""
 
-    label: npt.NDArray[np.str_]  # los | nlos | uncertain | unknown
+    label: npt.NDArray[np.str_]  # los | nlos_bus | nlos_building | uncertain | unknown
     reason: npt.NDArray[np.str_]
     weights: ObsWeights
     gated: BoolArray  # nlos (or uncertain when counted as nlos)
@@ -42,12 +42,15 @@ def apply_policy(
     reason: npt.NDArray[np.str_],
     ref: EpochSolutions,
     cfg: Config,
+    guard_geometry: bool = True,
 ) -> GateResult:
     """Turn labels into weights per `gating.policy`. `drop` excludes the gated observations
     of an epoch only if what is left fixes it (`min_satellites`) with PDOP <= `max_pdop`;
-    otherwise (the guard) they are inflated instead."""
+    otherwise (the guard) they are inflated instead. A graph does not need the guard (its
+    Doppler and motion factors carry an epoch with too few satellites): with
+    `guard_geometry` False every gated observation is dropped."""
     g = cfg.gating
-    gated = (label == "nlos") | ((label == "uncertain") & g.uncertain_as_nlos)
+    gated = np.char.startswith(label, "nlos") | ((label == "uncertain") & g.uncertain_as_nlos)
     gated &= batch.valid
     exclude = np.zeros_like(gated)
     var_scale = np.ones(gated.shape)
@@ -60,13 +63,13 @@ def apply_policy(
         need = min_satellites(keep, batch.clock_col[rows], n_clk)
         los = np.nan_to_num(azel_to_enu(ref.az_deg[rows], ref.el_deg[rows]))
         pdop = np.nan_to_num(dops(los, keep, batch.clock_col[rows], n_clk)[:, 1], nan=np.inf)
-        ok = (keep.sum(axis=1) >= need) & (pdop <= g.max_pdop)
+        ok = (keep.sum(axis=1) >= need) & (pdop <= g.max_pdop) | (not guard_geometry)
         exclude[rows[ok]] = gated[rows[ok]]
         guard[rows[~ok]] = True
         var_scale[rows[~ok]] = inflated[rows[~ok]]
     elif g.policy == "inflate":
         var_scale = inflated
-    reason = reason.copy()
+    reason = reason.astype("<U32")
     reason[exclude] = np.char.add(reason[exclude], ":dropped")
     guarded = guard[:, None] & gated
     reason[guarded] = np.char.add(reason[guarded], ":guard_inflated")

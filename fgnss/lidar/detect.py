@@ -35,7 +35,6 @@ from fgnss.config import LidarConfig
 
 log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
-TOP_BEAM_DEG = 10.67  # HDL-32E upper beam
 _ANGLES = np.radians(np.arange(0.0, 90.0, 1.0))
 _ROT = np.stack([np.cos(_ANGLES), np.sin(_ANGLES)])  # (2, A)
 _ROT_PERP = np.stack([-np.sin(_ANGLES), np.cos(_ANGLES)])
@@ -239,7 +238,7 @@ def detect(points: npt.NDArray[Any], cfg: LidarConfig) -> ScanResult:
     bounds = np.concatenate([[0], np.cumsum(counts)])
     obstacles: list[Obstacle] = []
     clusters: list[dict[str, Any]] = []
-    tan_top = np.tan(np.radians(TOP_BEAM_DEG))
+    tan_top = np.tan(np.radians(cfg.top_beam_deg))
     # candidate clusters (stats for all clusters at once): not too large, standing on the road
     srt = obj[order]
     starts = bounds[:-1]

@@ -38,7 +38,9 @@ def _cell(az: FloatArray, el: FloatArray, daz: float, del_: float, n_az: int) ->
 
 
 class LocalMap:
-    """Voxel centroids (m, the map frame), each with its point count and last time seen."""
+    """Voxel centroids (m, the map frame), each with its point count, last time seen and
+    whether every look at it was at the scanner's top beam (`cut`: what is above it was never
+    in view, so its structure's true top is unknown)."""
 
     def __init__(self, cfg: MapConfig) -> None:
         self.cfg = cfg
@@ -46,6 +48,7 @@ class LocalMap:
         self.sum_xyz = np.zeros((0, 3))
         self.count = np.zeros(0, dtype=np.int64)
         self.t_last_s = np.zeros(0)
+        self.cut = np.zeros(0, dtype=bool)
 
     def __len__(self) -> int:
         return int(self.keys.size)
@@ -55,26 +58,36 @@ class LocalMap:
         """The voxel centroids (N, 3)."""
         return np.asarray(self.sum_xyz / self.count[:, None], dtype=np.float64)
 
-    def insert(self, xyz_map: FloatArray, t_s: float, centre_map: FloatArray) -> None:
-        """Add a scan's points (already in the map frame) seen at `t_s`, then drop voxels
-        farther than `map.radius_m` from `centre_map`, older than `map.max_age_s`, and the
-        oldest beyond `map.max_voxels`."""
+    def insert(
+        self,
+        xyz_map: FloatArray,
+        t_s: float,
+        centre_map: FloatArray,
+        cut: npt.NDArray[np.bool_] | None = None,
+    ) -> None:
+        """Add a scan's points (already in the map frame) seen at `t_s` (`cut`: per point,
+        seen at the scanner's top beam), then drop voxels farther than `map.radius_m` from
+        `centre_map`, older than `map.max_age_s`, and the oldest beyond `map.max_voxels`."""
         if xyz_map.size:
             k = _keys(xyz_map, self.cfg.voxel_m)
             uk, inv = np.unique(k, return_inverse=True)
             sums = np.stack([np.bincount(inv, xyz_map[:, a], uk.size) for a in range(3)], 1)
             cnt = np.bincount(inv, minlength=uk.size).astype(np.int64)
+            n_cut = np.zeros(uk.size) if cut is None else np.bincount(inv, cut, uk.size)
+            v_cut = n_cut >= cnt  # every point of this look at the voxel was cut
             pos = np.searchsorted(self.keys, uk)
             found = pos < self.keys.size
             found[found] = self.keys[pos[found]] == uk[found]
             self.sum_xyz[pos[found]] += sums[found]
             self.count[pos[found]] += cnt[found]
             self.t_last_s[pos[found]] = t_s
+            self.cut[pos[found]] &= v_cut[found]
             new = ~found
             self.keys = np.concatenate([self.keys, uk[new]])
             self.sum_xyz = np.concatenate([self.sum_xyz, sums[new]])
             self.count = np.concatenate([self.count, cnt[new]])
             self.t_last_s = np.concatenate([self.t_last_s, np.full(int(new.sum()), t_s)])
+            self.cut = np.concatenate([self.cut, v_cut[new]])
             order = np.argsort(self.keys, kind="stable")
             self._keep(order)
         self._prune(t_s, centre_map)
@@ -111,6 +124,7 @@ class LocalMap:
     def _keep(self, idx: npt.NDArray[np.intp]) -> None:
         self.keys, self.sum_xyz = self.keys[idx], self.sum_xyz[idx]
         self.count, self.t_last_s = self.count[idx], self.t_last_s[idx]
+        self.cut = self.cut[idx]
 
     def _prune(self, t_s: float, centre_map: FloatArray) -> None:
         c = self.cfg
@@ -126,5 +140,9 @@ class LocalMap:
 
     def nbytes(self) -> int:
         return int(
-            self.keys.nbytes + self.sum_xyz.nbytes + self.count.nbytes + self.t_last_s.nbytes
+            self.keys.nbytes
+            + self.sum_xyz.nbytes
+            + self.count.nbytes
+            + self.t_last_s.nbytes
+            + self.cut.nbytes
         )

@@ -178,6 +178,38 @@ PRESETS: dict[str, dict[str, Any]] = {
             "lanes_opposite_y_m": [1.75, 5.25, 8.75],
         },
     },
+    # a narrow street canyon: 22 m facade to facade, 2 m pavements (facades at the kerb),
+    # towers of 20-60 m on both sides, two lanes each way, buses at stops and in the lanes
+    "narrow_canyon": {
+        "name": "narrow_canyon",
+        "street": {
+            "length_m": 1500.0,
+            "width_m": 22.0,
+            "sidewalk_m": 2.0,
+            "building_height_m": [20.0, 60.0],
+            "building_length_m": [15.0, 40.0],
+            "gap_m": [0.0, 8.0],
+            "gap_probability": 0.15,
+            "azimuth_deg": 60.0,
+        },
+        "ego": {
+            "mode": "drive",
+            "start_x_m": 60.0,
+            "lane_y_m": -1.75,
+            "cruise_mps": 7.0,
+            "stops_x_m": [450.0, 900.0],
+            "stop_s": 20.0,
+        },
+        "buses": {
+            "stops_x_m": [250.0, 650.0, 1100.0],
+            "parked_per_stop": 1,
+            "moving_count": 60,
+            "speed_mps": [5.0, 7.0],
+            "lanes_same_y_m": [-5.25],
+            "lanes_opposite_y_m": [1.75, 5.25],
+        },
+        "traffic": {"cars": 30, "poles_per_100m": 2.0},
+    },
 }
 
 
@@ -204,8 +236,8 @@ def _validate(data: dict[str, Any], source: str) -> Scenario:
 
 
 def load_scenario(name_or_path: str | Path, duration_s: float | None = None) -> Scenario:
-    """A preset name (`static_busstop`, `dynamic_drive`) or a YAML file (merged onto defaults,
-    or onto a preset named by its `preset:` key)."""
+    """A preset name (`static_busstop`, `dynamic_drive`, `narrow_canyon`) or a YAML file
+    (merged onto defaults, or onto a preset named by its `preset:` key)."""
     key = str(name_or_path)
     if key in PRESETS:
         sc = _validate(PRESETS[key], f"preset {key}")

@@ -9,12 +9,16 @@ from typing import Any
 import numpy as np
 
 from fgnss.config import Config
-from fgnss.gating.criteria import obstacles_to_enu, panorama_image
+from fgnss.gating.criteria import box_corners, box_points, obstacles_to_enu, panorama_image
 from fgnss.gating.gate import EpochObstacles
+from fgnss.gating.skyline import Skyline, behind_vehicles, skyline
 from fgnss.gating.skyplot import Extrinsics, to_enu
 from fgnss.lidar.detect import Obstacle, detect
 from fgnss.lidar.tracking import Tracker
 from fgnss.sources.drive import Frame
+from fgnss.sources.mapstage import MapStage, MapView, facade_above
+
+MAP_DETECTORS = ("map", "bus+map")
 
 
 @dataclass
@@ -23,11 +27,15 @@ class FrameResult:
     tracked: list[Obstacle] = field(default_factory=list)  # LiDAR frame, after tracking
     detection: Any = None  # the detector's result (None without a scan)
     status: str = "ok"
+    map_view: MapView | None = None  # map detectors: the map seen from this scan
+    facade_buses: int = 0  # detections rejected as a facade's foot (map detectors)
 
 
 class FrameObstacles:
     """Detection, tracking across scans (rotated by the yaw change) and the projection to
-    ENU at the antenna with the frame's attitude and `extrinsics.*`, one frame at a time."""
+    ENU at the antenna with the frame's attitude and `extrinsics.*`, one frame at a time;
+    with a map detector also the causal static map (`fgnss.sources.mapstage`): detections
+    with the map's facade right above them dropped, the map's skyline (or panorama)."""
 
     def __init__(self, cfg: Config) -> None:
         ex = cfg.extrinsics
@@ -37,24 +45,65 @@ class FrameObstacles:
         )
         self.tracker = Tracker(cfg.lidar.track_gate_m, cfg.lidar.track_max_missed)
         self.prev_yaw = np.nan
+        self.map = MapStage(cfg) if cfg.gating.detector in MAP_DETECTORS else None
 
-    def step(self, fr: Frame) -> FrameResult:
+    def step(self, fr: Frame, v_enu_mps: Any = None) -> FrameResult:
+        """One frame; `v_enu_mps`: the ENU velocity (m/s) of the previous epoch, which seeds
+        the map's scan registration (map detectors only)."""
         status = fr.status or "ok"
         if fr.scan is None:
             return FrameResult(None, status=status)
         res = detect(fr.scan, self.cfg.lidar)
         if res.warnings:
             status = (status + ";" + ";".join(res.warnings)).replace(",", " ")
+        detections, n_facade = res.obstacles, 0
+        if self.map is not None:
+            assert fr.scan_t_ns is not None
+            self.map.register(fr.scan, fr.scan_t_ns, (fr.roll_rad, fr.pitch_rad, fr.yaw_rad),
+                              v_enu_mps)  # fmt: skip
+            if self.cfg.gating.reject_facade_buses and detections:
+                before = self.map.view()
+                detections = [o for o in detections if not facade_above(o, before)]
+                n_facade = len(res.obstacles) - len(detections)
         yaw = fr.yaw_rad
         d_yaw = 0.0 if np.isnan(self.prev_yaw) or np.isnan(yaw) else yaw - self.prev_yaw
         self.prev_yaw = yaw
-        tracked = self.tracker.update(fr.t_ns / 1e9, res.obstacles, d_yaw)
+        tracked = self.tracker.update(fr.t_ns / 1e9, detections, d_yaw)
+        view = None if self.map is None else self.map.insert(fr.scan, tracked)
         if np.isnan(yaw):
-            return FrameResult(None, tracked, res, status)
+            return FrameResult(None, tracked, res, status, view, n_facade)
         r, t = self.extr.lidar_to_antenna_enu(fr.roll_rad, fr.pitch_rad, yaw)
-        pano = None
-        if self.cfg.gating.detector == "panorama":
-            xyz = np.column_stack([fr.scan["x"], fr.scan["y"], fr.scan["z"]]).astype(np.float64)
-            pano = panorama_image(to_enu(xyz[np.all(np.isfinite(xyz), axis=1)], r, t))
-        ob = EpochObstacles(obstacles_to_enu(tracked, r, t), pano, yaw_rad=float(yaw))
-        return FrameResult(ob, tracked, res, status)
+        boxes = obstacles_to_enu(tracked, r, t)
+        g = self.cfg.gating
+        pano, sky, map_ok = None, None, False
+        if g.detector == "panorama":
+            pano = panorama_image(_scan_enu(fr.scan, r, t))
+        elif view is not None:
+            pano, sky, map_ok = self._map_scene(view, fr.scan, r, t, boxes)
+        ob = EpochObstacles(boxes, pano, yaw_rad=float(yaw), skyline=sky, map_ok=map_ok)
+        return FrameResult(ob, tracked, res, status, view, n_facade)
+
+    def _map_scene(
+        self, view: MapView, scan: Any, r: Any, t: Any, boxes: list[Any]
+    ) -> tuple[Any, Skyline | None, bool]:
+        """The map detectors' view at the antenna: Kumar's panorama (the map, the scan as it
+        is and the vehicles at their extended height: this scanner does not see a bus's top)
+        or the skyline (with the sky behind near vehicles unknown); and whether the map is
+        big enough to trust."""
+        g = self.cfg.gating
+        p_enu = to_enu(view.points_lidar, r, t)
+        map_ok = len(p_enu) >= g.map_min_voxels
+        if g.map_test == "panorama":
+            parts = [p_enu, _scan_enu(scan, r, t), *(box_points(b) for b in boxes)]
+            return panorama_image(np.vstack(parts), max_range_m=g.map_range_m), None, map_ok
+        sky = skyline(p_enu, view.cut, g.map_cell_m, g.facade_extension_m, g.map_az_bin_deg,
+                      g.map_range_m)  # fmt: skip
+        if boxes and g.occlusion_range_m > 0:
+            sky = behind_vehicles(sky, [box_corners(b) for b in boxes], g.occlusion_range_m)
+        return None, sky, map_ok
+
+
+def _scan_enu(scan: Any, r: Any, t: Any) -> Any:
+    """A scan's finite points in ENU at the antenna (m)."""
+    xyz = np.column_stack([scan["x"], scan["y"], scan["z"]]).astype(np.float64)
+    return to_enu(xyz[np.all(np.isfinite(xyz), axis=1)], r, t)

@@ -26,10 +26,10 @@ from fgnss.lidar.odometry import (
     ScanResult,
     body_T_lidar,
     epoch_odometry,
-    pose_matrix,
     scan_xyz,
 )
 from fgnss.sources.drive import Attitude, DriveSource
+from fgnss.sources.mapstage import seed_motion
 
 FloatArray = npt.NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -70,16 +70,27 @@ def _nav_r_body(att: Attitude | None, t_ns: int) -> FloatArray:
     return np.asarray(rot_rpy(np.nan_to_num(roll), np.nan_to_num(pitch), yaw))
 
 
+def epoch_velocities_enu(batch: EpochBatch, ref: EpochSolutions) -> FloatArray:
+    """Per epoch the ENU velocity (m/s) from the WLS fixes' Doppler (NaN where none)."""
+    ok = ref_fixes(ref)
+    out = np.full((batch.n_epochs, 3), np.nan)
+    if not np.any(ok):
+        return out
+    vel = doppler_velocity(batch, ref.x_ecef_m, ok)
+    good = np.all(np.isfinite(vel.v_ecef_mps), axis=1) & ok
+    if np.any(good):
+        out[good] = vel.v_ecef_mps[good] @ enu_rotation_at(ref.x_ecef_m[good]).T
+    return out
+
+
 def velocity_seed(batch: EpochBatch, ref: EpochSolutions) -> Callable[[int], FloatArray | None]:
     """The ENU velocity (m/s) at a time (GPST ns) from the WLS fixes' Doppler velocities
     (linear between epochs; None farther than 1.5 s from any)."""
-    ok = ref_fixes(ref)
-    vel = doppler_velocity(batch, ref.x_ecef_m, ok)
-    good = np.all(np.isfinite(vel.v_ecef_mps), axis=1) & ok
+    v_all = epoch_velocities_enu(batch, ref)
+    good = np.all(np.isfinite(v_all), axis=1)
     if not np.any(good):
         return lambda t: None
-    rot = enu_rotation_at(ref.x_ecef_m[good])
-    v_enu = vel.v_ecef_mps[good] @ rot.T
+    v_enu = v_all[good]
     t_ep = batch.t_ns[good]
 
     def at(t_ns: int) -> FloatArray | None:
@@ -103,7 +114,6 @@ def drive_odometry(
     vel_at = velocity_seed(batch, ref)
     ex = cfg.extrinsics
     btl = body_T_lidar(ex.lidar_xyz_m, ex.lidar_rpy_deg)
-    ltb = np.linalg.inv(btl)
     odo = ScanOdometry(cfg.odometry)
     scans: list[ScanResult] = []
     prev: tuple[int, FloatArray] | None = None
@@ -118,10 +128,7 @@ def drive_odometry(
         if prev is not None:
             v = vel_at(t_ns)
             if v is not None:
-                dt = (t_ns - prev[0]) * 1e-9
-                r0 = prev[1]
-                body_rel = pose_matrix(r0.T @ r_nav_body, r0.T @ (v * dt))
-                seed = ltb @ body_rel @ btl
+                seed = seed_motion(prev[1], r_nav_body, v, (t_ns - prev[0]) * 1e-9, btl)
         xyz, times = scan_xyz(points, cfg.odometry, cfg.lidar)
         scans.append(odo.step(xyz, t_ns, times, seed))
         prev = (t_ns, r_nav_body)

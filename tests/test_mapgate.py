@@ -1,0 +1,122 @@
+"""The map gate (issue 16): the skyline of a known scene, the facade-bus test, and the gate on
+the simulated narrow canyon against the simulator's labels."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fgnss.gating.skyline import skyline, skyline_criterion
+from fgnss.lidar.detect import Obstacle
+from fgnss.sources.mapstage import facade_above
+
+
+def _wall(x_m: float, top_m: float, y_half_m: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
+    """A facade plane x = x_m (ENU at the antenna, m) seen from -1.9 m up to `top_m`, its
+    highest row seen at the top beam (cut)."""
+    ys, zs = np.meshgrid(np.arange(-y_half_m, y_half_m, 0.2), np.arange(-1.9, top_m + 1e-9, 0.2))
+    p = np.column_stack([np.full(ys.size, x_m), ys.ravel(), zs.ravel()])
+    return p, p[:, 2] >= p[:, 2].max() - 1e-6
+
+
+def test_skyline_of_a_wall_ray_band_and_cn0() -> None:
+    p, cut = _wall(10.0, 3.0)
+    top = float(p[:, 2].max())  # 2.9 m
+    sky = skyline(p, cut, cell_m=0.5, extension_m=20.0, bin_deg=0.5, max_range_m=60.0)
+    seen = np.degrees(np.arctan2(top, 10.0))  # 16.2 deg due east
+    raised = np.degrees(np.arctan2(top + 20.0, 10.0))  # 66.4 deg
+    assert sky.at(np.array([90.0]))[0] == pytest.approx(seen, abs=0.3)
+    assert sky.raised_deg[int(90 / 0.5)] == pytest.approx(raised, abs=0.5)
+    assert sky.at(np.array([270.0]))[0] == -90.0  # nothing to the west
+    # east: under the seen top, at it, in the unknown band (weak / strong C/N0), above it;
+    # west: open sky (they set the epoch's line-of-sight C/N0 level: 40 + 12 sin(el))
+    az = np.array([90.0, 90.0, 90.0, 90.0, 90.0, 270.0, 270.0, 270.0])
+    el = np.array([8.0, seen, 40.0, 45.0, 80.0, 30.0, 50.0, 70.0])
+    los_level = 40.0 + 12.0 * np.sin(np.radians(el))
+    cn0 = los_level + np.array([0.0, 0.0, -8.0, -1.0, 0.0, 0.0, 0.5, -0.5])
+    lab, why = skyline_criterion(az, el, cn0, sky, 0.2, 0.3, 1.0, 12.0, 5.0)
+    assert list(lab) == [
+        "nlos_building", "uncertain", "nlos_building", "los", "los", "los", "los", "los",
+    ]  # fmt: skip
+    assert list(why[:4]) == ["map_ray", "map_margin", "map_facade", "facade_cn0_los"]
+    # too few open-sky satellites to know the level: the band is uncertain
+    lab1, why1 = skyline_criterion(az[:5], el[:5], cn0[:5], sky)
+    assert lab1[2] == "uncertain" and why1[2] == "map_facade"
+
+
+def test_a_cut_pole_is_not_raised_a_facade_is() -> None:
+    # a 0.3 m pole 20 m north, seen up to its cut top: narrower than the opening, not raised
+    zs = np.arange(-1.9, 3.8, 0.1)
+    pole = np.column_stack([np.zeros(zs.size), np.full(zs.size, 20.0), zs])
+    sky = skyline(pole, pole[:, 2] >= zs[-1] - 1e-6, extension_m=20.0)
+    b = int(0 / 0.5)
+    assert sky.raised_deg[b] == pytest.approx(sky.el_deg[b])
+    wall, cut = _wall(20.0, 3.8, 5.0)
+    assert skyline(wall, cut, extension_m=20.0).raised_deg[int(90 / 0.5)] > 45.0
+
+
+def _bus(x: float, y: float) -> Obstacle:
+    return Obstacle(
+        center_m=np.array([x, y, 0.35]), yaw_rad=0.0, length_m=12.0, width_m=2.55,
+        height_m=4.4, base_z_m=-1.85, observed_height_m=2.5, n_points=500, spread_m=10.0,
+        cls="double_decker", score=1.0,
+        top_edge_m=np.zeros((2, 3)),
+    )  # fmt: skip
+
+
+def test_facade_above_rejects_a_facade_foot_not_a_bus() -> None:
+    # the map (LiDAR frame): a facade at y = 9 m from z = -1.9 to 20 m along x in [-30, 30]
+    xs, zs = np.meshgrid(np.arange(-30, 30, 0.2), np.arange(-1.9, 20.0, 0.2))
+    facade = np.column_stack([xs.ravel(), np.full(xs.size, 9.0), zs.ravel()])
+    assert facade_above(_bus(0.0, 8.5), facade)  # a "bus" whose box is the facade's foot
+    assert not facade_above(_bus(0.0, -3.5), facade)  # a bus in the lane: sky above it
+    assert not facade_above(_bus(0.0, 8.5), np.zeros((0, 3)))
+
+
+@pytest.mark.slow
+def test_map_gate_on_the_narrow_canyon(tmp_path: Path) -> None:
+    """bus+map against the simulator's labels on canyon_drive (building NLOS dominates):
+    building-NLOS recall >= 85 % at precision >= 90 %, the bus part as good as bus-ray, and
+    facade feet rejected as buses; bus-ray alone finds almost no building NLOS."""
+    from fgnss.config import load_config
+    from fgnss.datasets import ensure_dataset
+    from fgnss.eval.gating import gating_scores
+    from fgnss.pipeline import run_solve
+    from fgnss.sources.drive import simulated
+
+    d = ensure_dataset("canyon_drive")
+    scores = {}
+    for det in ("bus-ray", "bus+map"):
+        cfg = load_config(None, [f"gating.detector={det}"])
+        out = tmp_path / det
+        run_solve(simulated(d, "canyon"), cfg, ["wls-ef", "wls-ef-ne"], out)
+        scores[det] = gating_scores(out / "satellites.csv", d / "labels.csv", 15.0)
+        if det == "bus+map":
+            frames = (out / "frames.csv").read_text().splitlines()
+            head = frames[0].split(",")
+            rejected = sum(int(r.split(",")[head.index("facade_rejected")]) for r in frames[1:])
+            assert rejected >= 5
+    s, b = scores["bus+map"], scores["bus-ray"]
+    assert s["recall_building"] >= 0.85 and s["precision_building"] >= 0.90
+    assert s["precision_bus_nlos_only"] >= 0.97 and s["recall_bus"] >= 0.95
+    assert b["recall_building"] <= 0.05
+
+
+@pytest.mark.slow
+def test_kumar_preset_on_the_static_dataset(tmp_path: Path) -> None:
+    """`--config kumar` (map panorama, vehicles at their extended height) at the bus stop:
+    the exclusion halves the error; Kumar's centroid measure is in metrics.json."""
+    from fgnss.config import load_config
+    from fgnss.datasets import DATASETS, ensure_dataset
+    from fgnss.pipeline import run_solve
+    from fgnss.sources.drive import simulated
+
+    d = ensure_dataset("busstop_static")
+    cfg = load_config("kumar", list(DATASETS["busstop_static"].solve_sets))
+    run_solve(simulated(d, "busstop"), cfg, list(cfg.output.methods), tmp_path / "k")
+    m = json.loads((tmp_path / "k" / "metrics.json").read_text())["methods"]
+    assert m["wls-ef-ne"]["mae_3d_m"] <= 0.5 * m["wls-ef"]["mae_3d_m"]
+    assert m["wls-ef"]["centroid_msd_h_m2"] > 0 and m["wls-ef-ne"]["centroid_msd_h_m2"] > 0
