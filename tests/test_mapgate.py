@@ -32,7 +32,7 @@ def test_skyline_of_a_wall_ray_band_and_cn0() -> None:
     assert sky.raised_deg[int(90 / 0.5)] == pytest.approx(raised, abs=0.5)
     assert sky.at(np.array([270.0]))[0] == -90.0  # nothing to the west
     # east: under the seen top, at it, in the unknown band (weak / strong C/N0), above it;
-    # west: open sky (they set the epoch's line-of-sight C/N0 level: 40 + 12 sin(el))
+    # west: open sky (with the band they set the line-of-sight C/N0 level: 40 + 12 sin(el))
     az = np.array([90.0, 90.0, 90.0, 90.0, 90.0, 270.0, 270.0, 270.0])
     el = np.array([8.0, seen, 40.0, 45.0, 80.0, 30.0, 50.0, 70.0])
     los_level = 40.0 + 12.0 * np.sin(np.radians(el))
@@ -42,8 +42,8 @@ def test_skyline_of_a_wall_ray_band_and_cn0() -> None:
         "nlos_building", "uncertain", "nlos_building", "los", "los", "los", "los", "los",
     ]  # fmt: skip
     assert list(why[:4]) == ["map_ray", "map_margin", "map_facade", "facade_cn0_los"]
-    # too few open-sky satellites to know the level: the band is uncertain
-    lab1, why1 = skyline_criterion(az[:5], el[:5], cn0[:5], sky)
+    # fewer than three satellites the map leaves unblocked: no level, the band is uncertain
+    lab1, why1 = skyline_criterion(az[:4], el[:4], cn0[:4], sky)
     assert lab1[2] == "uncertain" and why1[2] == "map_facade"
 
 
@@ -80,20 +80,23 @@ def test_facade_above_rejects_a_facade_foot_not_a_bus() -> None:
 def test_map_gate_on_the_narrow_canyon(tmp_path: Path) -> None:
     """bus+map against the simulator's labels on canyon_drive (building NLOS dominates):
     building-NLOS recall >= 85 % at precision >= 90 %, the bus part as good as bus-ray, and
-    facade feet rejected as buses; bus-ray alone finds almost no building NLOS."""
+    facade feet rejected as buses (false-bus scans <= 1 %); bus-ray alone finds almost no
+    building NLOS."""
     from fgnss.config import load_config
     from fgnss.datasets import ensure_dataset
+    from fgnss.eval.detection import false_bus_scans
     from fgnss.eval.gating import gating_scores
     from fgnss.pipeline import run_solve
     from fgnss.sources.drive import simulated
 
     d = ensure_dataset("canyon_drive")
-    scores = {}
+    scores, false_bus = {}, {}
     for det in ("bus-ray", "bus+map"):
         cfg = load_config(None, [f"gating.detector={det}"])
         out = tmp_path / det
         run_solve(simulated(d, "canyon"), cfg, ["wls-ef", "wls-ef-ne"], out)
         scores[det] = gating_scores(out / "satellites.csv", d / "labels.csv", 15.0)
+        false_bus[det] = false_bus_scans(out, d / "objects.csv")["rate"]
         if det == "bus+map":
             frames = (out / "frames.csv").read_text().splitlines()
             head = frames[0].split(",")
@@ -103,6 +106,8 @@ def test_map_gate_on_the_narrow_canyon(tmp_path: Path) -> None:
     assert s["recall_building"] >= 0.85 and s["precision_building"] >= 0.90
     assert s["precision_bus_nlos_only"] >= 0.97 and s["recall_bus"] >= 0.95
     assert b["recall_building"] <= 0.05
+    # facades at the kerb read as buses in ~9 % of the scans without the map; <= 1 % with it
+    assert false_bus["bus-ray"] >= 0.05 and false_bus["bus+map"] <= 0.01
 
 
 @pytest.mark.slow

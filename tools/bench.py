@@ -852,6 +852,7 @@ def bench_mapgate(data: Path, repeat: int) -> dict[str, Any]:
 
     from fgnss.config import load_config
     from fgnss.datasets import DATASETS, ensure_dataset
+    from fgnss.eval.detection import false_bus_scans
     from fgnss.eval.gating import gating_scores, los_only
     from fgnss.eval.metrics import enu_errors
     from fgnss.gating.skyline import skyline, skyline_criterion
@@ -889,6 +890,7 @@ def bench_mapgate(data: Path, repeat: int) -> dict[str, Any]:
                     )
                 },
                 "facade_rejected": sum(int(f["facade_rejected"] or 0) for f in frames),
+                "false_bus_scan_rate": false_bus_scans(o, d / "objects.csv")["rate"],
                 "mae_m": {m: round(v["mae_3d_m"], 2) for m, v in res.metrics.items()},
             }
         cfg = load_config(None, sets)

@@ -214,3 +214,30 @@ def evaluate_detection(
         rep.false_buses += len(false)
         rep.scans_with_false_bus += bool(false)
     return rep
+
+
+def false_bus_scans(run_dir: Path, objects_csv: Path) -> dict[str, Any]:
+    """Of a run's scans (frames.csv rows with a scan), those whose detections.csv holds a
+    detected tall vehicle (not a predicted track) that no true vehicle of objects.csv matches
+    (`_match`: within the true box grown by 1 m): the false-bus scans."""
+    truth = _truth_by_scan(objects_csv)
+    det: dict[str, list[np.ndarray]] = defaultdict(list)
+    with (run_dir / "detections.csv").open() as f:
+        for r in csv.DictReader(f):
+            if r["class"] in BUS_CLASSES:  # predicted tracks carry a trailing '*'
+                det[r["tow_s"]].append(np.array([float(r["x_m"]), float(r["y_m"])]))
+    with (run_dir / "frames.csv").open() as f:
+        scans = [r["tow_s"] for r in csv.DictReader(f) if r["scan_dt_ms"] != "nan"]
+    bad = 0
+    for tow in scans:
+        for xy in det.get(tow, []):
+            ok = False
+            for b in truth.get(tow, []):
+                c, s = np.cos(b.yaw_rad), np.sin(b.yaw_rad)
+                d = xy - b.center[:2]
+                u, v = d[0] * c + d[1] * s, -d[0] * s + d[1] * c
+                ok |= abs(u) <= b.length_m / 2 + 1.0 and abs(v) <= b.width_m / 2 + 1.0
+            if not ok:
+                bad += 1
+                break
+    return {"scans": len(scans), "false_bus_scans": bad, "rate": bad / max(len(scans), 1)}

@@ -11,7 +11,7 @@ BUS_REASONS = {"bus_edge", "edge_beam", "near_edge", "bus_box", "box_margin"}
 
 def _source(label: str, reason: str) -> str:
     """What a gate's label blames: `bus`, `building`, or `` (not NLOS)."""
-    if label == "nlos_bus" or (label == "uncertain" and reason in BUS_REASONS):
+    if label == "nlos_bus" or (label == "uncertain" and reason.split(":")[0] in BUS_REASONS):
         return "bus"
     if label in ("nlos_building", "uncertain"):
         return "building"

@@ -147,15 +147,22 @@ def behind_vehicles(sky: Skyline, corners_enu: list[FloatArray], near_m: float) 
     return Skyline(sky.bin_deg, sky.el_deg, sky.dist_m, raised, sky.n_points)
 
 
+LOS_QUANTILE = 75.0  # the line-of-sight level: this percentile of the candidates' C/N0
+MIN_LEVEL_SATS = 3  # fewer candidates: no level (the unknown band stays uncertain)
+
+
 def los_cn0_offset(
-    cn0_dbhz: FloatArray, el_deg: FloatArray, clear: BoolArray, slope_db: float
+    cn0_dbhz: FloatArray, el_deg: FloatArray, candidates: BoolArray, slope_db: float
 ) -> float:
-    """The epoch's line-of-sight C/N0 level: the median of C/N0 - slope x sin(el) over the
-    satellites the map shows in open sky (NaN with fewer than two)."""
-    ok = clear & np.isfinite(cn0_dbhz)
-    if ok.sum() < 2:
+    """The epoch's line-of-sight C/N0 level (dB-Hz at the horizon): the `LOS_QUANTILE`
+    percentile of C/N0 - slope x sin(el) over the satellites the map does not block (open
+    sky and the unknown band), NaN with fewer than `MIN_LEVEL_SATS`. An upper quantile: the
+    NLOS among them are the weak ones, and line of sight is the strongest a signal gets."""
+    ok = candidates & np.isfinite(cn0_dbhz)
+    if ok.sum() < MIN_LEVEL_SATS:
         return float("nan")
-    return float(np.percentile(cn0_dbhz[ok] - slope_db * np.sin(np.radians(el_deg[ok])), 75))
+    rel = cn0_dbhz[ok] - slope_db * np.sin(np.radians(el_deg[ok]))
+    return float(np.percentile(rel, LOS_QUANTILE))
 
 
 def skyline_criterion(
@@ -177,8 +184,8 @@ def skyline_criterion(
     - between the seen top and the raised one (a facade whose top the scanner never saw):
       the height is unknown, so C/N0 decides: `nlos_building` (`map_facade`) when it is more
       than `cn0_drop_db` below the epoch's line-of-sight level (`los_cn0_offset` over the
-      satellites in open sky, + `cn0_slope_db` x sin(el)), else `los` (`facade_cn0_los`);
-      `uncertain` (`map_facade`) when the epoch has too few open-sky satellites to tell;
+      satellites the map does not block, + `cn0_slope_db` x sin(el)), else `los`
+      (`facade_cn0_los`); `uncertain` (`map_facade`) when too few satellites give a level;
     - above: `los`."""
     n_sat = az_deg.shape[0]
     label = np.full(n_sat, "los", dtype="<U13")
@@ -196,8 +203,7 @@ def skyline_criterion(
     nlos = el_deg < lo - m
     unc = ~nlos & (el_deg <= hi + m) & (hi > EMPTY_DEG)
     band = ~nlos & ~unc & (el_deg <= raised + m) & (raised > hi)
-    clear = ~nlos & ~unc & ~band
-    level = los_cn0_offset(cn0_dbhz, el_deg, clear, cn0_slope_db)
+    level = los_cn0_offset(cn0_dbhz, el_deg, ~nlos & ~unc, cn0_slope_db)
     label[nlos] = BUILDING
     reason[nlos] = "map_ray"
     label[unc] = "uncertain"
