@@ -63,7 +63,7 @@ def apply_policy(
         need = min_satellites(keep, batch.clock_col[rows], n_clk)
         los = np.nan_to_num(azel_to_enu(ref.az_deg[rows], ref.el_deg[rows]))
         pdop = np.nan_to_num(dops(los, keep, batch.clock_col[rows], n_clk)[:, 1], nan=np.inf)
-        ok = (keep.sum(axis=1) >= need) & (pdop <= g.max_pdop) | (not guard_geometry)
+        ok = ((keep.sum(axis=1) >= need) & (pdop <= g.max_pdop)) | (not guard_geometry)
         exclude[rows[ok]] = gated[rows[ok]]
         guard[rows[~ok]] = True
         var_scale[rows[~ok]] = inflated[rows[~ok]]

@@ -111,11 +111,10 @@ class MapStage:
         """Register a scan; `v_enu_mps`: the ENU velocity (m/s) that predicts the motion
         since the last scan (None: KISS-ICP's constant-velocity model)."""
         roll, pitch, yaw = rpy_rad
-        r_nav_body = (
-            np.asarray(rot_rpy(np.nan_to_num(roll), np.nan_to_num(pitch), yaw))
-            if np.isfinite(yaw)
-            else np.eye(3)
-        )
+        if np.isfinite(yaw):
+            r_nav_body = np.asarray(rot_rpy(np.nan_to_num(roll), np.nan_to_num(pitch), yaw))
+        else:  # no attitude here: predict no turn (the registration finds it)
+            r_nav_body = np.eye(3) if self.prev is None else self.prev[1]
         seed = None
         if self.prev is not None and v_enu_mps is not None and np.all(np.isfinite(v_enu_mps)):
             seed = seed_motion(self.prev[1], r_nav_body, v_enu_mps, (t_ns - self.prev[0]) * 1e-9,

@@ -14,6 +14,7 @@ from fgnss.gating.gate import EpochObstacles
 from fgnss.gating.skyline import Skyline, behind_vehicles, skyline
 from fgnss.gating.skyplot import Extrinsics, to_enu
 from fgnss.lidar.detect import Obstacle, detect
+from fgnss.lidar.odometry import cloud_xyz
 from fgnss.lidar.tracking import Tracker
 from fgnss.sources.drive import Frame
 from fgnss.sources.mapstage import MapStage, MapView, facade_above
@@ -105,5 +106,5 @@ class FrameObstacles:
 
 def _scan_enu(scan: Any, r: Any, t: Any) -> Any:
     """A scan's finite points in ENU at the antenna (m)."""
-    xyz = np.column_stack([scan["x"], scan["y"], scan["z"]]).astype(np.float64)
+    xyz = cloud_xyz(scan)
     return to_enu(xyz[np.all(np.isfinite(xyz), axis=1)], r, t)
