@@ -174,6 +174,7 @@ class GatingConfig(_Model):
     map_range_m: Pos = 60.0  # map ray test: columns farther from the antenna are ignored (m)
     map_margin_deg: NonNeg = 1.0  # map ray test: +- this about the skyline is `uncertain` (deg)
     map_pos_sigma_m: NonNeg = 0.3  # map ray test: the map's placement sigma (m) -> margin
+    nlos_hold_s: NonNeg = 3.0  # map: a satellite blamed on a facade stays uncertain this long (s)
     occlusion_range_m: NonNeg = 8.0  # map: behind a vehicle this close the sky is unknown (0: off)
     map_min_voxels: NonNegInt = 200  # fewer map voxels in range: the map is not used (no_map)
     reject_facade_buses: bool = True  # map detectors: a "bus" with the map's facade above is none

@@ -21,7 +21,7 @@ import numpy.typing as npt
 
 from fgnss.config import Config
 from fgnss.errors import ConfigError, FgnssError
-from fgnss.gating.gate import EpochObstacles, gate_drive
+from fgnss.gating.gate import EpochObstacles, NlosMemory, gate_drive
 from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.epoch_solvers import ref_fixes, solve_epochs
 from fgnss.gnss.frames import ecef_to_geodetic
@@ -76,6 +76,7 @@ class LivePositioner:
         self.last_phase: PhaseEpoch | None = None  # graph.tdcp: the last epoch's phases
         # the last epoch's Doppler velocity (ENU, m/s): seeds the map detectors' registration
         self.last_v_enu_mps: FloatArray | None = None
+        self.nlos_memory = NlosMemory(cfg.gating.nlos_hold_s)  # map detectors' held labels
 
     def _stationary(self, t_ns: int, speed_mps: float) -> bool:
         """Causal stop detection (the batch modes' `StopDetector`, without their backfill of
@@ -111,7 +112,9 @@ class LivePositioner:
             self.last_v_enu_mps = v if np.all(np.isfinite(v)) else None
         weights = yaw = None
         if obstacles is not None:
-            weights = gate_drive(batch, ref, [obstacles], self.cfg, graph=True).weights
+            weights = gate_drive(
+                batch, ref, [obstacles], self.cfg, graph=True, memory=self.nlos_memory
+            ).weights
             if self.cfg.graph.heading_factor and not self.yaw_rejected:
                 yaw = np.array([obstacles.yaw_rad])
         inputs = drive_inputs(batch, self.cfg, self.opts, ref, weights, yaw, self.last_fix_m,

@@ -125,3 +125,29 @@ def test_kumar_preset_on_the_static_dataset(tmp_path: Path) -> None:
     m = json.loads((tmp_path / "k" / "metrics.json").read_text())["methods"]
     assert m["wls-ef-ne"]["mae_3d_m"] <= 0.5 * m["wls-ef"]["mae_3d_m"]
     assert m["wls-ef"]["centroid_msd_h_m2"] > 0 and m["wls-ef-ne"]["centroid_msd_h_m2"] > 0
+
+
+def test_nlos_memory_holds_a_facade_label_for_its_hold_time() -> None:
+    from fgnss.gating.gate import NlosMemory
+
+    mem = NlosMemory(3.0)
+    names = ["C06", "G12", "G05"]
+    lab = np.array(["nlos_building", "nlos_bus", "los"], dtype="<U13")
+    why = np.array(["map_facade", "bus_box", ""], dtype="<U14")
+    mem.apply(names, 100.0, lab, why)
+    # 2 s later the map misses C06 (clear sky, or C/N0 said line of sight): held uncertain;
+    # G12 was a bus's (no hold), G05 was never blamed on the scene
+    for t, c06_why in ((102.0, ""), (103.0, "facade_cn0_los")):
+        lab = np.array(["los", "los", "los"], dtype="<U13")
+        why = np.array([c06_why, "", ""], dtype="<U14")
+        mem.apply(names, t, lab, why)
+        assert list(lab) == ["uncertain", "los", "los"] and why[0] == "map_hold"
+    lab, why = np.array(["los"] * 3, dtype="<U13"), np.array([""] * 3, dtype="<U14")
+    mem.apply(names, 103.5, lab, why)  # 3.5 s after the last facade label: released
+    assert list(lab) == ["los", "los", "los"]
+    off = NlosMemory(0.0)
+    lab = np.array(["nlos_building"], dtype="<U13")
+    off.apply(["C06"], 0.0, lab, np.array([""], dtype="<U14"))
+    lab2 = np.array(["los"], dtype="<U13")
+    off.apply(["C06"], 1.0, lab2, np.array([""], dtype="<U14"))
+    assert lab2[0] == "los"

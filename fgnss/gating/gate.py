@@ -29,11 +29,46 @@ class EpochObstacles:
     map_ok: bool = False  # map detectors: the map was there to test against
 
 
+class NlosMemory:
+    """When each satellite was last blamed on the static scene (GPST s): the map misses the
+    same satellite for an epoch or two where a facade is out of view (a bus beside the car,
+    a building's end), so a satellite the map called `nlos_building` within
+    `gating.nlos_hold_s` and now calls clear is held `uncertain` (`map_hold`). Batch keeps
+    one per drive, live one per stream: the same labels either way."""
+
+    def __init__(self, hold_s: float) -> None:
+        self.hold_s = hold_s
+        self.last_s: dict[str, float] = {}
+
+    def apply(
+        self, names: list[str], t_s: float, lab: npt.NDArray[np.str_], why: npt.NDArray[np.str_]
+    ) -> None:
+        """Hold (in place) and remember one epoch's labels."""
+        if self.hold_s <= 0:
+            return
+        for i, n in enumerate(names):
+            if lab[i] == "nlos_building":
+                self.last_s[n] = t_s
+            elif (
+                lab[i] == "los"
+                and why[i] in ("", "facade_cn0_los")
+                and t_s - self.last_s.get(n, -np.inf) <= self.hold_s
+            ):
+                lab[i], why[i] = "uncertain", "map_hold"
+
+
 def label_epochs(
-    batch: EpochBatch, ref: EpochSolutions, obstacles: list[EpochObstacles | None], cfg: Config
+    batch: EpochBatch,
+    ref: EpochSolutions,
+    obstacles: list[EpochObstacles | None],
+    cfg: Config,
+    memory: NlosMemory | None = None,
 ) -> tuple[npt.NDArray[np.str_], npt.NDArray[np.str_]]:
-    """Labels for every observation, with satellite az/el from a reference (ungated) solution."""
+    """Labels for every observation, with satellite az/el from a reference (ungated) solution;
+    map detectors hold recent `nlos_building` labels (`memory`: one per drive or stream)."""
     g = cfg.gating
+    if memory is None:
+        memory = NlosMemory(g.nlos_hold_s)
     n_ep, n_sl = batch.valid.shape
     label = np.full((n_ep, n_sl), "unknown", dtype="<U13")
     reason = np.full((n_ep, n_sl), "", dtype="<U14")
@@ -62,6 +97,10 @@ def label_epochs(
                 bus = (b_lab == "nlos_bus") | ((b_lab == "uncertain") & (lab == "los"))
                 bus |= lab == "unknown"  # no map here: the vehicles' labels alone
                 lab, why = np.where(bus, b_lab, lab), np.where(bus, b_why, why)
+            names = [
+                f"{a}{int(b):02d}" for a, b in zip(batch.sys[e, m], batch.prn[e, m], strict=True)
+            ]
+            memory.apply(names, float(batch.t_ns[e]) * 1e-9, lab, why)
         else:
             continue
         label[e, m], reason[e, m] = lab, why
@@ -97,8 +136,9 @@ def gate_drive(
     obstacles: list[EpochObstacles | None],
     cfg: Config,
     graph: bool = False,
+    memory: NlosMemory | None = None,
 ) -> GateResult:
-    """The gate of a drive (or of one live epoch): labels, then the policy's weights (for a
-    graph without the geometry guard unless `gating.graph_guard`)."""
-    label, reason = label_epochs(batch, ref, obstacles, cfg)
+    """The gate of a drive (or of one live epoch, with the stream's `memory`): labels, then
+    the policy's weights (for a graph without the geometry guard unless `gating.graph_guard`)."""
+    label, reason = label_epochs(batch, ref, obstacles, cfg, memory)
     return apply_policy(batch, label, reason, ref, cfg, not graph or cfg.gating.graph_guard)
