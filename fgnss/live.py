@@ -76,7 +76,8 @@ class LivePositioner:
         self.last_phase: PhaseEpoch | None = None  # graph.tdcp: the last epoch's phases
         # the last epoch's Doppler velocity (ENU, m/s): seeds the map detectors' registration
         self.last_v_enu_mps: FloatArray | None = None
-        self.nlos_memory = NlosMemory(cfg.gating.nlos_hold_s)  # map detectors' held labels
+        # the map detectors' held labels (one memory per stream, as batch has one per drive)
+        self.nlos_memory = NlosMemory(cfg.gating.nlos_hold_s, cfg.gating.cn0_drop_db)
 
     def _stationary(self, t_ns: int, speed_mps: float) -> bool:
         """Causal stop detection (the batch modes' `StopDetector`, without their backfill of

@@ -130,24 +130,31 @@ def test_kumar_preset_on_the_static_dataset(tmp_path: Path) -> None:
 def test_nlos_memory_holds_a_facade_label_for_its_hold_time() -> None:
     from fgnss.gating.gate import NlosMemory
 
-    mem = NlosMemory(3.0)
+    mem = NlosMemory(3.0, 5.0)
     names = ["C06", "G12", "G05"]
+    cn0 = np.array([30.0, 30.0, 45.0])
     lab = np.array(["nlos_building", "nlos_bus", "los"], dtype="<U13")
     why = np.array(["map_facade", "bus_box", ""], dtype="<U14")
-    mem.apply(names, 100.0, lab, why)
-    # 2 s later the map misses C06 (clear sky, or C/N0 said line of sight): held uncertain;
-    # G12 was a bus's (no hold), G05 was never blamed on the scene
+    mem.apply(names, 100.0, cn0, lab, why)
+    # 2-3 s later the map misses C06 (clear sky, or C/N0 said line of sight) at a C/N0 still
+    # near the NLOS one: held uncertain; G12 was a bus's (no hold), G05 never the scene's
     for t, c06_why in ((102.0, ""), (103.0, "facade_cn0_los")):
         lab = np.array(["los", "los", "los"], dtype="<U13")
         why = np.array([c06_why, "", ""], dtype="<U14")
-        mem.apply(names, t, lab, why)
+        mem.apply(names, t, np.array([32.0, 30.0, 45.0]), lab, why)
         assert list(lab) == ["uncertain", "los", "los"] and why[0] == "map_hold"
     lab, why = np.array(["los"] * 3, dtype="<U13"), np.array([""] * 3, dtype="<U14")
-    mem.apply(names, 103.5, lab, why)  # 3.5 s after the last facade label: released
+    mem.apply(names, 103.5, cn0, lab, why)  # 3.5 s after the last facade label: released
     assert list(lab) == ["los", "los", "los"]
-    off = NlosMemory(0.0)
-    lab = np.array(["nlos_building"], dtype="<U13")
-    off.apply(["C06"], 0.0, lab, np.array([""], dtype="<U14"))
+    # C/N0 up by the drop or more: it came out into line of sight, released at once
+    mem.apply(["C06"], 200.0, np.array([30.0]), np.array(["nlos_building"], "<U13"),
+              np.array(["map_ray"], "<U14"))  # fmt: skip
+    lab1 = np.array(["los"], dtype="<U13")
+    mem.apply(["C06"], 201.0, np.array([36.0]), lab1, np.array([""], dtype="<U14"))
+    assert lab1[0] == "los"
+    off = NlosMemory(0.0, 5.0)
+    off.apply(["C06"], 0.0, np.array([30.0]), np.array(["nlos_building"], "<U13"),
+              np.array([""], "<U14"))  # fmt: skip
     lab2 = np.array(["los"], dtype="<U13")
-    off.apply(["C06"], 1.0, lab2, np.array([""], dtype="<U14"))
+    off.apply(["C06"], 1.0, np.array([30.0]), lab2, np.array([""], dtype="<U14"))
     assert lab2[0] == "los"

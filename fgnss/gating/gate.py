@@ -30,31 +30,35 @@ class EpochObstacles:
 
 
 class NlosMemory:
-    """When each satellite was last blamed on the static scene (GPST s): the map misses the
-    same satellite for an epoch or two where a facade is out of view (a bus beside the car,
-    a building's end), so a satellite the map called `nlos_building` within
-    `gating.nlos_hold_s` and now calls clear is held `uncertain` (`map_hold`). Batch keeps
-    one per drive, live one per stream: the same labels either way."""
+    """When each satellite was last blamed on the static scene (GPST s) and its C/N0 then:
+    the map misses the same satellite for an epoch or two where a facade is out of view (a
+    bus beside the car, a building's end), so a satellite the map called `nlos_building`
+    within `gating.nlos_hold_s` and now calls clear is held `uncertain` (`map_hold`) — unless
+    its C/N0 rose by `gating.cn0_drop_db` or more since (it came out into line of sight).
+    Batch keeps one per drive, live one per stream: the same labels either way."""
 
-    def __init__(self, hold_s: float) -> None:
-        self.hold_s = hold_s
-        self.last_s: dict[str, float] = {}
+    def __init__(self, hold_s: float, rise_db: float) -> None:
+        self.hold_s, self.rise_db = hold_s, rise_db
+        self.last: dict[str, tuple[float, float]] = {}
 
     def apply(
-        self, names: list[str], t_s: float, lab: npt.NDArray[np.str_], why: npt.NDArray[np.str_]
+        self,
+        names: list[str],
+        t_s: float,
+        cn0_dbhz: npt.NDArray[np.float64],
+        lab: npt.NDArray[np.str_],
+        why: npt.NDArray[np.str_],
     ) -> None:
         """Hold (in place) and remember one epoch's labels."""
         if self.hold_s <= 0:
             return
         for i, n in enumerate(names):
             if lab[i] == "nlos_building":
-                self.last_s[n] = t_s
-            elif (
-                lab[i] == "los"
-                and why[i] in ("", "facade_cn0_los")
-                and t_s - self.last_s.get(n, -np.inf) <= self.hold_s
-            ):
-                lab[i], why[i] = "uncertain", "map_hold"
+                self.last[n] = (t_s, float(cn0_dbhz[i]))
+            elif lab[i] == "los" and why[i] in ("", "facade_cn0_los") and n in self.last:
+                t0, cn0 = self.last[n]
+                if t_s - t0 <= self.hold_s and not cn0_dbhz[i] >= cn0 + self.rise_db:
+                    lab[i], why[i] = "uncertain", "map_hold"
 
 
 def label_epochs(
@@ -68,7 +72,7 @@ def label_epochs(
     map detectors hold recent `nlos_building` labels (`memory`: one per drive or stream)."""
     g = cfg.gating
     if memory is None:
-        memory = NlosMemory(g.nlos_hold_s)
+        memory = NlosMemory(g.nlos_hold_s, g.cn0_drop_db)
     n_ep, n_sl = batch.valid.shape
     label = np.full((n_ep, n_sl), "unknown", dtype="<U13")
     reason = np.full((n_ep, n_sl), "", dtype="<U14")
@@ -100,7 +104,7 @@ def label_epochs(
             names = [
                 f"{a}{int(b):02d}" for a, b in zip(batch.sys[e, m], batch.prn[e, m], strict=True)
             ]
-            memory.apply(names, float(batch.t_ns[e]) * 1e-9, lab, why)
+            memory.apply(names, float(batch.t_ns[e]) * 1e-9, cn0, lab, why)
         else:
             continue
         label[e, m], reason[e, m] = lab, why
