@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from fgnss.config import Config
+from fgnss.config import MAP_DETECTORS, Config
 from fgnss.gnss.observables import EpochBatch
 from fgnss.io.results import atomic_write, note_written
 from fgnss.methods import MethodResult
@@ -64,7 +64,7 @@ def write_frames_and_detections(
     from fgnss.sources.obstacles import FrameObstacles
 
     v_enu_mps = None
-    if ref is not None and cfg.gating.detector in ("map", "bus+map"):
+    if ref is not None and cfg.gating.detector in MAP_DETECTORS:
         from fgnss.sources.odometry import epoch_velocities_enu
 
         v_enu_mps = epoch_velocities_enu(batch, ref)

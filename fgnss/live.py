@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from fgnss.config import Config
+from fgnss.config import MAP_DETECTORS, Config
 from fgnss.errors import ConfigError, FgnssError
 from fgnss.gating.gate import EpochObstacles, NlosMemory, gate_drive
 from fgnss.gnss.ephemeris_types import NavData
@@ -106,7 +106,7 @@ class LivePositioner:
             self.last_phase = self.last_v_enu_mps = None
             return LiveFix(t_ns, nan3, nan3, "no_ephemeris", 0, 0.0)
         ref = solve_epochs(batch, self.cfg.gnss, self.cfg.solver, self.opts)
-        if self.cfg.gating.detector in ("map", "bus+map"):
+        if self.cfg.gating.detector in MAP_DETECTORS:
             from fgnss.sources.odometry import epoch_velocities_enu
 
             v = epoch_velocities_enu(batch, ref)[0]

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from fgnss.config import Config
+from fgnss.config import MAP_DETECTORS, Config
 from fgnss.gating.criteria import BoxENU, panorama_criterion, paper_criterion, ray_criterion
 from fgnss.gating.policy import GateResult, apply_policy
 from fgnss.gating.skyline import Skyline, skyline_criterion
@@ -94,7 +94,7 @@ def label_epochs(
             lab, why = panorama_criterion(
                 ob.panorama, az, el, g.panorama_window_deg, g.panorama_threshold
             )
-        elif g.detector in ("map", "bus+map"):
+        elif g.detector in MAP_DETECTORS:
             lab, why = map_labels(az, el, cn0, ob, cfg)
             if g.detector == "bus+map":
                 b_lab, b_why = ray_criterion(az, el, ob.boxes, g.yaw_sigma_deg, g.margin_m)

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from fgnss.config import Config
+from fgnss.config import MAP_DETECTORS, Config
 from fgnss.gating.criteria import box_corners, box_points, obstacles_to_enu, panorama_image
 from fgnss.gating.gate import EpochObstacles
 from fgnss.gating.skyline import Skyline, behind_vehicles, skyline
@@ -18,8 +18,6 @@ from fgnss.lidar.odometry import cloud_xyz
 from fgnss.lidar.tracking import Tracker
 from fgnss.sources.drive import Frame
 from fgnss.sources.mapstage import MapStage, MapView, facade_above
-
-MAP_DETECTORS = ("map", "bus+map")
 
 
 @dataclass
