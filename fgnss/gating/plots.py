@@ -41,7 +41,8 @@ def plot_skyplot(
     skyline: Skyline | None = None,
 ) -> None:
     """One epoch's skyplot; with the map gate's `skyline`, the static scene's top as seen
-    (grey, filled) and where a facade's unseen top was raised (dashed)."""
+    (grey) and the sky up to a facade's raised top, or behind a near vehicle (light blue),
+    where C/N0 decides."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -59,7 +60,7 @@ def plot_skyplot(
         seen = np.clip(np.r_[skyline.el_deg, skyline.el_deg[:1]], 0.0, 90.0)
         up = np.clip(np.r_[skyline.raised_deg, skyline.raised_deg[:1]], 0.0, 90.0)
         ax.fill_between(th, 0.0, seen, color="0.55", alpha=0.35, lw=0)
-        ax.plot(th, up, color="0.3", lw=0.8, ls="--")
+        ax.fill_between(th, seen, up, where=up > seen, color="tab:blue", alpha=0.12, lw=0)
     for b in boxes:
         a, e = _box_outline_azel(b)
         ax.fill(np.radians(a), e, color="tab:orange", alpha=0.25)
@@ -81,7 +82,7 @@ def plot_skyplot(
     if skyline is not None:
         handles += [
             Patch(color="0.55", alpha=0.35, label="map skyline (seen)"),
-            Line2D([], [], color="0.3", lw=0.8, ls="--", label="facade top raised"),
+            Patch(color="tab:blue", alpha=0.12, label="unseen facade top (C/N0 decides)"),
         ]
     if boxes:
         handles += [
