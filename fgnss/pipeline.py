@@ -85,6 +85,7 @@ def solve_batch(
     out: dict[str, MethodResult] = {}
     refs = dict(refs or {})
     gates: dict[tuple[str, bool], GateResult] = {}
+    labels: dict[str, Any] = {}
 
     def ref_of(name: str) -> EpochSolutions:
         if name not in refs:
@@ -96,14 +97,18 @@ def solve_batch(
         return refs[name]
 
     def gate_of(m: str, ref_name: str, graph: bool = False) -> GateResult:
-        from fgnss.gating.gate import gate_drive
+        from fgnss.gating.gate import gate_drive, label_epochs
 
         if obstacles is None:
             raise ConfigError(
                 f"method '{m}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) or --obstacles"
             )
-        if (ref_name, graph) not in gates:
-            gates[ref_name, graph] = gate_drive(batch, ref_of(ref_name), obstacles, cfg, graph)
+        if (ref_name, graph) not in gates:  # one labelling per reference, a policy per family
+            ref = ref_of(ref_name)
+            if ref_name not in labels:
+                labels[ref_name] = label_epochs(batch, ref, obstacles, cfg)
+            lab = labels[ref_name]
+            gates[ref_name, graph] = gate_drive(batch, ref, obstacles, cfg, graph, labels=lab)
         return gates[ref_name, graph]
 
     order = [m for m in methods if not METHODS[m].gated] + [m for m in methods if METHODS[m].gated]

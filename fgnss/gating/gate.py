@@ -141,8 +141,12 @@ def gate_drive(
     cfg: Config,
     graph: bool = False,
     memory: NlosMemory | None = None,
+    labels: tuple[npt.NDArray[np.str_], npt.NDArray[np.str_]] | None = None,
 ) -> GateResult:
-    """The gate of a drive (or of one live epoch, with the stream's `memory`): labels, then
-    the policy's weights (for a graph without the geometry guard unless `gating.graph_guard`)."""
-    label, reason = label_epochs(batch, ref, obstacles, cfg, memory)
+    """The gate of a drive (or of one live epoch, with the stream's `memory`): labels (or
+    `labels` from `label_epochs` already), then the policy's weights (for a graph without
+    the geometry guard unless `gating.graph_guard`)."""
+    label, reason = (
+        labels if labels is not None else label_epochs(batch, ref, obstacles, cfg, memory)
+    )
     return apply_policy(batch, label, reason, ref, cfg, not graph or cfg.gating.graph_guard)

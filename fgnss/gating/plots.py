@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from fgnss.gating.criteria import BoxENU
+from fgnss.gating.criteria import BoxENU, box_corners
 from fgnss.gating.skyline import Skyline
 from fgnss.gnss.frames import enu_to_azel
 
@@ -19,15 +19,10 @@ def _box_outline_azel(
     b: BoxENU, n: int = 24
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Azimuth/elevation along the top outline of the box (sampled edges)."""
-    c, s = np.cos(b.yaw_rad), np.sin(b.yaw_rad)
-    hl, hw = b.length_m / 2, b.width_m / 2
-    corners = [(hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw), (hl, hw)]
-    pts = []
-    for (x0, y0), (x1, y1) in itertools.pairwise(corners):
-        for t in np.linspace(0, 1, n):
-            x, y = x0 + t * (x1 - x0), y0 + t * (y1 - y0)
-            pts.append([b.center[0] + c * x - s * y, b.center[1] + s * x + c * y, b.z_top_m])
-    return enu_to_azel(np.array(pts))
+    corners = box_corners(b)
+    t = np.linspace(0, 1, n)[:, None]
+    pts = [p0 + t * (p1 - p0) for p0, p1 in itertools.pairwise([*corners, corners[0]])]
+    return enu_to_azel(np.concatenate(pts))
 
 
 def plot_skyplot(

@@ -38,7 +38,6 @@ class Skyline:
     el_deg: FloatArray
     dist_m: FloatArray
     raised_deg: FloatArray
-    n_points: int = 0
 
     def at(self, az_deg: FloatArray) -> FloatArray:
         """The skyline elevation (deg) at azimuths."""
@@ -122,7 +121,7 @@ def skyline(
         sky_up, d_up = _bins(n, bin_deg, az[tc], el_up, d[tc], cell_m)
         wide = _wide_runs(sky_up > sky, d_up, bin_deg, _EXT_MIN_WIDTH_M)
         raised = np.where(wide, sky_up, sky)
-    return Skyline(bin_deg, sky, dist, raised, int(p.shape[0]))
+    return Skyline(bin_deg, sky, dist, raised)
 
 
 def behind_vehicles(sky: Skyline, corners_enu: list[FloatArray], near_m: float) -> Skyline:
@@ -144,7 +143,7 @@ def behind_vehicles(sky: Skyline, corners_enu: list[FloatArray], near_m: float) 
         b = np.arange(int(np.floor(lo / sky.bin_deg)), int(np.floor(hi / sky.bin_deg)) + 1) % n
         hidden = b[sky.el_deg[b] <= top + 1.0]
         raised[hidden] = 90.0
-    return Skyline(sky.bin_deg, sky.el_deg, sky.dist_m, raised, sky.n_points)
+    return Skyline(sky.bin_deg, sky.el_deg, sky.dist_m, raised)
 
 
 LOS_QUANTILE = 75.0  # the line-of-sight level: this percentile of the candidates' C/N0
