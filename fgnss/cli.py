@@ -38,7 +38,11 @@ def _console(stderr: bool) -> Console:
 
 
 def _print(*args: Any) -> None:
-    _console(False).print(*args)
+    """Text as it is (print); rich objects (tables) through rich."""
+    if all(isinstance(a, str) for a in args):
+        print(*args, flush=True)
+    else:
+        _console(False).print(*args)
 
 
 DATASETS = Path(__file__).resolve().parent.parent / "datasets"

@@ -402,11 +402,16 @@ def _short(v: Any) -> str:
     return r if len(r) <= MAX_MESSAGE_CHARS else r[: MAX_MESSAGE_CHARS - 3] + "..."
 
 
+_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's: 10x faster
+_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+
+
 def safe_yaml(text: str, source: str) -> Any:
     """yaml.safe_load with the expanded size bounded: aliases are counted as often as they
     are used, so a 1 KB 'billion laughs' document is refused before it is built."""
+    loader = _LOADER(text)  # parsed once: the node graph is measured, then constructed
     try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        node = loader.get_single_node()
     except yaml.YAMLError as err:
         raise ConfigError(f"{source}: not valid YAML: {_short(str(err))}") from err
     if node is None:
@@ -431,7 +436,7 @@ def safe_yaml(text: str, source: str) -> Any:
             f"{source}: the YAML expands to more than {MAX_YAML_NODES} nodes (aliases); refused"
         )
     try:
-        return yaml.safe_load(text)
+        return loader.construct_document(node)
     except (yaml.YAMLError, ValueError) as err:  # ValueError: e.g. a 5000-digit integer
         raise ConfigError(f"{source}: not valid YAML: {_short(str(err))}") from err
 
@@ -500,4 +505,4 @@ def load_config(path: str | Path | None = None, sets: list[str] | None = None) -
 
 def dump_config(cfg: Config) -> str:
     """The resolved configuration as YAML (written beside the results)."""
-    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+    return yaml.dump(cfg.model_dump(mode="json"), Dumper=_DUMPER, sort_keys=False)

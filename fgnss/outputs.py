@@ -23,6 +23,8 @@ from fgnss.gnss.observables import EpochBatch
 from fgnss.io.results import (
     PosHeader,
     atomic_write,
+    finite_or_nan,
+    text_rows,
     write_json,
     write_pos,
     write_solution_csv,
@@ -122,34 +124,28 @@ def write_satellites_csv(path: Path, batch: EpochBatch, results: dict[str, Metho
         label = np.where(seen, g_label.astype(object), label)
         add = seen & (g_reason != "")
         reason = np.where(add, np.where(reason == "ok", g_reason, reason + ";" + g_reason), reason)
+    sel = (e_idx, s_idx)
     cols = [
-        batch.week[e_idx].astype(np.int64).astype(str),
-        _fmt(batch.tow_s[e_idx], ".3f"),
-        batch.sys[e_idx, s_idx],
-        batch.prn[e_idx, s_idx].astype(np.int64).astype(str),
-        _fmt(az, ".2f"),
-        _fmt(el, ".2f"),
-        _fmt(batch.cn0_dbhz[e_idx, s_idx], ".1f"),
-        batch.code[e_idx, s_idx],
-        _fmt(batch.pr_m[e_idx, s_idx], ".3f"),
-        _fmt(ref.sol.residual_m[e_idx, s_idx], ".3f"),
+        batch.week[e_idx].astype(np.int64),
+        batch.tow_s[e_idx],
+        batch.sys[sel],
+        batch.prn[sel].astype(np.int64),
+        finite_or_nan(az),
+        finite_or_nan(el),
+        finite_or_nan(batch.cn0_dbhz[sel]),
+        batch.code[sel],
+        finite_or_nan(batch.pr_m[sel]),
+        finite_or_nan(ref.sol.residual_m[sel]),
         label,
         reason,
     ]
-    cols += [np.where(results[m].sol.used[e_idx, s_idx], "1", "0") for m in names]
-    cols += [_fmt(results[m].sol.residual_m[e_idx, s_idx], ".3f") for m in names]
+    cols += [results[m].sol.used[sel].astype(np.int64) for m in names]
+    cols += [finite_or_nan(results[m].sol.residual_m[sel]) for m in names]
+    fmt = ",".join(["%d,%.3f,%s,%d,%.2f,%.2f,%.1f,%s,%.3f,%.3f,%s,%s"] + ["%d"] * len(names)
+                   + ["%.3f"] * len(names)) + "\n"  # fmt: skip
     with atomic_write(path) as f:
         f.write(",".join(head) + "\n")
-        lists = [c if isinstance(c, list) else np.asarray(c).astype(str).tolist() for c in cols]
-        f.writelines(",".join(row) + "\n" for row in zip(*lists, strict=True))
-
-
-def _fmt(v: npt.ArrayLike, spec: str) -> list[str]:
-    """Numbers as text with `spec` (e.g. ".3f"); NaN and infinities as "nan" (a list
-    comprehension: 3x faster than numpy's char.mod)."""
-    a = np.asarray(v, dtype=np.float64)
-    pattern = f"%{spec}"
-    return [pattern % x for x in np.where(np.isfinite(a), a, np.nan).tolist()]
+        f.write(text_rows(fmt, *cols))
 
 
 def write_method(

@@ -29,11 +29,7 @@ from fgnss.gnss.epoch_solvers import EpochSolutions, solve_epochs
 from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.observables import EpochBatch, prepare_epochs
 from fgnss.inputs import read_inputs, read_obstacles_file, rtklib_epochs
-from fgnss.io.results import (
-    prepare_out_dir,
-    write_json,
-    write_text,
-)
+from fgnss.io.results import prepare_out_dir, write_json, write_text
 from fgnss.methods import (
     METHODS,
     REFERENCE,
@@ -254,19 +250,20 @@ class _MethodWriter:
     def __init__(
         self, out: Path, batch: EpochBatch, cfg: Config, drive: Drive, n: int, progress: bool
     ) -> None:
-        from tqdm import tqdm
-
         self.out, self.batch, self.cfg = out, batch, cfg
         self.origin: Any = None  # geodetic (lat, lon, h) of the exports' local frame
         self.tdcp_written = False
         self.inputs = [str(p) for p in drive.paths]
-        self.bar = tqdm(
-            total=n, desc=f"{drive.label}: methods", unit="method", disable=not progress
-        )
+        self.bar: Any = None
+        if progress:  # tqdm costs 60 ms to import
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=n, desc=f"{drive.label}: methods", unit="method")
 
     def __call__(self, r: MethodResult) -> None:
-        self.bar.set_postfix_str(r.name)
-        self.bar.update()
+        if self.bar is not None:
+            self.bar.set_postfix_str(r.name)
+            self.bar.update()
         fixed = fixes(r.sol)
         if self.origin is None and np.any(fixed):
             self.origin = ecef_to_geodetic(r.sol.x_ecef_m[fixed][0])
@@ -283,7 +280,8 @@ class _MethodWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _check_scored(res: SolveResult, drive: Drive, out: Path) -> None:

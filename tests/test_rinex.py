@@ -138,3 +138,38 @@ def test_no_nav_for_a_system(tmp_path: Path) -> None:
     b = prepare_epochs(obs, nav, load_config(None, ["gnss.systems=[G,C]"]).gnss)
     assert any("no navigation data for system C" in w for w in b.warnings)
     assert set(b.reason[b.sys == "C"]) == {"no_ephemeris"}
+
+
+def test_vectorised_fields_equal_float_bit_for_bit() -> None:
+    """Every F14.3 field parsed in numpy is the double `float()` gives; other forms go
+    through `float()`; blanks are NaN; a field that is not a number is reported."""
+    from fgnss.gnss.rinex_fields import parse_fields
+
+    rng = np.random.default_rng(3)
+    ints = rng.integers(-(10**12), 10**13, 5000)
+    texts = [f"{v / 1000:14.3f}" for v in ints] + [
+        "       -0.000",
+        "          .125",
+        "         -.250",
+        "   1.25e+03   ",
+        "  +12.5       ",
+        "\t\t",
+        "              ",
+        "  0.1234567891",
+    ]
+    rec = [t.ljust(14) + "1" + "7" for t in texts]  # LLI 1, strength 7
+    values, lli, bad = parse_fields([*rec, "  12.3x45     "], 1)
+    want = [float(t) if t.strip() else np.nan for t in texts]
+    got = values[: len(texts), 0]
+    assert np.array_equal(np.array(want).view(np.int64), got.view(np.int64))
+    n = len(texts)
+    assert np.all(lli[: n - 3, 0] == 1) and list(lli[n - 3 :, 0]) == [0, 0, 1, 0]
+    assert bad == [(len(texts), 0, "  12.3x45     ")] and np.isnan(values[-1, 0])
+
+
+def test_a_field_that_is_not_a_number_costs_its_epoch(tmp_path: Path) -> None:
+    text = RNX3.replace("21600627.834", "216006x7.834")
+    obs = read_obs(write(tmp_path, text))
+    assert obs.n_epochs == 2 and obs.epoch_status[1] == "corrupt_record: x.obs:10"
+    assert list(obs.sat_epoch) == [0, 0] and obs.values[1, 2] == 22238239.302
+    assert any("x.obs:11" in w and "'216006x7.834' is not a number" in w for w in obs.warnings)

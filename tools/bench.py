@@ -596,16 +596,18 @@ def bench_cli(data: Path, repeat: int) -> dict[str, Any]:
         if rtk:
             cmd = [rtk, "-p", "0", "-sys", "G,C", "-o", str(Path(tmp) / "r.pos"), str(obs)]
             out["rnx2rtkp_s"] = _wall([*cmd, *map(str, navs)], repeat)
-            out["wls_ef_vs_rnx2rtkp"] = out["wls_ef_s"] / out["rnx2rtkp_s"]
         else:
-            out["rnx2rtkp_s"] = "not found (set RNX2RTKP=/path/to/rnx2rtkp)"
-    out["targets"] = {
-        "help_s": "<= 0.15",
-        "wls_ef_s": "<= 0.6",
-        "wls_ef_report_s": "<= 1.0",
-        "fgo_s": "<= 3",
-        "fgo_gnc_s": "<= 8",
-    }
+            out["rnx2rtkp_s"] = "not found (set RNX2RTKP=/path/to/rnx2rtkp; Debian: rtklib)"
+    targets = {"help_s": 0.15, "wls_ef_s": 0.6, "wls_ef_report_s": 1.0, "fgo_s": 3.0,
+               "fgo_gnc_s": 8.0}  # fmt: skip
+    out["targets"] = {k: f"<= {v}" for k, v in targets.items()}
+    if isinstance(out["rnx2rtkp_s"], float):
+        # the figures are for a machine where rnx2rtkp took 0.42 s: the same ratios
+        # judge them on a slower or busier one
+        ratio = {k: out[k] / out["rnx2rtkp_s"] for k in targets}
+        out["vs_rnx2rtkp"] = {k: round(v, 2) for k, v in ratio.items()}
+        out["target_vs_rnx2rtkp"] = {k: round(v / 0.42, 2) for k, v in targets.items()}
+        out["met_by_ratio"] = {k: ratio[k] <= targets[k] / 0.42 for k in targets}
     return out
 
 

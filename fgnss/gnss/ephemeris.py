@@ -258,9 +258,9 @@ def select_kepler(
     """
     key_o = sat_key(sys, prn)
     t_o = t_ns.astype(np.float64) / NS_PER_S
-    max_dt = np.array([MAX_DTOE_S.get(str(s), 7201.0) for s in "GJECR"])
-    lut = dict(zip("GJECR", max_dt, strict=True))
-    max_o = np.array([lut.get(str(s), 7201.0) for s in sys]) if len(sys) else np.zeros(0)
+    max_o = np.full(len(sys), 7201.0)
+    for s in "GJECR":
+        max_o[sys == s] = MAX_DTOE_S.get(s, 7201.0)
     key_e = sat_key(kep.sys, kep.prn)
     t_e = kep.toe_ns.astype(np.float64) / NS_PER_S
     tie = kep["ttr_s"] + 0.0

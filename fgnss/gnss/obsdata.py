@@ -87,6 +87,18 @@ class ObsData:
 OUTLIER_MIN_S = 2 * 86400.0  # an epoch this far from the drive's median time (at least)
 
 
+def _quartiles(s: npt.NDArray[np.float64]) -> tuple[float, float]:
+    """The first and third quartiles of sorted values (np.percentile's linear rule, without
+    the 20 ms import of numpy.ma it costs)."""
+    out = []
+    for q in (0.25, 0.75):
+        pos = q * (s.size - 1)
+        lo = int(pos)
+        hi = min(lo + 1, s.size - 1)
+        out.append(float(s[lo] + (s[hi] - s[lo]) * (pos - lo)))
+    return out[0], out[1]
+
+
 def order_epochs(obs: ObsData) -> ObsData:
     """Epochs in time order, each once, each satellite once per epoch (no I/O).
 
@@ -107,7 +119,7 @@ def order_epochs(obs: ObsData) -> ObsData:
     status = list(obs.epoch_status)
     if n:
         med = float(np.median(t))
-        q1, q3 = np.percentile(t.astype(np.float64), [25, 75])
+        q1, q3 = _quartiles(np.sort(t.astype(np.float64)))
         lim = max(OUTLIER_MIN_S * 1e9, 10.0 * (q3 - q1))
         far = np.flatnonzero(np.abs(t.astype(np.float64) - med) > lim)
         for e in far.tolist():

@@ -452,7 +452,9 @@ def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
 
     clock_systems = list(dict.fromkeys(clock_system(s) for s in systems))
     col_lut: dict[str, int] = {str(s): clock_systems.index(clock_system(s)) for s in systems}
-    clock_col = np.array([col_lut.get(str(s), 0) for s in sys], dtype=np.intp)
+    clock_col = np.zeros(len(sys), dtype=np.intp)
+    for letter, c in col_lut.items():
+        clock_col[sys == letter] = c
     valid = reason == ""
     reason_p = pad(reason, "")
     reason_p[:, :] = np.where(pad(np.ones(n, bool), False), reason_p, "padding")

@@ -17,17 +17,18 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 from fgnss.errors import RinexError
 from fgnss.gnss.files import rinex_lines, rinex_version
 from fgnss.gnss.obsdata import ObsData, ObsHeader
+from fgnss.gnss.rinex_fields import parse_fields
 from fgnss.gnss.time import (
     calendar_to_gpst_ns,
 )
 
 log = logging.getLogger(__name__)
 
-_NAN = float("nan")
 _RNX2_EPOCH = re.compile(r"^ [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d\.\d{7}  [0-6][ \d]{3}")
 
 
@@ -98,9 +99,14 @@ def _parse_obs_header(path: Path, lines: list[str]) -> tuple[ObsHeader, int]:
 
 
 class _ObsBuilder:
-    """Accumulates rows; shared by the RINEX 2 and 3 parsers."""
+    """Accumulates rows; shared by the RINEX 2 and 3 parsers. A satellite's fields are kept as
+    text and parsed in blocks (`fgnss.gnss.rinex_fields`) at epoch boundaries; a field that is
+    not a number costs its epoch, reported as the structural damage is."""
 
-    def __init__(self, hdr: ObsHeader) -> None:
+    BLOCK = 20_000  # records parsed at once (bounds the text kept)
+
+    def __init__(self, path: Path, hdr: ObsHeader) -> None:
+        self.path = path
         self.types: list[str] = []
         for ts in hdr.obs_types.values():
             for t in ts:
@@ -112,39 +118,97 @@ class _ObsBuilder:
         self.epoch_flag: list[int] = []
         self.epoch_line: list[int] = []
         self.epoch_status: list[str] = []
-        # flat typed arrays (8 bytes a value), not lists of Python floats: a 200 MB file
+        # flat typed arrays, not lists of Python objects: a 200 MB file
         self.sat_epoch = array("i")
         self.sat_sys: list[str] = []
         self.sat_prn = array("h")
         self.sat_line = array("i")
-        self.values = array("d")
         # loss-of-lock indicators of the phase columns (RINEX: the digit after each value)
-        self.phase_cols = {c for c, t in enumerate(self.types) if t.startswith("L")}
-        self.lli = array("b")
+        self.phase_cols = np.array([t.startswith("L") for t in self.types])
+        self.fields_per_line = 5 if hdr.version < 3 else 1_000  # RINEX 2: 5 a line
+        # per system: the rows and field text not parsed yet
+        self.pending: dict[str, tuple[array[int], list[str]]] = {}
+        self.n_pending = 0
+        self.blocks: list[tuple[npt.NDArray[np.int64], list[int], np.ndarray, np.ndarray]] = []
+        self.bad_epochs: dict[int, str] = {}
         self.warnings: list[str] = []
 
     def add_epoch(self, t_ns: int, flag: int, line_no: int, status: str = "") -> int:
+        if self.n_pending >= self.BLOCK:
+            self.flush()
         self.epoch_time.append(t_ns)
         self.epoch_flag.append(flag)
         self.epoch_line.append(line_no)
         self.epoch_status.append(status)
         return len(self.epoch_time) - 1
 
+    def add_sat(self, ep: int, sys: str, prn: int, line_no: int, text: str) -> None:
+        """A satellite's record: its fields' text from the first field."""
+        p = self.pending.get(sys)
+        if p is None:
+            p = self.pending[sys] = (array("i"), [])
+        p[0].append(len(self.sat_epoch))
+        p[1].append(text)
+        self.n_pending += 1
+        self.sat_epoch.append(ep)
+        self.sat_sys.append(sys)
+        self.sat_prn.append(prn)
+        self.sat_line.append(line_no)
+
     def drop_rows_of(self, epoch: int) -> None:
+        """Forget the current epoch's rows (still pending: blocks are parsed between epochs)."""
         while self.sat_epoch and self.sat_epoch[-1] == epoch:
             self.sat_epoch.pop()
             self.sat_sys.pop()
             self.sat_prn.pop()
             self.sat_line.pop()
-            del self.values[len(self.values) - self.n_types :]
-            del self.lli[len(self.lli) - self.n_types :]
+        n = len(self.sat_epoch)
+        for rows, texts in self.pending.values():
+            while rows and rows[-1] >= n:
+                rows.pop()
+                texts.pop()
+                self.n_pending -= 1
 
-    def build(self, path: Path, hdr: ObsHeader) -> ObsData:
-        values = (
-            np.frombuffer(self.values, dtype=np.float64).reshape(-1, self.n_types)
-            if len(self.values)
-            else np.zeros((0, self.n_types), dtype=np.float64)
-        )
+    def flush(self) -> None:
+        fpl = self.fields_per_line
+        for sys, (rows, texts) in self.pending.items():
+            if not rows:
+                continue
+            cols = self.col_of.get(sys, self.col_of.get("G", []))
+            values, lli, bad = parse_fields(texts, len(cols))
+            r = np.frombuffer(rows, dtype=np.int32).astype(np.int64)
+            self.blocks.append((r, cols, values, lli))
+            for i, k, text in bad:
+                ep = self.sat_epoch[r[i]]
+                if ep in self.bad_epochs:
+                    continue
+                line = self.sat_line[r[i]] + k // fpl
+                err = RinexError(
+                    self.path,
+                    f"observation field {k % fpl + 1} {text.strip()!r} is not a number",
+                    line,
+                )
+                self.bad_epochs[ep] = str(err)
+        self.pending = {}
+        self.n_pending = 0
+
+    def build(self, hdr: ObsHeader) -> ObsData:
+        self.flush()
+        path = self.path
+        n = len(self.sat_epoch)
+        values = np.full((n, self.n_types), np.nan)
+        lli = np.zeros((n, self.n_types), dtype=np.int8)
+        for rows, cols, v, flags in self.blocks:
+            values[rows[:, None], cols] = v
+            lli[rows[:, None], cols] = flags
+        lli[:, ~self.phase_cols] = 0
+        sat_epoch = np.array(self.sat_epoch, dtype=np.int32)
+        keep = np.ones(n, dtype=bool)
+        for ep, why in self.bad_epochs.items():
+            line = self.epoch_line[ep]
+            keep &= sat_epoch != ep
+            self.epoch_status[ep] = f"corrupt_record: {path.name}:{line}"
+            self.warnings.append(f"{path}:{line}: {why}; epoch skipped")
         return ObsData(
             path=path,
             header=hdr,
@@ -152,46 +216,15 @@ class _ObsBuilder:
             epoch_flag=np.array(self.epoch_flag, dtype=np.int8),
             epoch_line=np.array(self.epoch_line, dtype=np.int32),
             epoch_status=self.epoch_status,
-            sat_epoch=np.array(self.sat_epoch, dtype=np.int32),
-            sat_sys=np.array(self.sat_sys, dtype="<U1"),
-            sat_prn=np.array(self.sat_prn, dtype=np.int16),
-            sat_line=np.array(self.sat_line, dtype=np.int32),
+            sat_epoch=sat_epoch[keep],
+            sat_sys=np.array(self.sat_sys, dtype="<U1")[keep],
+            sat_prn=np.array(self.sat_prn, dtype=np.int16)[keep],
+            sat_line=np.array(self.sat_line, dtype=np.int32)[keep],
             types=self.types,
-            values=values,
+            values=values[keep],
             warnings=self.warnings,
-            lli=(
-                np.frombuffer(self.lli, dtype=np.int8).reshape(-1, self.n_types).copy()
-                if self.phase_cols and len(self.lli)
-                else None
-            ),
+            lli=lli[keep] if self.phase_cols.any() and n else None,
         )
-
-
-def _values(
-    path: Path,
-    line: str,
-    line_no: int,
-    start: int,
-    cols: list[int],
-    row: list[float],
-    phase_cols: set[int],
-    lli: list[int],
-) -> None:
-    """Parse 16-column observation fields of `line` from `start` into row[cols[k]], and the
-    loss-of-lock digit of the phase columns into lli[cols[k]]."""
-    for k, c in enumerate(cols):
-        s = line[start + 16 * k : start + 16 * k + 14]
-        if s and not s.isspace():
-            try:
-                row[c] = float(s)
-            except ValueError as err:
-                raise RinexError(
-                    path, f"observation field {k + 1} {s.strip()!r} is not a number", line_no
-                ) from err
-            if c in phase_cols:
-                flag = line[start + 16 * k + 14 : start + 16 * k + 15]
-                if flag.isdigit():
-                    lli[c] = int(flag)
 
 
 def _time_from_rinex3(line: str) -> int:
@@ -262,19 +295,7 @@ def _parse_obs3(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
                 break
             if cols is None:
                 continue  # a system without declared observation types (e.g. SBAS)
-            row = [_NAN] * b.n_types
-            lli = [0] * b.n_types
-            try:
-                _values(path, sl, j + 1, 3, cols, row, b.phase_cols, lli)
-            except RinexError as err:
-                bad = str(err)
-                break
-            b.sat_epoch.append(ep)
-            b.sat_sys.append(sys)
-            b.sat_prn.append(prn)
-            b.sat_line.append(j + 1)
-            b.values.extend(row)
-            b.lli.extend(lli)
+            b.add_sat(ep, sys, prn, j + 1, sl[3:])
         if bad:
             b.drop_rows_of(ep)
             b.epoch_status[ep] = f"corrupt_record: {path.name}:{i + 1}"
@@ -386,29 +407,18 @@ def _parse_obs2(path: Path, lines: list[str], start: int, hdr: ObsHeader, b: _Ob
             if j + lines_per_sat > n:
                 bad = f"file ends inside the epoch of line {i + 1} (truncated file)"
                 break
-            row = [_NAN] * b.n_types
-            lli = [0] * b.n_types
-            cols = b.col_of.get(sys, b.col_of["G"])
-            try:
-                for m in range(lines_per_sat):
-                    ol = lines[j + m]
-                    if m == 0 and _RNX2_EPOCH.match(ol):
-                        raise RinexError(
-                            path,
-                            f"epoch record at line {i + 1} announces {nsat} satellites but "
-                            f"a new epoch starts here",
-                            j + m + 1,
-                        )
-                    _values(path, ol, j + m + 1, 0, cols[5 * m : 5 * m + 5], row, b.phase_cols, lli)
-            except RinexError as err:
-                bad = str(err)
+            if _RNX2_EPOCH.match(lines[j]):
+                bad = str(
+                    RinexError(
+                        path,
+                        f"epoch record at line {i + 1} announces {nsat} satellites but "
+                        f"a new epoch starts here",
+                        j + 1,
+                    )
+                )
                 break
-            b.sat_epoch.append(ep)
-            b.sat_sys.append(sys)
-            b.sat_prn.append(prn)
-            b.sat_line.append(j + 1)
-            b.values.extend(row)
-            b.lli.extend(lli)
+            text = "".join(lines[j + m][:80].ljust(80) for m in range(lines_per_sat))
+            b.add_sat(ep, sys, prn, j + 1, text)
             j += lines_per_sat
         if bad:
             b.drop_rows_of(ep)
@@ -428,14 +438,14 @@ def read_obs(path: str | Path) -> ObsData:
     hdr, end = _parse_obs_header(p, lines)
     if hdr.time_system not in ("GPS", "GAL", ""):
         raise RinexError(p, f"time system {hdr.time_system} is not supported (GPS time only)")
-    b = _ObsBuilder(hdr)
+    b = _ObsBuilder(p, hdr)
     if hdr.version >= 3:
         _parse_obs3(p, lines, end, hdr, b)
     else:
         _parse_obs2(p, lines, end, hdr, b)
     for w in b.warnings:
         log.warning(w)
-    obs = b.build(p, hdr)
+    obs = b.build(hdr)
     if obs.n_epochs == 0:
         raise RinexError(p, "no observation epochs after the header", end + 1)
     return obs

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from xml.sax.saxutils import escape
 
 import numpy as np
 import numpy.typing as npt
@@ -18,13 +17,18 @@ from fgnss.gnss.frames import (
     rotation_to_quat_xyzw,
 )
 from fgnss.gnss.time import from_week_tow, gpst_to_utc_ns
-from fgnss.io.results import atomic_write, printable
+from fgnss.io.results import atomic_write, printable, text_rows
 
 FloatArray = npt.NDArray[np.float64]
 
 UNIX_MINUS_GPS_EPOCH_NS = 315_964_800 * 10**9  # 1980-01-06 - 1970-01-01
 GPS_EPOCH_UTC = np.datetime64("1980-01-06T00:00:00", "ns")
 KML_COLOURS = ("ff0000ff", "ff00ff00", "ffff0000", "ff00ffff", "ffff00ff", "ffffff00")
+
+
+def _xml_text(text: str) -> str:
+    """`text` as XML character data (&, <, > escaped)."""
+    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
 
 
 def _good(x_ecef_m: FloatArray) -> npt.NDArray[np.bool_]:
@@ -71,7 +75,7 @@ def write_kml(
     points = [f"{p[1]:.9f},{p[0]:.9f},{p[2]:.3f}" for p in llh[good].tolist()]
     coords = " ".join(points)
     when = _utc_iso(wk[good], tw[good])
-    nm = escape(printable(name))
+    nm = _xml_text(printable(name))
     with atomic_write(path) as f:
         f.write('<?xml version="1.0" encoding="UTF-8"?>\n')
         f.write('<kml xmlns="http://www.opengis.net/kml/2.2"><Document>\n')
@@ -90,13 +94,16 @@ def write_kml(
                 f"<coordinates>{coords}</coordinates></LineString></Placemark>\n"
             )
         f.write(f"<Folder><name>{nm} fixes</name>\n")
-        for tow, t_utc, xyz in zip(tw[good].tolist(), when, points, strict=True):
-            f.write(
-                # OGC KML 2.2 order: name, TimeStamp, styleUrl, geometry
-                f"<Placemark><name>{tow:.1f}</name><TimeStamp><when>{t_utc}</when></TimeStamp>"
-                f"<styleUrl>#fix</styleUrl><Point><coordinates>{xyz}</coordinates></Point>"
-                "</Placemark>\n"
+        f.write(  # OGC KML 2.2 order: name, TimeStamp, styleUrl, geometry
+            text_rows(
+                "<Placemark><name>%.1f</name><TimeStamp><when>%s</when></TimeStamp>"
+                "<styleUrl>#fix</styleUrl><Point><coordinates>%s</coordinates></Point>"
+                "</Placemark>\n",
+                tw[good].astype(np.float64),
+                when,
+                points,
             )
+        )
         f.write("</Folder></Document></kml>\n")
 
 
@@ -176,11 +183,13 @@ def write_tum(
         have = np.all(np.isfinite(quat_nav_body), axis=1)
         for i in np.flatnonzero(have & good):
             quat[i] = rotation_to_quat_xyzw(r_enu_nav @ quat_xyzw_to_rotation(quat_nav_body[i]))
+    rows = np.flatnonzero(good)
     with atomic_write(path) as f:
-        for i in np.flatnonzero(good):
-            e = enu[i]
-            q = quat[i]
-            f.write(
-                f"{t_s[i]:.3f} {e[0]:.4f} {e[1]:.4f} {e[2]:.4f} "
-                f"{q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n"
+        f.write(
+            text_rows(
+                "%.3f %.4f %.4f %.4f %.9f %.9f %.9f %.9f\n",
+                t_s[rows],
+                *enu[rows].T,
+                *quat[rows].T,
             )
+        )

@@ -88,8 +88,17 @@ def save_figure(fig: Any, path: Path) -> None:
         raise OutputError(path, f"cannot write: {err.strerror or err}") from err
 
 
-def _num(v: float, fmt: str) -> str:
-    return "nan" if not np.isfinite(v) else format(v, fmt)
+def text_rows(fmt: str, *columns: npt.ArrayLike | list[Any]) -> str:
+    """Lines of text, one `fmt % row` per row of `columns` (numpy columns as Python numbers;
+    one formatting call a row, 5-10x faster than formatting field by field)."""
+    lists = [c if isinstance(c, list) else np.asarray(c).tolist() for c in columns]
+    return "".join(map(fmt.__mod__, zip(*lists, strict=True)))
+
+
+def finite_or_nan(v: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """Floats with infinities as NaN (written "nan")."""
+    a = np.asarray(v, dtype=np.float64)
+    return np.where(np.isfinite(a), a, np.nan)
 
 
 def write_solution_csv(
@@ -105,16 +114,27 @@ def write_solution_csv(
     """One row per input epoch, failures included (NaN coordinates, status says why)."""
     llh = ecef_to_geodetic(np.where(np.isfinite(x_ecef_m), x_ecef_m, 0.0))
     llh[~np.all(np.isfinite(x_ecef_m), axis=1)] = np.nan
+    x, llh = finite_or_nan(x_ecef_m), finite_or_nan(llh)
+    as_int = [np.asarray(a).astype(np.int64) for a in (week, n_sats, n_excluded)]
     with atomic_write(path) as f:
         f.write(",".join(SOLUTION_COLUMNS) + "\n")
-        for i, (w, t) in enumerate(zip(np.asarray(week), np.asarray(tow_s), strict=True)):
-            x = x_ecef_m[i]
-            f.write(
-                f"{int(w)},{t:.3f},{_num(x[0], '.4f')},{_num(x[1], '.4f')},{_num(x[2], '.4f')},"
-                f"{_num(llh[i, 0], '.9f')},{_num(llh[i, 1], '.9f')},{_num(llh[i, 2], '.4f')},"
-                f"{int(np.asarray(n_sats)[i])},{int(np.asarray(n_excluded)[i])},"
-                f"{_num(float(np.asarray(hdop)[i]), '.2f')},{np.asarray(status)[i]}\n"
+        f.write(
+            text_rows(
+                "%d,%.3f,%.4f,%.4f,%.4f,%.9f,%.9f,%.4f,%d,%d,%.2f,%s\n",
+                as_int[0],
+                np.asarray(tow_s, dtype=np.float64),
+                x[:, 0],
+                x[:, 1],
+                x[:, 2],
+                llh[:, 0],
+                llh[:, 1],
+                llh[:, 2],
+                as_int[1],
+                as_int[2],
+                finite_or_nan(hdop),
+                np.asarray(status).astype(str),
             )
+        )
 
 
 @dataclass
@@ -188,19 +208,29 @@ def write_pos(
             "%  GPST                  latitude(deg) longitude(deg)  height(m)   Q  ns   "
             "sdn(m)   sde(m)   sdu(m)  sdne(m)  sdeu(m)  sdun(m) age(s)  ratio\n"
         )
-        for i in np.flatnonzero(good):
-            qi = q[i]
-            sd = np.sqrt(np.maximum(np.diag(qi), 0.0))
-
-            def sgn(v: float) -> float:
-                return float(np.sign(v) * np.sqrt(abs(v)))
-
-            f.write(
-                f"{int(wk[i]):4d} {tw[i]:11.3f}   {llh[i, 0]:14.9f} {llh[i, 1]:14.9f} "
-                f"{llh[i, 2]:10.4f}   {quality[i]} {int(ns[i]):3d} "
-                f"{sd[1]:8.4f} {sd[0]:8.4f} {sd[2]:8.4f} "
-                f"{sgn(qi[1, 0]):8.4f} {sgn(qi[0, 2]):8.4f} {sgn(qi[2, 1]):8.4f}   0.00    0.0\n"
+        i = np.flatnonzero(good)
+        sd = np.sqrt(np.maximum(np.diagonal(q[i], axis1=1, axis2=2), 0.0))
+        off = np.stack([q[i, 1, 0], q[i, 0, 2], q[i, 2, 1]], axis=1)
+        sgn = np.sign(off) * np.sqrt(np.abs(off))
+        f.write(
+            text_rows(
+                "%4d %11.3f   %14.9f %14.9f %10.4f   %d %3d "
+                "%8.4f %8.4f %8.4f %8.4f %8.4f %8.4f   0.00    0.0\n",
+                wk[i].astype(np.int64),
+                tw[i].astype(np.float64),
+                llh[i, 0],
+                llh[i, 1],
+                llh[i, 2],
+                quality[i],
+                ns[i].astype(np.int64),
+                sd[:, 1],
+                sd[:, 0],
+                sd[:, 2],
+                sgn[:, 0],
+                sgn[:, 1],
+                sgn[:, 2],
             )
+        )
 
 
 RUN_MARKER = ".fgnss-run"  # "fgnss <version> <state> <time>", then one line per file written
