@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,9 +30,11 @@ from fgnss.gnss.obsdata import ObsData
 from fgnss.gnss.observables import prepare_epochs
 from fgnss.gnss.tdcp import PhaseEpoch
 from fgnss.gnss.time import week_tow
+from fgnss.graph.factors import RelativePose
 from fgnss.graph.guards import StopDetector, YawGuard
 from fgnss.graph.inputs import drive_inputs
 from fgnss.graph.smoothers import OnlineEngine
+from fgnss.lidar.odometry import OK, OdometryEpoch
 from fgnss.sources.drive import Frame
 from fgnss.status import flag_fixes
 
@@ -74,8 +77,11 @@ class LivePositioner:
         self.last_fix_m: FloatArray | None = None  # the last WLS fix: x, y, z, clocks (m)
         self.last_t_ns: int | None = None  # the last epoch taken (later ones only)
         self.last_phase: PhaseEpoch | None = None  # graph.tdcp: the last epoch's phases
-        # the last epoch's Doppler velocity (ENU, m/s): seeds the map detectors' registration
+        # the last epoch's Doppler velocity (ENU, m/s): seeds the map detectors' and the
+        # odometry's registrations; and its attitude (nav <- body) for the odometry's check
         self.last_v_enu_mps: FloatArray | None = None
+        self.last_r_nav_body: FloatArray | None = None
+        self.odometry_counts: Counter[str] = Counter()  # graph.lidar_odometry: per status
         # the map detectors' held labels (one memory per stream, as batch has one per drive)
         self.nlos_memory = NlosMemory(cfg.gating.nlos_hold_s, cfg.gating.cn0_drop_db)
 
@@ -90,27 +96,38 @@ class LivePositioner:
         self.n_seen += 1
         return self.stops.update(self.n_seen, t_ns * 1e-9, speed_mps)
 
-    def step(self, obs: ObsData, nav: NavData, obstacles: EpochObstacles | None = None) -> LiveFix:
+    def step(
+        self,
+        obs: ObsData,
+        nav: NavData,
+        obstacles: EpochObstacles | None = None,
+        odometry: OdometryEpoch | None = None,
+        r_nav_body: FloatArray | None = None,
+    ) -> LiveFix:
         """The causal fix of the one epoch in `obs` (an epoch that cannot be used becomes a
         status, never an exception). With `obstacles`, its pseudoranges are gated per
-        `gating.policy` and its yaw enters the heading factors."""
+        `gating.policy` and its yaw enters the heading factors. With `odometry` (the LiDAR
+        motion since the last epoch; `graph.lidar_odometry`) and the epoch's INS attitude
+        `r_nav_body`, a relative-pose factor where it agrees with the Doppler velocities."""
         t_start = time.perf_counter()
         t_ns = int(obs.epoch_time_ns[0])
         nan3 = np.full(3, np.nan)
         if self.last_t_ns is not None and t_ns <= self.last_t_ns:  # a repeated or late epoch
             return LiveFix(t_ns, nan3, nan3, "out_of_order", 0, 0.0)
-        self.last_t_ns = t_ns
+        t_prev_ns, self.last_t_ns = self.last_t_ns, t_ns
         try:
             batch = prepare_epochs(obs, nav, self.cfg.gnss)
         except FgnssError:  # e.g. no ephemeris decoded yet on a fresh stream
             self.last_phase = self.last_v_enu_mps = None
             return LiveFix(t_ns, nan3, nan3, "no_ephemeris", 0, 0.0)
         ref = solve_epochs(batch, self.cfg.gnss, self.cfg.solver, self.opts)
-        if self.cfg.gating.detector in MAP_DETECTORS:
+        v_prev, r_prev = self.last_v_enu_mps, self.last_r_nav_body
+        if self.cfg.gating.detector in MAP_DETECTORS or self.cfg.graph.lidar_odometry:
             from fgnss.sources.odometry import epoch_velocities_enu
 
             v = epoch_velocities_enu(batch, ref)[0]
             self.last_v_enu_mps = v if np.all(np.isfinite(v)) else None
+        self.last_r_nav_body = r_nav_body
         weights = yaw = None
         if obstacles is not None:
             weights = gate_drive(
@@ -124,6 +141,9 @@ class LivePositioner:
         if ref_fixes(ref)[0]:
             self.last_fix_m = np.concatenate([ref.x_ecef_m[0], np.nan_to_num(ref.clock_m[0])])
         inp, mask = inputs.epochs[0], inputs.robust_masks[0]
+        if odometry is not None and self.cfg.graph.lidar_odometry:
+            dt = 0.0 if t_prev_ns is None else (t_ns - t_prev_ns) * 1e-9
+            inp.odometry = self._odometry_factor(odometry, v_prev, r_prev, dt)
         if self.t0_ns is None:
             self.t0_ns = t_ns
         inp.t_s = (t_ns - self.t0_ns) * 1e-9
@@ -166,6 +186,26 @@ class LivePositioner:
         llh = ecef_to_geodetic(fix.x_ecef_m[None])[0]
         return LiveFix(t_ns, fix.x_ecef_m, llh, status, n_sat, time.perf_counter() - t_start)
 
+    def _odometry_factor(
+        self,
+        e: OdometryEpoch,
+        v_prev: FloatArray | None,
+        r_prev: FloatArray | None,
+        dt_s: float,
+    ) -> RelativePose | None:
+        """The relative-pose input of an epoch's odometry: checked against the Doppler
+        velocities of both epochs as batch checks it (`disagrees_with_doppler`)."""
+        from fgnss.sources.odometry import DOPPLER_GAP, disagrees_with_doppler, relative_pose
+
+        v_cur = self.last_v_enu_mps
+        known = v_prev is not None and v_cur is not None and r_prev is not None and dt_s > 0
+        if e.status == OK and known:
+            assert v_prev is not None and v_cur is not None and r_prev is not None
+            if disagrees_with_doppler(e, v_prev, v_cur, r_prev, dt_s, self.cfg):
+                e.status = DOPPLER_GAP
+        self.odometry_counts[e.status] += 1
+        return relative_pose(e, self.cfg)
+
 
 LIVE_HEADER = "week,tow_s,lat_deg,lon_deg,h_m,x_ecef_m,y_ecef_m,z_ecef_m,status,n_sat,latency_ms\n"
 
@@ -183,12 +223,14 @@ def run_live(
     flushed) to `out/live-<name>.csv` at once, so an interrupted run keeps every fix so far;
     the latency summary goes to `out/live-<name>.json` at the end (also on Ctrl-C)."""
     from fgnss.sources.obstacles import FrameObstacles
+    from fgnss.sources.odometry import OnlineOdometry, nav_r_body_rpy
 
     name = name or pos.mode
     lat: list[float] = []
     n_ep = n_fix = 0
     f = None
     stage: FrameObstacles | None = None
+    odo: OnlineOdometry | None = None
     from fgnss.io.results import RunFolder, note_written, write_json
 
     folder = None if out is None else RunFolder(out)
@@ -203,14 +245,20 @@ def run_live(
                 note_written(csv_path)
                 f = csv_path.open("w")
                 f.write(LIVE_HEADER)
-            obstacles = None
+            obstacles = odometry = r_nav_body = None
             t_frame = time.perf_counter()
             if frame is not None:
                 stage = stage or FrameObstacles(pos.cfg)
                 obstacles = stage.step(frame, pos.last_v_enu_mps).obstacles
                 if obstacles is None:  # no scan or no yaw: the gate sees nothing here
                     obstacles = EpochObstacles([], available=False)
-            fix = pos.step(obs, nav, obstacles)
+                if pos.cfg.graph.lidar_odometry:
+                    odo = odo or OnlineOdometry(pos.cfg)
+                    odometry = odo.at_frame(frame, pos.last_v_enu_mps)
+                    r_nav_body = nav_r_body_rpy(frame.roll_rad, frame.pitch_rad, frame.yaw_rad)
+            elif pos.cfg.graph.lidar_odometry and n_ep == 0:
+                log.warning("graph.lidar_odometry: this stream has no LiDAR; no odometry")
+            fix = pos.step(obs, nav, obstacles, odometry, r_nav_body)
             if frame is not None:  # the latency includes the LiDAR stage
                 fix.latency_s = time.perf_counter() - t_frame
             n_ep += 1
@@ -249,6 +297,8 @@ def run_live(
                 "max": float(np.max(a)),
             },
         }
+        if pos.odometry_counts:  # graph.lidar_odometry: the epochs' odometry by status
+            summary["odometry"] = dict(pos.odometry_counts)
         if f is not None and folder is not None:
             f.close()
             write_json(folder.out / f"live-{name}.json", summary)

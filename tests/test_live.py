@@ -309,3 +309,53 @@ def test_batch_replay_and_live_give_identical_statuses(tmp_path: Path, detector:
     assert both.sum() >= 30 and np.abs(x_live[both] - x_batch[both]).max() < 1e-3
     assert batch_status.count("ok_no_scan") >= 3
     assert batch_status.count("ok") >= 30
+
+
+@pytest.mark.slow
+def test_online_odometry_in_the_live_replay(tmp_path: Path) -> None:
+    """`graph.lidar_odometry` in `fgnss live`: every scan registered as it comes (seeded by
+    the last epoch's Doppler velocity), read at each epoch, checked against the Doppler
+    motion as batch checks it: the same relative motions as the batch odometry within 2 cm,
+    the same rejections, and live isam2-ne as far below its no-odometry MAE as batch."""
+    import csv
+
+    from fgnss.datasets import ensure_dataset
+    from fgnss.eval.metrics import enu_errors
+    from fgnss.outputs import truth_at_epochs
+    from fgnss.pipeline import run_solve
+    from fgnss.sources.drive import sim_drive, simulated
+    from fgnss.sources.odometry import OnlineOdometry, nav_r_body_rpy
+
+    d = ensure_dataset("hk_drive_dynamic")
+    mae = {}
+    for on in ("false", "true"):
+        cfg = load_config(None, ["output.report=false", f"graph.lidar_odometry={on}"])
+        epochs = iter_epochs(str(d / "rover.obs"), [d / "rover.nav"], pace=0, drive=sim_drive(d))
+        pos = LivePositioner(cfg)
+        summary = run_live(pos, epochs, tmp_path / on, name="isam2-ne")
+        a = np.genfromtxt(tmp_path / on / "live-isam2-ne.csv", delimiter=",", names=True,
+                          dtype=None, encoding=None)  # fmt: skip
+        x = np.stack([a["x_ecef_m"], a["y_ecef_m"], a["z_ecef_m"]], axis=1)
+        res = run_solve(simulated(d), cfg, ["wls-ef"], tmp_path / f"b{on}")
+        llh = truth_at_epochs(simulated(d).truth, res.batch, cfg)
+        mae[on] = float(np.nanmean(np.linalg.norm(enu_errors(x, llh), axis=1)))
+    assert summary["odometry"]["ok"] >= 250, summary
+    assert mae["true"] <= 0.8 * mae["false"], mae
+    # the relative motions, epoch by epoch, against the batch odometry's
+    batch_rows = list(csv.DictReader((tmp_path / "btrue" / "odometry.csv").open()))
+    odo = OnlineOdometry(cfg)
+    pos = LivePositioner(cfg)
+    gaps, same = [], 0
+    for k, (obs, nav, frame) in enumerate(
+        iter_epochs(str(d / "rover.obs"), [d / "rover.nav"], pace=0, drive=sim_drive(d))
+    ):
+        assert frame is not None
+        e = odo.at_frame(frame, pos.last_v_enu_mps)
+        r = nav_r_body_rpy(frame.roll_rad, frame.pitch_rad, frame.yaw_rad)
+        pos.step(obs, nav, None, e, r)
+        b = batch_rows[k]
+        same += (e.status if e is not None else "no_odometry") == b["status"]
+        if e is not None and b["status"] == "ok" and e.status == "ok":
+            db = np.array([float(b["dx_m"]), float(b["dy_m"]), float(b["dz_m"])])
+            gaps.append(float(np.linalg.norm(e.rel[:3, 3] - db)))
+    assert len(gaps) >= 250 and np.median(gaps) <= 0.02 and same >= 0.95 * len(batch_rows)

@@ -673,6 +673,46 @@ def bench_odometry(data: Path, repeat: int) -> dict[str, Any]:
     return out
 
 
+def bench_online(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 15: online with odometry and the map keeps up with a 10 Hz LiDAR and 1 Hz GNSS:
+    a simulated 30 s drive (dynamic_drive preset, 10 Hz scans) replayed through `run_live`
+    (isam2, the bus+map gate, every scan registered by the online odometry), processing
+    seconds per second of data (target <= 0.7); the same at 1 Hz scans for reference."""
+    import tempfile
+
+    from fgnss.config import load_config
+    from fgnss.live import LivePositioner, run_live
+    from fgnss.sim.run import simulate
+    from fgnss.sim.scenario import Scenario, load_scenario
+    from fgnss.sources.drive import sim_drive
+    from fgnss.sources.stream import iter_epochs
+
+    out: dict[str, Any] = {}
+    tmp = Path(tempfile.mkdtemp(prefix="fgnss-online-"))
+    duration_s = 30.0
+    for rate in (10.0, 1.0):
+        sc = load_scenario("dynamic_drive", duration_s).model_dump()
+        sc["lidar"]["rate_hz"] = rate
+        d = tmp / f"sim{rate:g}"
+        simulate(Scenario.model_validate(sc), 4, d, progress=False)
+        sets = ["graph.lidar_odometry=true", "gating.detector=bus+map", "output.report=false"]
+        pos = LivePositioner(load_config(None, sets))
+        epochs = iter_epochs(str(d / "rover.obs"), [d / "rover.nav"], pace=0, drive=sim_drive(d))
+        t0 = time.perf_counter()
+        summary = run_live(pos, epochs, tmp / f"live{rate:g}", name="isam2-ne")
+        wall = time.perf_counter() - t0
+        out[f"lidar_{rate:g}hz"] = {
+            "epochs": summary["n_epochs"],
+            "fixes": summary["n_fixes"],
+            "odometry": summary.get("odometry"),
+            "wall_s": round(wall, 1),
+            "s_per_s_of_data": round(wall / duration_s, 3),
+            "latency_ms_median": round(summary["latency_ms"]["median"], 1),
+        }
+    out["target_s_per_s"] = "<= 0.7 (10 Hz LiDAR, 1 Hz GNSS)"
+    return out
+
+
 def bench_sweep(data: Path, repeat: int) -> dict[str, Any]:
     """Issue 17: a 2-drive x 4-setting sweep (the embedded datasets, wls-ef and wls-ef-ne,
     four elevation masks) on a LocalCluster of 2 workers against the same 8 runs one after
@@ -980,6 +1020,7 @@ SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
     "sweep": bench_sweep,
     "cli": bench_cli,
     "odometry": bench_odometry,
+    "online": bench_online,
     "big_files": bench_big_files,
     "gating": bench_gating,
     "detection": bench_detection,

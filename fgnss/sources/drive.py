@@ -64,6 +64,9 @@ class Frame:
     pitch_rad: float
     yaw_rad: float
     status: str = ""
+    # iter_frames(since=True): every scan since the last frame, the paired one included, as
+    # (t_ns, loader, roll_rad, pitch_rad, yaw_rad): what online odometry registers
+    scans_since: list[tuple[int, ScanLoader, float, float, float]] = field(default_factory=list)
 
 
 ScanLoader = Callable[[], npt.NDArray[Any]]
@@ -330,8 +333,10 @@ def iter_frames(
     tolerance_s: float = 0.05,
     stats: PairingStats | None = None,
     load: bool = True,
+    since: bool = False,
 ) -> Iterator[Frame]:
-    """Merge-join epochs (sorted) with a time-ordered scan stream; O(1) scans in memory."""
+    """Merge-join epochs (sorted) with a time-ordered scan stream; O(1) scans in memory
+    (with `since`, the loaders of the scans since the last frame as well)."""
     tol = round(tolerance_s * NS_PER_S)
     st = stats if stats is not None else PairingStats()
     if attitude is not None:
@@ -341,13 +346,29 @@ def iter_frames(
     it = iter(scans)
     prev: tuple[int, ScanLoader] | None = None
     nxt = next(it, None)
+    pending: list[tuple[int, ScanLoader]] = []  # since: scans not handed out yet
+    delivered_ns = -1
     for e, t in enumerate(epoch_t_ns.tolist()):
         while nxt is not None and nxt[0] <= t:
             prev = nxt
             st.scans_seen += 1
+            if since and prev[0] > delivered_ns:
+                pending.append(prev)
             nxt = next(it, None)
         cands = [c for c in (prev, nxt) if c is not None and abs(c[0] - t) <= tol]
         best = min(cands, key=lambda c: abs(c[0] - t)) if cands else None
+        scans_since: list[tuple[int, ScanLoader, float, float, float]] = []
+        if since:
+            if best is not None and best is nxt and nxt[0] > delivered_ns:
+                pending.append(nxt)  # the paired scan just after the epoch
+            if pending:
+                ts = np.array([c[0] for c in pending], dtype=np.int64)
+                rpy = attitude.at(ts) if attitude is not None else np.full((3, len(ts)), np.nan)
+                scans_since = [
+                    (c[0], c[1], float(rpy[0][i]), float(rpy[1][i]), float(rpy[2][i]))
+                    for i, c in enumerate(pending)
+                ]
+                delivered_ns, pending = int(ts[-1]), []
         status = "" if best is not None else "no_scan"
         if np.isnan(yaw[e]):
             status = (status + ",no_attitude").lstrip(",")
@@ -375,4 +396,5 @@ def iter_frames(
             float(pitch[e]),
             float(yaw[e]),
             status,
+            scans_since,
         )

@@ -8,11 +8,13 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import Config
+from fgnss.errors import InputError
 from fgnss.gnss.epoch_solvers import EpochSolutions, ref_fixes
 from fgnss.gnss.frames import rot_rpy
 from fgnss.gnss.observables import EpochBatch
@@ -20,15 +22,18 @@ from fgnss.gnss.velocity import doppler_velocity
 from fgnss.graph.factors import RelativePose
 from fgnss.graph.guards import enu_rotation_at
 from fgnss.lidar.odometry import (
+    FIRST,
     OK,
     OdometryEpoch,
     ScanOdometry,
     ScanResult,
     body_T_lidar,
     epoch_odometry,
+    interpolate_pose,
+    pose_matrix,
     scan_xyz,
 )
-from fgnss.sources.drive import Attitude, DriveSource
+from fgnss.sources.drive import Attitude, DriveSource, Frame
 from fgnss.sources.mapstage import seed_motion
 
 FloatArray = npt.NDArray[np.float64]
@@ -45,19 +50,36 @@ class DriveOdometry:
     scans: list[ScanResult]
 
     def factors(self, cfg: Config) -> list[RelativePose | None]:
-        """The graph's relative-pose inputs: the `ok` epochs with sigmas from
-        `odometry.sigma_*` (translation: the base plus a share of the distance)."""
-        o = cfg.odometry
-        out: list[RelativePose | None] = []
-        for e in self.epochs:
-            if e is None or e.status != OK:
-                out.append(None)
-                continue
-            dist = float(np.linalg.norm(e.rel[:3, 3]))
-            out.append(
-                RelativePose(e.rel, np.radians(o.sigma_deg), o.sigma_m + o.sigma_frac * dist)
-            )
-        return out
+        """The graph's relative-pose inputs (`relative_pose` of each epoch)."""
+        return [relative_pose(e, cfg) for e in self.epochs]
+
+
+def relative_pose(e: OdometryEpoch | None, cfg: Config) -> RelativePose | None:
+    """An `ok` epoch's odometry as the graph's relative-pose input, with sigmas from
+    `odometry.sigma_*` (translation: the base plus a share of the distance)."""
+    if e is None or e.status != OK:
+        return None
+    o = cfg.odometry
+    dist = float(np.linalg.norm(e.rel[:3, 3]))
+    return RelativePose(e.rel, np.radians(o.sigma_deg), o.sigma_m + o.sigma_frac * dist)
+
+
+def disagrees_with_doppler(
+    e: OdometryEpoch,
+    v0_enu_mps: FloatArray,
+    v1_enu_mps: FloatArray,
+    r_nav_body0: FloatArray,
+    dt_s: float,
+    cfg: Config,
+) -> bool:
+    """Is the odometry's translation farther than `odometry.max_doppler_gap_*` from the
+    displacement the GNSS Doppler velocities at both epochs give (in the first one's body
+    frame)? A registration biased by the scene (moving traffic, a corridor's planes) must not
+    enter the graph as a centimetre-level measurement."""
+    o = cfg.odometry
+    d = r_nav_body0.T @ (0.5 * (v0_enu_mps + v1_enu_mps) * dt_s)
+    gap = float(np.linalg.norm(e.rel[:3, 3] - d))
+    return gap > o.max_doppler_gap_m + o.max_doppler_gap_frac * float(np.linalg.norm(d))
 
 
 def _nav_r_body(att: Attitude | None, t_ns: int) -> FloatArray:
@@ -65,9 +87,14 @@ def _nav_r_body(att: Attitude | None, t_ns: int) -> FloatArray:
     if att is None:
         return np.eye(3)
     roll, pitch, yaw = (float(a[0]) for a in att.at(np.array([t_ns])))
-    if not np.isfinite(yaw):
+    return nav_r_body_rpy(roll, pitch, yaw)
+
+
+def nav_r_body_rpy(roll_rad: float, pitch_rad: float, yaw_rad: float) -> FloatArray:
+    """Body -> nav (ENU) rotation from INS angles; identity without a yaw."""
+    if not np.isfinite(yaw_rad):
         return np.eye(3)
-    return np.asarray(rot_rpy(np.nan_to_num(roll), np.nan_to_num(pitch), yaw))
+    return np.asarray(rot_rpy(np.nan_to_num(roll_rad), np.nan_to_num(pitch_rad), yaw_rad))
 
 
 def epoch_velocities_enu(batch: EpochBatch, ref: EpochSolutions) -> FloatArray:
@@ -146,11 +173,7 @@ def _check_against_doppler(
     att: Attitude | None,
     cfg: Config,
 ) -> None:
-    """Mark `disagrees_with_doppler` (in place) the epochs whose odometry translation is
-    farther than `odometry.max_doppler_gap_*` from the displacement the GNSS Doppler velocity
-    gives: a registration biased by the scene (moving traffic, a corridor's planes) must not
-    enter the graph as a centimetre-level measurement."""
-    o = cfg.odometry
+    """Mark `disagrees_with_doppler` (in place) the epochs `disagrees_with_doppler` finds."""
     for k, e in enumerate(epochs):
         if e is None or e.status != OK or k == 0:
             continue
@@ -158,7 +181,91 @@ def _check_against_doppler(
         if v0 is None or v1 is None:
             continue
         r0 = _nav_r_body(att, int(t_ns[k - 1]))
-        d = r0.T @ (0.5 * (v0 + v1) * (t_ns[k] - t_ns[k - 1]) * 1e-9)
-        gap = float(np.linalg.norm(e.rel[:3, 3] - d))
-        if gap > o.max_doppler_gap_m + o.max_doppler_gap_frac * float(np.linalg.norm(d)):
+        if disagrees_with_doppler(e, v0, v1, r0, (t_ns[k] - t_ns[k - 1]) * 1e-9, cfg):
             e.status = DOPPLER_GAP
+
+
+MAX_EXTRAPOLATION_S = 0.2  # online: an epoch this far past the last scan reads it ahead
+
+
+class OnlineOdometry:
+    """Causal LiDAR odometry for `fgnss live`: each scan registered as it arrives, seeded with
+    the last epoch's Doppler velocity and the INS attitude (the batch run interpolates the
+    velocity between epochs), read at each GNSS epoch; an epoch up to MAX_EXTRAPOLATION_S
+    after the last scan is read on the last scan-to-scan motion continued."""
+
+    def __init__(self, cfg: Config) -> None:
+        ex = cfg.extrinsics
+        self.cfg = cfg
+        self.btl = body_T_lidar(ex.lidar_xyz_m, ex.lidar_rpy_deg)
+        self.odo = ScanOdometry(cfg.odometry)
+        self.scans: list[ScanResult] = []  # since the scan before the last epoch
+        self.prev_scan: tuple[int, FloatArray] | None = None  # time, nav <- body
+        self.prev_epoch: tuple[int, FloatArray] | None = None  # time, odom <- body
+
+    def add_scan(
+        self, t_ns: int, points: npt.NDArray[Any], r_nav_body: FloatArray, v_enu: FloatArray | None
+    ) -> ScanResult:
+        """Register one scan (`v_enu`: the last epoch's Doppler velocity, m/s, or None)."""
+        seed = None
+        if self.prev_scan is not None and v_enu is not None:
+            dt = (t_ns - self.prev_scan[0]) * 1e-9
+            seed = seed_motion(self.prev_scan[1], r_nav_body, v_enu, dt, self.btl)
+        xyz, times = scan_xyz(points, self.cfg.odometry, self.cfg.lidar)
+        res = self.odo.step(xyz, t_ns, times, seed)
+        self.scans.append(res)
+        self.prev_scan = (t_ns, r_nav_body)
+        return res
+
+    def at_frame(self, frame: Frame, v_enu: FloatArray | None) -> OdometryEpoch | None:
+        """Register the frame's scans since the last one (`Frame.scans_since`; the paired
+        scan is not decoded twice, a scan that does not decode is skipped), then the motion
+        since the last epoch (`at_epoch`)."""
+        for t_ns, load, roll, pitch, yaw in frame.scans_since:
+            try:
+                points = (
+                    frame.scan if t_ns == frame.scan_t_ns and frame.scan is not None else load()
+                )
+            except InputError as err:  # one bad scan never aborts a drive
+                log.debug("odometry: scan at %d not decoded: %s", t_ns, err)
+                continue
+            self.add_scan(t_ns, points, nav_r_body_rpy(roll, pitch, yaw), v_enu)
+        return self.at_epoch(frame.t_ns)
+
+    def _pose_at(self, t_ns: int) -> FloatArray | None:
+        """odom <- body at a time: on the chain, or a little past its end."""
+        t = np.array([s.t_ns for s in self.scans], dtype=np.int64)
+        lidar_t_body = np.linalg.inv(self.btl)
+        pose = interpolate_pose(t, np.array([s.pose for s in self.scans]), t_ns)
+        if pose is None and len(t) >= 2 and 0 < (t_ns - t[-1]) * 1e-9 <= MAX_EXTRAPOLATION_S:
+            last = self.scans[-1]
+            pose = last.pose @ _scaled(last.rel, (t_ns - t[-1]) / (t[-1] - t[-2]))
+        return None if pose is None else pose @ lidar_t_body
+
+    def at_epoch(self, t_ns: int) -> OdometryEpoch | None:
+        """The body motion since the last epoch (None at the first, across a gap longer than
+        `odometry.max_chain_s`, or without scans around both epochs)."""
+        cur = self._pose_at(t_ns) if self.scans else None
+        out = None
+        if cur is not None and self.prev_epoch is not None:
+            t0, prev = self.prev_epoch
+            if (t_ns - t0) * 1e-9 <= self.cfg.odometry.max_chain_s:
+                used = [s for s in self.scans if s.t_ns > t0]
+                bad = [s.status for s in used if s.status not in (OK, FIRST)]
+                fit = [s.fitness for s in used if np.isfinite(s.fitness)]
+                worst = bad[0] if bad else OK
+                low = float(min(fit)) if fit else float("nan")
+                out = OdometryEpoch(np.linalg.inv(prev) @ cur, worst, low, len(used))
+        self.prev_epoch = None if cur is None else (t_ns, cur)
+        keep = [i for i, s in enumerate(self.scans) if s.t_ns <= t_ns]
+        self.scans = self.scans[keep[-1] :] if keep else self.scans  # the chain from t_ns on
+        return out
+
+
+def _scaled(rel: FloatArray, a: float) -> FloatArray:
+    """The motion `rel` (4x4) continued for the fraction `a` of its duration (translation
+    and rotation angle scaled)."""
+    from scipy.spatial.transform import Rotation
+
+    rv = Rotation.from_matrix(rel[:3, :3]).as_rotvec() * a
+    return pose_matrix(Rotation.from_rotvec(rv).as_matrix(), rel[:3, 3] * a)

@@ -123,7 +123,9 @@ def iter_epochs(
         log.warning(w)
     frames = None
     if drive is not None:
-        frames = iter_frames(obs_all.epoch_time_ns, drive.scans(), drive.attitude(), tolerance_s)
+        frames = iter_frames(  # with every scan since the last epoch, for online odometry
+            obs_all.epoch_time_ns, drive.scans(), drive.attitude(), tolerance_s, since=True
+        )
     for e in range(obs_all.n_epochs):
         fr = None if frames is None else next(frames)
         if obs_all.epoch_status[e]:
