@@ -392,3 +392,20 @@ def test_one_stop_detector_causal_and_backfilled() -> None:
         if det.update(k, t[k], speed[k]) and det.run_start is not None:
             batch[det.run_start : k + 1] = True
     assert np.flatnonzero(batch).tolist() == [2, 3, 4, 5, 6, 11, 12, 13, 14, 15]
+
+
+def test_a_bridged_epoch_reports_the_pseudoranges_it_holds(dataset) -> None:  # type: ignore[no-untyped-def]
+    """An epoch with fewer satellites than unknowns is bridged by the motion model, and its
+    pseudoranges are still in the graph: satellites.csv and n_sats say so (they said 0)."""
+    cfg, b = _geonet(dataset)
+    e = 80
+    keep = np.flatnonzero(b.valid[e])[:3]
+    b.valid[e] = False
+    b.valid[e, keep] = True
+    sol = solve_batch(b, cfg, ["fgo"])["fgo"].sol
+    assert sol.status[e] == "bridged"
+    used = np.flatnonzero(sol.used[e])
+    assert sol.n_sats[e] == len(used) >= 2 and set(used) <= set(keep)
+    assert np.all(np.isfinite(sol.residual_m[e, used])) and np.all(
+        abs(sol.residual_m[e, used]) < 50
+    )

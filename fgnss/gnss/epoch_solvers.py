@@ -302,16 +302,19 @@ def finalize(
             cov
             * variance_factor(ev.residual_m, ev.var_m2, used, batch.clock_col, n_clk)[:, None, None]
         )
+    # a graph epoch the motion model bridges still holds its (too few) pseudoranges: they
+    # are reported used, with their residuals
     keep = good | (status == "bridged")
     x_out = np.where(keep[:, None], x, np.nan)
+    used_out = ev.used & keep[:, None]
     return EpochSolutions(
         x_ecef_m=x_out[:, :3],
         clock_m=x_out[:, 3:],
         status=status,
-        n_sats=used.sum(axis=1),
+        n_sats=used_out.sum(axis=1),
         n_iter=n_iter,
-        used=used,
-        residual_m=np.where(good[:, None] & batch.valid, ev.residual_m, np.nan),
+        used=used_out,
+        residual_m=np.where(keep[:, None] & batch.valid, ev.residual_m, np.nan),
         var_m2=ev.var_m2,
         az_deg=np.where(batch.valid, ev.az_deg, np.nan),
         el_deg=np.where(batch.valid, ev.el_deg, np.nan),
