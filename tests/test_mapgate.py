@@ -67,6 +67,48 @@ def _bus(x: float, y: float) -> Obstacle:
     )  # fmt: skip
 
 
+def test_a_facade_top_cut_in_every_other_column_is_raised_whole() -> None:
+    """Along a facade at 1 Hz the top beam's returns land in every second or third column and
+    the next beam down tops the others: the top still counts as cut along the facade (it
+    was raised only in runs narrower than a pole); a low roof seen with sky above it is
+    not raised, nor a lower ledge beside a cut top."""
+    p, _ = _wall(10.0, 3.0, y_half_m=5.0)
+    col = np.floor(p[:, 1] / 0.5).astype(int)
+    top = p[:, 2] >= p[:, 2].max() - 1e-6
+    keep = ~top | (col % 3 == 0)  # two columns in three: the top row missing...
+    p, cut = p[keep], top[keep]  # ...their highest point is the row below, not cut
+    sky = skyline(p, cut, extension_m=20.0)
+    east = np.arange(int(80 / 0.5), int(100 / 0.5))  # az 80-100: the wall's middle
+    assert np.all(sky.raised_deg[east] > 60.0)
+    roof, _ = _wall(10.0, 3.0, y_half_m=5.0)
+    low = skyline(roof, np.zeros(len(roof), bool), extension_m=20.0)
+    assert np.all(low.raised_deg[east] == low.el_deg[east])
+    # a cut top 2 m above its neighbours does not lend its cut to them
+    hi, hi_cut = _wall(10.0, 5.0, y_half_m=0.4)
+    lo, _ = _wall(10.0, 3.0, y_half_m=5.0)
+    side = np.abs(lo[:, 1]) > 1.5
+    mixed = skyline(np.vstack([hi, lo[side]]), np.r_[hi_cut, np.zeros(side.sum(), bool)],
+                    extension_m=20.0)  # fmt: skip
+    far = np.arange(int(105 / 0.5), int(112 / 0.5))  # az ~105-112: the low part only
+    assert np.all(mixed.raised_deg[far] == mixed.el_deg[far])
+
+
+def test_the_line_of_sight_level_comes_from_clear_sky_first() -> None:
+    """In a canyon most satellites the map does not block sit in the unknown band above
+    unseen facade tops, most of them NLOS and weak: the level comes from the satellites
+    above even the raised skyline, so a band satellite 6 dB under line of sight is NLOS
+    (with the band's upper quartile as the level it would have passed)."""
+    p, cut = _wall(10.0, 3.0)
+    sky = skyline(p, cut, extension_m=20.0)
+    az = np.array([90.0] * 5 + [270.0, 270.0])
+    el = np.array([40.0, 42.0, 44.0, 46.0, 48.0, 60.0, 70.0])
+    los_level = 40.0 + 12.0 * np.sin(np.radians(el))
+    cn0 = los_level + np.array([-6.0, -9.0, -10.0, -11.0, -12.0, 0.0, 0.0])
+    lab, why = skyline_criterion(az, el, cn0, sky, 0.2, 0.3, 1.0, 12.0, 5.0)
+    assert list(lab[:5]) == ["nlos_building"] * 5 and set(why[:5]) == {"map_facade"}
+    assert list(lab[5:]) == ["los", "los"]
+
+
 def test_facade_above_rejects_a_facade_foot_not_a_bus() -> None:
     # the map (LiDAR frame): a facade at y = 9 m from z = -1.9 to 20 m along x in [-30, 30]
     xs, zs = np.meshgrid(np.arange(-30, 30, 0.2), np.arange(-1.9, 20.0, 0.2))

@@ -900,6 +900,7 @@ def bench_mapgate(data: Path, repeat: int) -> dict[str, Any]:
     from fgnss.gating.skyline import skyline, skyline_criterion
     from fgnss.gnss.observables import prepare_epochs
     from fgnss.inputs import read_inputs
+    from fgnss.methods import fixes
     from fgnss.outputs import truth_at_epochs
     from fgnss.pipeline import run_solve, solve_batch
     from fgnss.sources.drive import simulated
@@ -911,11 +912,14 @@ def bench_mapgate(data: Path, repeat: int) -> dict[str, Any]:
         drive = simulated(d, name)
         sets = list(DATASETS[name].solve_sets)
         row: dict[str, Any] = {}
+        fgo_ne_fix: Any = None
         for det in ("bus-ray", "bus+map"):
             cfg = load_config(None, [*sets, f"gating.detector={det}"])
             o = tmp / f"{name}-{det}"
             t0 = time.perf_counter()
             res = run_solve(drive, cfg, ["wls-ef-ne", "fgo", "fgo-ne"], o, force=True)
+            fgo_ne = res.methods["fgo-ne"].sol
+            fgo_ne_fix = (fgo_ne.x_ecef_m, fixes(fgo_ne))
             s = gating_scores(o / "satellites.csv", d / "labels.csv", 15.0)
             frames = list(csv.DictReader((o / "frames.csv").open()))
             row[det] = {
@@ -934,6 +938,7 @@ def bench_mapgate(data: Path, repeat: int) -> dict[str, Any]:
                 "facade_rejected": sum(int(f["facade_rejected"] or 0) for f in frames),
                 "false_bus_scan_rate": false_bus_scans(o, d / "objects.csv")["rate"],
                 "mae_m": {m: round(v["mae_3d_m"], 2) for m, v in res.metrics.items()},
+                "availability": {m: round(v["availability"], 2) for m, v in res.metrics.items()},
             }
         cfg = load_config(None, sets)
         obs, nav, _ = read_inputs(drive.obs, drive.navs)
@@ -941,10 +946,20 @@ def bench_mapgate(data: Path, repeat: int) -> dict[str, Any]:
         sol = solve_batch(batch, cfg, ["fgo"])["fgo"].sol
         llh = truth_at_epochs(drive.truth, batch, cfg)
         assert llh is not None
+        # scored as the metrics score: the fixes (a bridged epoch is not one), with truth
         err = np.linalg.norm(enu_errors(sol.x_ecef_m, llh), axis=1)
-        row["fgo_los_only_mae_m"] = round(float(np.nanmean(err)), 2)
+        los_fix = fixes(sol) & np.isfinite(err)
+        row["fgo_los_only_mae_m"] = round(float(np.mean(err[los_fix])), 2)
+        row["fgo_los_only_availability"] = round(float(los_fix.mean()), 2)
         ratio = row["bus+map"]["mae_m"]["fgo-ne"] / row["fgo_los_only_mae_m"]
         row["fgo-ne_bus+map_vs_los_only"] = round(ratio, 2)
+        x_ne, fix_ne = fgo_ne_fix  # on the epochs both fix
+        err_ne = np.linalg.norm(enu_errors(x_ne, llh), axis=1)
+        both = los_fix & fix_ne & np.isfinite(err_ne)
+        row["common_epochs"] = int(both.sum())
+        row["common_fgo-ne_bus+map_vs_los_only"] = round(
+            float(np.mean(err_ne[both]) / np.mean(err[both])), 2
+        )
         out[name] = row
     # Kumar et al.'s system (`--config kumar`) at the static point, with their Table 3-4
     # measure: the fixes' mean square horizontal distance from their centroid (m^2)

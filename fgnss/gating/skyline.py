@@ -88,6 +88,36 @@ def _wide_runs(
     return np.roll(keep, start)
 
 
+CUT_REACH_CELLS = 2  # a column's top counts as cut when a cut top this many cells away ...
+CUT_DZ_M = 1.0  # ... lies within this height of it
+
+
+def _cut_along(ij: npt.NDArray[np.int64], top_m: FloatArray, cut: BoolArray) -> BoolArray:
+    """Column tops cut by the top beam, including those next to a cut top at about their
+    height: along a facade the top beam's returns fall into every second or third column
+    (1 Hz scans, beams 1.33 deg apart), the columns between them get their highest point from
+    the next beam down, and a facade whose top was never seen would break into runs too
+    short to be raised."""
+    out = cut.copy()
+    if not cut.any() or cut.all():
+        return out
+    cut_key = (ij[cut, 0] << 32) + (ij[cut, 1] & 0xFFFFFFFF)
+    order = np.argsort(cut_key)
+    keys, z_cut = cut_key[order], top_m[cut][order]
+    todo = np.flatnonzero(~cut)
+    r = CUT_REACH_CELLS
+    for di in range(-r, r + 1):
+        for dj in range(-r, r + 1):
+            if not todo.size:
+                return out
+            q = ((ij[todo, 0] + di) << 32) + ((ij[todo, 1] + dj) & 0xFFFFFFFF)
+            j = np.minimum(np.searchsorted(keys, q), keys.size - 1)
+            hit = (keys[j] == q) & (np.abs(z_cut[j] - top_m[todo]) <= CUT_DZ_M)
+            out[todo[hit]] = True
+            todo = todo[~hit]
+    return out
+
+
 def skyline(
     points_enu: FloatArray,
     cut: BoolArray,
@@ -110,7 +140,7 @@ def skyline(
     order = np.lexsort((p[:, 2], key))
     ks = key[order]
     top = order[np.flatnonzero(np.r_[ks[1:] != ks[:-1], True])]  # each column's highest point
-    tp, tc = p[top], c[top]
+    tp, tc = p[top], _cut_along(ij[top], p[top, 2], c[top])
     d = np.hypot(tp[:, 0], tp[:, 1])
     az = np.degrees(np.arctan2(tp[:, 0], tp[:, 1])) % 360.0
     el_seen = np.degrees(np.arctan2(tp[:, 2], d))
@@ -151,17 +181,23 @@ MIN_LEVEL_SATS = 3  # fewer candidates: no level (the unknown band stays uncerta
 
 
 def los_cn0_offset(
-    cn0_dbhz: FloatArray, el_deg: FloatArray, candidates: BoolArray, slope_db: float
+    cn0_dbhz: FloatArray,
+    el_deg: FloatArray,
+    candidates: BoolArray,
+    slope_db: float,
+    quantile: float = LOS_QUANTILE,
+    min_sats: int = MIN_LEVEL_SATS,
 ) -> float:
-    """The epoch's line-of-sight C/N0 level (dB-Hz at the horizon): the `LOS_QUANTILE`
-    percentile of C/N0 - slope x sin(el) over the satellites the map does not block (open
-    sky and the unknown band), NaN with fewer than `MIN_LEVEL_SATS`. An upper quantile: the
-    NLOS among them are the weak ones, and line of sight is the strongest a signal gets."""
+    """The epoch's line-of-sight C/N0 level (dB-Hz at the horizon): the `quantile`
+    percentile of C/N0 - slope x sin(el) over the `candidates`, NaN with fewer than
+    `min_sats`. Over every satellite the map does not block (open sky and the unknown band)
+    an upper quantile: the NLOS among them are the weak ones, and line of sight is the
+    strongest a signal gets; over clear sky alone (all line of sight) the median."""
     ok = candidates & np.isfinite(cn0_dbhz)
-    if ok.sum() < MIN_LEVEL_SATS:
+    if ok.sum() < min_sats:
         return float("nan")
     rel = cn0_dbhz[ok] - slope_db * np.sin(np.radians(el_deg[ok]))
-    return float(np.percentile(rel, LOS_QUANTILE))
+    return float(np.percentile(rel, quantile))
 
 
 def skyline_criterion(
@@ -182,8 +218,9 @@ def skyline_criterion(
     - below the seen skyline: `nlos_building` (`map_ray`); at it: `uncertain` (`map_margin`);
     - between the seen top and the raised one (a facade whose top the scanner never saw):
       the height is unknown, so C/N0 decides: `nlos_building` (`map_facade`) when it is more
-      than `cn0_drop_db` below the epoch's line-of-sight level (`los_cn0_offset` over the
-      satellites the map does not block, + `cn0_slope_db` x sin(el)), else `los`
+      than `cn0_drop_db` below the epoch's line-of-sight level (`los_cn0_offset`: the median
+      over the satellites above even the raised skyline when there are two, else the upper
+      quartile over all the map does not block; + `cn0_slope_db` x sin(el)), else `los`
       (`facade_cn0_los`); `uncertain` (`map_facade`) when too few satellites give a level;
     - above: `los`."""
     n_sat = az_deg.shape[0]
@@ -202,7 +239,14 @@ def skyline_criterion(
     nlos = el_deg < lo - m
     unc = ~nlos & (el_deg <= hi + m) & (hi > EMPTY_DEG)
     band = ~nlos & ~unc & (el_deg <= raised + m) & (raised > hi)
-    level = los_cn0_offset(cn0_dbhz, el_deg, ~nlos & ~unc, cn0_slope_db)
+    # the line-of-sight level from the satellites above even the raised skyline (clear sky:
+    # line of sight), else from every satellite the map does not block
+    clear = ~nlos & ~unc & ~band & np.isfinite(cn0_dbhz)
+    level = (
+        los_cn0_offset(cn0_dbhz, el_deg, clear, cn0_slope_db, quantile=50.0, min_sats=2)
+        if clear.sum() >= 2
+        else los_cn0_offset(cn0_dbhz, el_deg, ~nlos & ~unc, cn0_slope_db)
+    )
     label[nlos] = BUILDING
     reason[nlos] = "map_ray"
     label[unc] = "uncertain"
