@@ -191,7 +191,7 @@ class GatingConfig(_Model):
 class GraphConfig(_Model):
     """The factor-graph engine: kernels, motion and clock models, online modes."""
 
-    robust_kernel: Literal["huber", "cauchy", "dcs", "gm", "tukey", "none"] = "huber"
+    robust_kernel: Literal["huber", "cauchy", "dcs", "gm", "tukey", "none"] = "cauchy"
     robust_all: bool = True  # drive graphs: the kernel on every pseudorange, not only gated ones
     accel_psd_m2ps3: Pos = 1.0  # constant-velocity model: white-acceleration PSD
     clock_rw_m: Pos = 1.0  # receiver clock random walk (m / sqrt(s))

@@ -42,7 +42,7 @@ gating:
   huber_k: 1.345             # robust, epoch solvers: Huber threshold on normalised residuals
   irls_iterations: 3         # robust, epoch solvers: re-weighting passes
 graph:
-  robust_kernel: huber       # huber | cauchy | dcs | gm | tukey | none
+  robust_kernel: cauchy      # cauchy | huber | dcs | gm | tukey | none (docs/graph.md)
   robust_all: true           # drive graphs: kernel on every pseudorange (else only gated ones)
   accel_psd_m2ps3: 1.0       # constant velocity, white-noise acceleration PSD
   clock_rw_m: 1.0            # receiver clock random walk (m/sqrt(s))

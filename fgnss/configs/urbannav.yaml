@@ -11,7 +11,7 @@ gating:
 lidar:
   ego_box_m: [-2.5, 2.5, -1.2, 1.2]  # the data-collection car around the roof LiDAR
 graph:
-  robust_kernel: huber
+  robust_kernel: cauchy      # tst2019 fgo: 3D MAE 9.87 m, RMS H 5.22 m (huber 13.12 / 8.78)
   motion: dynamic            # a drive: no drive-level static assumption (stops are detected)
 extrinsics:
   # UrbanNav-HK extrinsic.yaml (HK-Medium-Urban-1 / TST-20210517): body = the Xsens IMU;
