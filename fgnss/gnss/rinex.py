@@ -118,18 +118,21 @@ class _ObsBuilder:
         self.epoch_flag: list[int] = []
         self.epoch_line: list[int] = []
         self.epoch_status: list[str] = []
-        # flat typed arrays, not lists of Python objects: a 200 MB file
+        # flat typed arrays (8 bytes a value), not lists of Python floats: a 200 MB file
         self.sat_epoch = array("i")
         self.sat_sys: list[str] = []
         self.sat_prn = array("h")
         self.sat_line = array("i")
         # loss-of-lock indicators of the phase columns (RINEX: the digit after each value)
         self.phase_cols = np.array([t.startswith("L") for t in self.types])
+        self.values = array("d")  # NaN rows, filled by `flush`
+        self.lli = array("b")
+        self._nan_row = array("d", [float("nan")] * self.n_types)
+        self._zero_row = array("b", [0] * self.n_types)
         self.fields_per_line = 5 if hdr.version < 3 else 1_000  # RINEX 2: 5 a line
         # per system: the rows and field text not parsed yet
         self.pending: dict[str, tuple[array[int], list[str]]] = {}
         self.n_pending = 0
-        self.blocks: list[tuple[npt.NDArray[np.int64], list[int], np.ndarray, np.ndarray]] = []
         self.bad_epochs: dict[int, str] = {}
         self.warnings: list[str] = []
 
@@ -150,6 +153,8 @@ class _ObsBuilder:
         p[0].append(len(self.sat_epoch))
         p[1].append(text)
         self.n_pending += 1
+        self.values.extend(self._nan_row)
+        self.lli.extend(self._zero_row)
         self.sat_epoch.append(ep)
         self.sat_sys.append(sys)
         self.sat_prn.append(prn)
@@ -163,6 +168,8 @@ class _ObsBuilder:
             self.sat_prn.pop()
             self.sat_line.pop()
         n = len(self.sat_epoch)
+        del self.values[n * self.n_types :]
+        del self.lli[n * self.n_types :]
         for rows, texts in self.pending.values():
             while rows and rows[-1] >= n:
                 rows.pop()
@@ -177,7 +184,12 @@ class _ObsBuilder:
             cols = self.col_of.get(sys, self.col_of.get("G", []))
             values, lli, bad = parse_fields(texts, len(cols))
             r = np.frombuffer(rows, dtype=np.int32).astype(np.int64)
-            self.blocks.append((r, cols, values, lli))
+            # views into the flat arrays, released before they grow again
+            v_all = np.frombuffer(self.values, dtype=np.float64).reshape(-1, self.n_types)
+            v_all[r[:, None], cols] = values
+            f_all = np.frombuffer(self.lli, dtype=np.int8).reshape(-1, self.n_types)
+            f_all[r[:, None], cols] = lli
+            del v_all, f_all
             for i, k, text in bad:
                 ep = self.sat_epoch[r[i]]
                 if ep in self.bad_epochs:
@@ -196,17 +208,19 @@ class _ObsBuilder:
         self.flush()
         path = self.path
         n = len(self.sat_epoch)
-        values = np.full((n, self.n_types), np.nan)
-        lli = np.zeros((n, self.n_types), dtype=np.int8)
-        for rows, cols, v, flags in self.blocks:
-            values[rows[:, None], cols] = v
-            lli[rows[:, None], cols] = flags
+        if n:
+            values = np.frombuffer(self.values, dtype=np.float64).reshape(n, self.n_types)
+            lli = np.frombuffer(self.lli, dtype=np.int8).reshape(n, self.n_types).copy()
+        else:
+            values = np.zeros((0, self.n_types))
+            lli = np.zeros((0, self.n_types), dtype=np.int8)
         lli[:, ~self.phase_cols] = 0
         sat_epoch = np.array(self.sat_epoch, dtype=np.int32)
-        keep = np.ones(n, dtype=bool)
+        keep: slice | npt.NDArray[np.bool_] = slice(None)  # no copy unless an epoch is dropped
+        if self.bad_epochs:
+            keep = ~np.isin(sat_epoch, np.fromiter(self.bad_epochs, dtype=np.int64))
         for ep, why in self.bad_epochs.items():
             line = self.epoch_line[ep]
-            keep &= sat_epoch != ep
             self.epoch_status[ep] = f"corrupt_record: {path.name}:{line}"
             self.warnings.append(f"{path}:{line}: {why}; epoch skipped")
         return ObsData(
