@@ -335,6 +335,28 @@ def test_drive_pairing_nearest_within_tolerance_and_offset() -> None:
     assert abs(frames[2].yaw_rad) < 1e-9  # halfway from 350 to 10 deg, through north
 
 
+def test_frames_hand_out_every_scan_since_the_last_once_and_bounded() -> None:
+    """`since_s`: each frame carries the scans since the last frame (10 Hz here), each
+    once, the paired one (just after the epoch) included and not handed out again; across
+    a 60 s gap in the epochs only the last `since_s` of scans are kept."""
+    epochs = np.array([10.0, 11.0, 12.0, 72.0], dtype=np.float64)
+    scan_t = np.round(np.arange(9.0, 72.5, 0.1) + 0.02, 3)
+
+    def scans():  # type: ignore[no-untyped-def]
+        for s in scan_t:
+            yield round(s * NS_PER_S), (lambda s=s: np.array([s]))
+
+    t_ns = np.round(epochs * NS_PER_S).astype(np.int64)
+    frames = list(iter_frames(t_ns, scans(), None, 0.05, since_s=5.0))
+    got = [[round(t * 1e-9, 3) for t, *_ in f.scans_since] for f in frames]
+    assert got[0][-1] == 10.02 and got[1] == [round(10.12 + 0.1 * i, 2) for i in range(10)]
+    assert frames[1].scan_t_ns == round(11.02 * NS_PER_S)  # paired: the last handed out
+    flat = [t for g in got for t in g]
+    assert len(flat) == len(set(flat))  # never twice
+    assert 50 <= len(got[3]) <= 51 and min(got[3]) >= 72.0 - 5.0  # the gap: 5 s kept
+    assert all(np.isnan(f.scans_since[0][4]) for f in frames)  # no attitude: NaN yaw
+
+
 def test_truth_from_bag_navsatfix_and_inspvax(tmp_path: Path) -> None:
     from fgnss.sources.drive import truth_from_bag
 

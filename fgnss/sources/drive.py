@@ -7,6 +7,7 @@ decoded only when it is paired, so an hour-long bag never sits in memory.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import partial
@@ -64,8 +65,9 @@ class Frame:
     pitch_rad: float
     yaw_rad: float
     status: str = ""
-    # iter_frames(since=True): every scan since the last frame, the paired one included, as
-    # (t_ns, loader, roll_rad, pitch_rad, yaw_rad): what online odometry registers
+    # iter_frames(since_s=...): the scans since the last frame (at most since_s before this
+    # one), the paired one included, as (t_ns, loader, roll_rad, pitch_rad, yaw_rad): what
+    # online odometry registers
     scans_since: list[tuple[int, ScanLoader, float, float, float]] = field(default_factory=list)
 
 
@@ -333,10 +335,11 @@ def iter_frames(
     tolerance_s: float = 0.05,
     stats: PairingStats | None = None,
     load: bool = True,
-    since: bool = False,
+    since_s: float = 0.0,
 ) -> Iterator[Frame]:
     """Merge-join epochs (sorted) with a time-ordered scan stream; O(1) scans in memory
-    (with `since`, the loaders of the scans since the last frame as well)."""
+    (with `since_s` > 0 also the loaders of the scans since the last frame, those at most
+    `since_s` before the epoch: a gap in the GNSS epochs does not pile up scans)."""
     tol = round(tolerance_s * NS_PER_S)
     st = stats if stats is not None else PairingStats()
     if attitude is not None:
@@ -346,7 +349,9 @@ def iter_frames(
     it = iter(scans)
     prev: tuple[int, ScanLoader] | None = None
     nxt = next(it, None)
-    pending: list[tuple[int, ScanLoader]] = []  # since: scans not handed out yet
+    since = since_s > 0
+    window_ns = round(since_s * NS_PER_S)
+    pending: deque[tuple[int, ScanLoader]] = deque()  # since: scans not handed out yet
     delivered_ns = -1
     for e, t in enumerate(epoch_t_ns.tolist()):
         while nxt is not None and nxt[0] <= t:
@@ -354,6 +359,8 @@ def iter_frames(
             st.scans_seen += 1
             if since and prev[0] > delivered_ns:
                 pending.append(prev)
+                while pending and pending[0][0] < t - window_ns:
+                    pending.popleft()
             nxt = next(it, None)
         cands = [c for c in (prev, nxt) if c is not None and abs(c[0] - t) <= tol]
         best = min(cands, key=lambda c: abs(c[0] - t)) if cands else None
@@ -368,7 +375,8 @@ def iter_frames(
                     (c[0], c[1], float(rpy[0][i]), float(rpy[1][i]), float(rpy[2][i]))
                     for i, c in enumerate(pending)
                 ]
-                delivered_ns, pending = int(ts[-1]), []
+                delivered_ns = int(ts[-1])
+                pending.clear()
         status = "" if best is not None else "no_scan"
         if np.isnan(yaw[e]):
             status = (status + ",no_attitude").lstrip(",")

@@ -39,6 +39,9 @@ class _NavMerge:
         return self._cache[1]
 
 
+SCANS_SINCE_S = 5.0  # live replays hand the odometry the scans this far before an epoch
+
+
 def parse_tcp(source: str) -> tuple[str, int] | None:
     """(host, port) of a `tcp://host:port` source, None for a file path."""
     if not source.startswith("tcp://"):
@@ -123,9 +126,10 @@ def iter_epochs(
         log.warning(w)
     frames = None
     if drive is not None:
-        frames = iter_frames(  # with every scan since the last epoch, for online odometry
-            obs_all.epoch_time_ns, drive.scans(), drive.attitude(), tolerance_s, since=True
-        )
+        frames = iter_frames(  # with the scans since the last epoch, for online odometry
+            obs_all.epoch_time_ns, drive.scans(), drive.attitude(), tolerance_s,
+            since_s=SCANS_SINCE_S,
+        )  # fmt: skip
     for e in range(obs_all.n_epochs):
         fr = None if frames is None else next(frames)
         if obs_all.epoch_status[e]:
