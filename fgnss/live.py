@@ -198,11 +198,15 @@ class LivePositioner:
         from fgnss.sources.odometry import DOPPLER_GAP, disagrees_with_doppler, relative_pose
 
         v_cur = self.last_v_enu_mps
-        known = v_prev is not None and v_cur is not None and r_prev is not None and dt_s > 0
-        if e.status == OK and known:
-            assert v_prev is not None and v_cur is not None and r_prev is not None
-            if disagrees_with_doppler(e, v_prev, v_cur, r_prev, dt_s, self.cfg):
-                e.status = DOPPLER_GAP
+        if (
+            e.status == OK
+            and dt_s > 0
+            and v_prev is not None
+            and v_cur is not None
+            and r_prev is not None
+            and disagrees_with_doppler(e, v_prev, v_cur, r_prev, dt_s, self.cfg)
+        ):
+            e.status = DOPPLER_GAP
         self.odometry_counts[e.status] += 1
         return relative_pose(e, self.cfg)
 

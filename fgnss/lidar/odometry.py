@@ -249,12 +249,29 @@ def interpolate_pose(t_ns: npt.NDArray[np.int64], poses: FloatArray, t: int) -> 
         return np.asarray(poses[j]).copy()
     a = (t - t_ns[j]) / (t_ns[j + 1] - t_ns[j])
     p0, p1 = poses[j], poses[j + 1]
-    d = np.linalg.inv(p0) @ p1
+    return np.asarray(p0 @ scaled_motion(np.linalg.inv(p0) @ p1, a))
+
+
+def scaled_motion(rel: FloatArray, a: float) -> FloatArray:
+    """The motion `rel` (4x4) for the fraction `a` of its duration (translation and
+    rotation angle scaled; a > 1 continues it)."""
     from scipy.spatial.transform import Rotation
 
-    rv = Rotation.from_matrix(d[:3, :3]).as_rotvec() * a
-    step = pose_matrix(Rotation.from_rotvec(rv).as_matrix(), d[:3, 3] * a)
-    return np.asarray(p0 @ step)
+    rv = Rotation.from_matrix(rel[:3, :3]).as_rotvec() * a
+    return pose_matrix(Rotation.from_rotvec(rv).as_matrix(), rel[:3, 3] * a)
+
+
+def motion_between(prev: FloatArray, cur: FloatArray, scans: list[ScanResult]) -> OdometryEpoch:
+    """The body motion between two epochs' poses (odom <- body) and the quality of the
+    `scans` whose registrations it rests on: the worst status, the lowest fitness."""
+    bad = [s.status for s in scans if s.status not in (OK, FIRST)]
+    fit = [s.fitness for s in scans if np.isfinite(s.fitness)]
+    return OdometryEpoch(
+        np.linalg.inv(prev) @ cur,
+        bad[0] if bad else OK,
+        float(min(fit)) if fit else float("nan"),
+        len(scans),
+    )
 
 
 def epoch_odometry(
@@ -282,14 +299,6 @@ def epoch_odometry(
                 # the one at or before t0, up to the first at or after t
                 lo = int(np.searchsorted(t_scan, t0, side="right"))
                 hi = int(np.searchsorted(t_scan, t, side="left"))
-                idx = np.arange(lo, min(hi, len(scans) - 1) + 1)
-                bad = [scans[i].status for i in idx if scans[i].status not in (OK, FIRST)]
-                fit = [scans[i].fitness for i in idx if np.isfinite(scans[i].fitness)]
-                out[k] = OdometryEpoch(
-                    np.linalg.inv(prev) @ cur,
-                    bad[0] if bad else OK,
-                    float(min(fit)) if fit else float("nan"),
-                    len(idx),
-                )
+                out[k] = motion_between(prev, cur, scans[lo : min(hi, len(scans) - 1) + 1])
         prev = cur
     return out

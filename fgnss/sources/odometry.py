@@ -22,7 +22,6 @@ from fgnss.gnss.velocity import doppler_velocity
 from fgnss.graph.factors import RelativePose
 from fgnss.graph.guards import enu_rotation_at
 from fgnss.lidar.odometry import (
-    FIRST,
     OK,
     OdometryEpoch,
     ScanOdometry,
@@ -30,7 +29,8 @@ from fgnss.lidar.odometry import (
     body_T_lidar,
     epoch_odometry,
     interpolate_pose,
-    pose_matrix,
+    motion_between,
+    scaled_motion,
     scan_xyz,
 )
 from fgnss.sources.drive import Attitude, DriveSource, Frame
@@ -198,6 +198,7 @@ class OnlineOdometry:
         ex = cfg.extrinsics
         self.cfg = cfg
         self.btl = body_T_lidar(ex.lidar_xyz_m, ex.lidar_rpy_deg)
+        self.lidar_t_body = np.linalg.inv(self.btl)
         self.odo = ScanOdometry(cfg.odometry)
         self.scans: list[ScanResult] = []  # since the scan before the last epoch
         self.prev_scan: tuple[int, FloatArray] | None = None  # time, nav <- body
@@ -235,12 +236,11 @@ class OnlineOdometry:
     def _pose_at(self, t_ns: int) -> FloatArray | None:
         """odom <- body at a time: on the chain, or a little past its end."""
         t = np.array([s.t_ns for s in self.scans], dtype=np.int64)
-        lidar_t_body = np.linalg.inv(self.btl)
         pose = interpolate_pose(t, np.array([s.pose for s in self.scans]), t_ns)
         if pose is None and len(t) >= 2 and 0 < (t_ns - t[-1]) * 1e-9 <= MAX_EXTRAPOLATION_S:
             last = self.scans[-1]
-            pose = last.pose @ _scaled(last.rel, (t_ns - t[-1]) / (t[-1] - t[-2]))
-        return None if pose is None else pose @ lidar_t_body
+            pose = last.pose @ scaled_motion(last.rel, (t_ns - t[-1]) / (t[-1] - t[-2]))
+        return None if pose is None else pose @ self.lidar_t_body
 
     def at_epoch(self, t_ns: int) -> OdometryEpoch | None:
         """The body motion since the last epoch (None at the first, across a gap longer than
@@ -250,22 +250,8 @@ class OnlineOdometry:
         if cur is not None and self.prev_epoch is not None:
             t0, prev = self.prev_epoch
             if (t_ns - t0) * 1e-9 <= self.cfg.odometry.max_chain_s:
-                used = [s for s in self.scans if s.t_ns > t0]
-                bad = [s.status for s in used if s.status not in (OK, FIRST)]
-                fit = [s.fitness for s in used if np.isfinite(s.fitness)]
-                worst = bad[0] if bad else OK
-                low = float(min(fit)) if fit else float("nan")
-                out = OdometryEpoch(np.linalg.inv(prev) @ cur, worst, low, len(used))
+                out = motion_between(prev, cur, [s for s in self.scans if s.t_ns > t0])
         self.prev_epoch = None if cur is None else (t_ns, cur)
         keep = [i for i, s in enumerate(self.scans) if s.t_ns <= t_ns]
         self.scans = self.scans[keep[-1] :] if keep else self.scans  # the chain from t_ns on
         return out
-
-
-def _scaled(rel: FloatArray, a: float) -> FloatArray:
-    """The motion `rel` (4x4) continued for the fraction `a` of its duration (translation
-    and rotation angle scaled)."""
-    from scipy.spatial.transform import Rotation
-
-    rv = Rotation.from_matrix(rel[:3, :3]).as_rotvec() * a
-    return pose_matrix(Rotation.from_rotvec(rv).as_matrix(), rel[:3, 3] * a)
