@@ -210,9 +210,7 @@ class GraphConfig(_Model):
     online_extra_updates: NonNegInt = 0  # online: relinearisation passes per epoch after its update
     covariance: bool = True  # batch: marginal covariances per epoch
     batch_rel_tol: Pos = 1e-5  # LM stop: relative cost decrease (1e-10 for um agreement)
-    motion: Literal["auto", "static", "dynamic"] = (
-        "auto"  # auto: static when the WLS fixes stay put
-    )
+    motion: Literal["auto", "static", "dynamic"] = "auto"  # static: the WLS fixes stay put
     static_spread_m: Pos = 30.0  # auto: 68 % of WLS fixes within this of their median (m)
     zero_velocity_mps: Pos = 0.01  # static: zero-velocity factor sigma
     doppler: bool = True  # GTSAM DopplerFactors when the observations carry Doppler
@@ -261,12 +259,15 @@ class OdometryConfig(_Model):
     max_points_per_voxel: PosInt = 20  # the local map keeps at most this many points per voxel
     initial_threshold_m: Pos = 2.0  # KISS-ICP's first correspondence threshold (m)
     max_iterations: PosInt = 100  # ICP iterations per scan
+    ground_split: bool = True  # along-road motion registered without the road's points
+    roll_pitch: Literal["ins", "registration"] = "ins"  # where a scan's tilt change comes from
     min_points: PosInt = 200  # a scan with fewer points (after filtering) is not registered
     movable_size_m: NonNeg = 15.0  # objects this small (footprint) ...
     movable_top_m: NonNeg = 4.8  # ... and lower than this above the ground are left out (0: keep)
     min_fitness: Unit = 0.5  # share of a scan's points next to the map after alignment
-    max_deviation_m: NonNeg = 1.5  # a registration this far from the predicted motion ...
-    max_deviation_frac: NonNeg = 0.3  # ... plus this share of the predicted distance ...
+    restart_after_poor: PosInt = 3  # this many poor fits in a row: a new map from the next scan
+    max_deviation_m: NonNeg = 0.75  # a registration this far from the predicted motion ...
+    max_deviation_frac: NonNeg = 0.1  # ... plus this share of the predicted distance ...
     max_deviation_deg: NonNeg = 3.0  # ... or turned this much more is rejected
     max_doppler_gap_m: NonNeg = 0.3  # an epoch's odometry this far from the Doppler motion ...
     max_doppler_gap_frac: NonNeg = 0.05  # ... plus this share of it gets no factor

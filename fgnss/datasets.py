@@ -20,7 +20,7 @@ from fgnss.errors import FgnssError
 from fgnss.sim.scenario import Scenario, load_scenario
 
 REPO = Path(__file__).resolve().parent.parent
-SIM_MODEL_VERSION = 3  # bump when the simulator's output for a given scenario changes
+SIM_MODEL_VERSION = 4  # bump when the simulator's output for a given scenario changes
 
 
 @dataclass(frozen=True)

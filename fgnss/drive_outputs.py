@@ -262,7 +262,7 @@ def map_epochs(
             continue
         r_nav_body = rot_rpy(np.nan_to_num(fr.roll_rad), np.nan_to_num(fr.pitch_rad), fr.yaw_rad)
         body = ant_enu[e] - r_nav_body @ lever
-        xyz, _ = scan_xyz(fr.scan, cut, cfg.lidar)
+        xyz = scan_xyz(fr.scan, cut, cfg.lidar).xyz
         p_body = xyz @ btl[:3, :3].T + btl[:3, 3]
         t_s = (int(batch.t_ns[e]) - t0) * 1e-9
         p_map = p_body @ r_nav_body.T + body

@@ -165,7 +165,7 @@ def test_odometry_in_the_graph_on_the_simulated_drive(tmp_path) -> None:  # type
     """The embedded simulated drive with odometry: odometry.csv has a row per epoch with a
     known status, the factors go in, and an odometry the Doppler motion contradicts is kept
     out, so fgo-ne is not made worse by it (the simulator's bus-filled street of perfect planes
-    biases point-to-point ICP towards zero motion: see docs/odometry.md)."""
+    held point-to-point ICP near zero motion before the ground split: docs/odometry.md)."""
     import csv
 
     from fgnss.datasets import ensure_dataset
@@ -184,4 +184,91 @@ def test_odometry_in_the_graph_on_the_simulated_drive(tmp_path) -> None:  # type
              "disagrees_with_doppler"}  # fmt: skip
     assert {r["status"] for r in rows} <= known
     assert rows[0]["status"] == "no_odometry"
-    assert mae["true"] <= 1.3 * mae["false"], mae
+    assert sum(r["status"] == "ok" for r in rows) >= 0.9 * len(rows)
+    assert mae["true"] <= 0.8 * mae["false"], mae
+
+
+def test_score_odometry_against_known_errors() -> None:
+    """A straight 1 m/epoch drive read 1 % long and turning 0.001 rad per epoch too much:
+    1 % per epoch, the net error along x, 5.73 deg per 100 m; KITTI's sub-sequence
+    error of a chain 1 % long on a straight line is 1 % too (the turn bends it: more)."""
+    from fgnss.eval.odometry import score_odometry
+    from fgnss.lidar.odometry import OdometryEpoch
+
+    n = 201
+    enu = np.c_[np.arange(n, dtype=float), np.zeros(n), np.zeros(n)]
+    rpy = np.zeros((n, 3))
+    straight = [None] + [OdometryEpoch(pose_matrix(np.eye(3), np.array([1.01, 0, 0])), OK, 1.0, 1)
+                         for _ in range(n - 1)]  # fmt: skip
+    s = score_odometry(straight, enu, rpy)  # type: ignore[arg-type]
+    assert s.epochs_ok == n - 1 and s.distance_m == pytest.approx(200.0)
+    assert s.translation_error_pct == pytest.approx(1.0)
+    assert s.segment_error_pct == pytest.approx(1.0)
+    assert s.net_error_m == pytest.approx([2.0, 0.0, 0.0])
+    assert s.yaw_drift_deg_per_100m == pytest.approx(0.0)
+    turning = [None] + [OdometryEpoch(pose_matrix(rot_rpy(0, 0, 1e-3), np.array([1.0, 0, 0])),
+                                      OK, 1.0, 1) for _ in range(n - 1)]  # fmt: skip
+    t = score_odometry(turning, enu, rpy)  # type: ignore[arg-type]
+    assert t.translation_error_pct == pytest.approx(0.0)
+    assert t.yaw_drift_deg_per_100m == pytest.approx(np.degrees(1e-3) * 100)
+    assert t.segment_error_pct > 1.0  # 100 m bent by 0.1 rad: ~5 m off its end
+    broken = list(straight)
+    broken[100] = OdometryEpoch(np.eye(4), "poor_fit", 0.1, 1)  # two runs of 99 and 100 m
+    b = score_odometry(broken, enu, rpy)  # type: ignore[arg-type]
+    assert b.epochs_ok == n - 2 and b.segment_error_pct == pytest.approx(1.0)
+    assert b.segments < s.segments
+
+
+def test_a_lost_map_is_restarted() -> None:
+    """Scans of a street the map never saw (another street, 8 m to the side and 3 m up,
+    with the motion predicted as if nothing changed) fit it poorly; after
+    `odometry.restart_after_poor` of them the map starts again from the latest, and the
+    registrations that follow are ok again."""
+    rng = np.random.default_rng(6)
+    world = _world(rng)
+    other = world + np.array([0.0, 8.0, 3.0])
+    cfg = load_config(None, ["odometry.restart_after_poor=3"])
+    odo = ScanOdometry(cfg.odometry)
+    t = np.arange(0.0, 2.51, 0.1)
+    truth = _truth_poses(t + 6.0)
+    n_before = 12
+    out = []
+    for k, p in enumerate(truth):
+        seed = None if k == 0 else np.linalg.inv(truth[k - 1]) @ p
+        out.append(odo.step(_scan(world if k < n_before else other, p, rng), int(k * 1e8),
+                            None, seed))  # fmt: skip
+    statuses = [r.status for r in out]
+    assert all(s == OK for s in statuses[1:n_before]), statuses
+    assert statuses[n_before : n_before + 3] == ["poor_fit"] * 3, statuses
+    assert all(s == OK for s in statuses[n_before + 3 :]), statuses
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("preset", "seed"), [("dynamic_drive", 4), ("narrow_canyon", 5)])
+def test_ten_hz_simulated_drives_against_truth(tmp_path, preset: str, seed: int) -> None:  # type: ignore[no-untyped-def]
+    """The embedded drives' scenarios re-simulated at 10 Hz (25 s, façade relief, a rough
+    road, buses in every lane): odometry seeded as `fgnss solve` seeds it, every epoch
+    chained from 10 registrations, against the simulator's truth: KITTI's sub-sequence
+    error <= 1 %, epoch by epoch <= 2 %, yaw drift <= 0.5 deg per 100 m."""
+    from fgnss.eval.odometry import score_simulated_drive
+    from fgnss.gnss.epoch_solvers import solve_epochs
+    from fgnss.gnss.observables import prepare_epochs
+    from fgnss.gnss.rinex import read_obs
+    from fgnss.gnss.rinex_nav import read_navs
+    from fgnss.methods import REFERENCE, epoch_options
+    from fgnss.sim.run import simulate
+    from fgnss.sim.scenario import load_scenario
+
+    sc = load_scenario(preset, 25.0)
+    assert sc.lidar.rate_hz == 10.0
+    simulate(sc, seed, tmp_path, progress=False)
+    cfg = load_config(None, [])
+    batch = prepare_epochs(read_obs(tmp_path / "rover.obs"), read_navs([tmp_path / "rover.nav"]),
+                           cfg.gnss)  # fmt: skip
+    ref = solve_epochs(batch, cfg.gnss, cfg.solver, epoch_options(REFERENCE, cfg))
+    s = score_simulated_drive(tmp_path, batch, ref, cfg)
+    assert s.epochs_ok >= 0.85 * s.epochs, s
+    assert s.distance_m > 100.0
+    assert s.segment_error_pct <= 1.0, s
+    assert s.translation_error_pct <= 2.0, s
+    assert abs(s.yaw_drift_deg_per_100m) <= 0.5, s

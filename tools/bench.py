@@ -628,12 +628,12 @@ def bench_odometry(data: Path, repeat: int) -> dict[str, Any]:
     pcd = data / "lidar" / "urbannav_hk_hdl32e_frame.pcd"
     if pcd.exists():
         pts = read_pcd(pcd)
-        xyz, _ = scan_xyz(pts, cfg.odometry, cfg.lidar)
+        sp0 = scan_xyz(pts, cfg.odometry, cfg.lidar)
         times, errs, filt = [], [], []
         rng = np.random.default_rng(0)
         for _ in range(max(repeat, 5)):
             odo = ScanOdometry(cfg.odometry)
-            odo.step(xyz, 0)
+            odo.step(sp0.xyz, 0, None, None, sp0.ground)
             step_m = np.array([rng.uniform(0.5, 1.5), rng.uniform(-0.3, 0.3), 0.0])
             motion = pose_matrix(rot_rpy(0, 0, np.radians(rng.uniform(-3, 3))), step_m)
             moved = pts.copy()
@@ -641,9 +641,9 @@ def bench_odometry(data: Path, repeat: int) -> dict[str, Any]:
             p = np.stack([pts["x"], pts["y"], pts["z"]], 1) @ inv[:3, :3].T + inv[:3, 3]
             moved["x"], moved["y"], moved["z"] = p[:, 0], p[:, 1], p[:, 2]
             t0 = time.perf_counter()
-            m_xyz, _ = scan_xyz(moved, cfg.odometry, cfg.lidar)
+            sp = scan_xyz(moved, cfg.odometry, cfg.lidar)
             filt.append(time.perf_counter() - t0)
-            r = odo.step(m_xyz, 100_000_000, None, motion)
+            r = odo.step(sp.xyz, 100_000_000, None, motion, sp.ground)
             times.append(r.seconds)
             errs.append(float(np.linalg.norm(r.rel[:3, 3] - motion[:3, 3])))
         out["hdl32e_points"] = len(pts)
@@ -665,11 +665,60 @@ def bench_odometry(data: Path, repeat: int) -> dict[str, Any]:
         if k >= 40:
             break
         t0 = time.perf_counter()
-        s_xyz, s_t = scan_xyz(load(), cfg.odometry, cfg.lidar)
-        odo.step(s_xyz, t_ns, s_t)
+        sp = scan_xyz(load(), cfg.odometry, cfg.lidar)
+        odo.step(sp.xyz, t_ns, sp.times, None, sp.ground)
         per_scan.append(time.perf_counter() - t0)
     out["sim_per_scan_ms_median"] = 1e3 * statistics.median(per_scan[1:])
     out["targets"] = {"hdl32e_per_scan_ms_median": "<= 60", "sim_per_scan_ms_median": "<= 60"}
+    return out
+
+
+def _odometry_score(folder: Path, sets: tuple[str, ...]) -> dict[str, Any]:
+    """eval.odometry's figures for one simulated drive, seeded as `fgnss solve` seeds it."""
+    from fgnss.config import load_config
+    from fgnss.eval.odometry import score_simulated_drive
+    from fgnss.gnss.epoch_solvers import solve_epochs
+    from fgnss.gnss.observables import prepare_epochs
+    from fgnss.gnss.rinex import read_obs
+    from fgnss.gnss.rinex_nav import read_navs
+    from fgnss.methods import REFERENCE, epoch_options
+
+    cfg = load_config(None, list(sets))
+    batch = prepare_epochs(
+        read_obs(folder / "rover.obs"), read_navs([folder / "rover.nav"]), cfg.gnss
+    )
+    ref = solve_epochs(batch, cfg.gnss, cfg.solver, epoch_options(REFERENCE, cfg))
+    t0 = time.perf_counter()
+    out = score_simulated_drive(folder, batch, ref, cfg).as_dict()
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    return out
+
+
+def bench_odometry_truth(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 15: LiDAR odometry against the simulator's truth on the embedded drives as
+    they are (1 Hz scans) and re-simulated at 10 Hz for their first 40 s (same scenario and
+    seed): per epoch the error in % of the distance, KITTI's sub-sequence error (50-800 m),
+    the yaw drift per 100 m; targets 1 % (10 Hz) / 3 % (1 Hz), 0.5 deg / 100 m."""
+    import tempfile
+
+    from fgnss.datasets import DATASETS, ensure_dataset
+    from fgnss.sim.run import simulate
+
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, spec in DATASETS.items():
+            out[f"{name}_1hz"] = _odometry_score(ensure_dataset(name), spec.solve_sets)
+            sc = spec.scenario()
+            sc = sc.model_copy(update={
+                "duration_s": 40.0, "lidar": sc.lidar.model_copy(update={"rate_hz": 10.0}),
+            })  # fmt: skip
+            d = Path(tmp) / name
+            simulate(sc, spec.seed, d, progress=False)
+            out[f"{name}_10hz_40s"] = _odometry_score(d, spec.solve_sets)
+    out["targets"] = {
+        "*_10hz_40s.segment_error_pct": "<= 1", "*_1hz.segment_error_pct": "<= 3",
+        "*.yaw_drift_deg_per_100m": "|x| <= 0.5",
+    }  # fmt: skip
     return out
 
 
@@ -1032,6 +1081,7 @@ SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
     "map": bench_map,
     "mapgate": bench_mapgate,
     "tdcp": bench_tdcp,
+    "odometry_truth": bench_odometry_truth,
     "sweep": bench_sweep,
     "cli": bench_cli,
     "odometry": bench_odometry,

@@ -169,16 +169,22 @@ def grid_clusters(xy: FloatArray, cell_m: float) -> tuple[npt.NDArray[np.intp], 
 
 
 def movable_mask(
-    xyz: FloatArray, cfg: LidarConfig, max_size_m: float, max_top_m: float
+    xyz: FloatArray,
+    cfg: LidarConfig,
+    max_size_m: float,
+    max_top_m: float,
+    hag: FloatArray | None = None,
 ) -> npt.NDArray[np.bool_]:
     """Points of things that may move (N,): clusters of the points between the ground and
     `lidar.max_height_m` whose footprint fits within `max_size_m` and whose top stays below
     `max_top_m` above the ground (vehicles, people). The ground, buildings, poles and trees
-    (taller, or longer) stay: the static scene odometry and maps are made of."""
+    (taller, or longer) stay: the static scene odometry and maps are made of. `hag`: the
+    points' heights above the ground (m) when already known (`ground_heights`)."""
     out = np.zeros(len(xyz), dtype=bool)
     if len(xyz) == 0:
         return out
-    hag = xyz[:, 2] - ground_heights(xyz, cfg)
+    if hag is None:
+        hag = xyz[:, 2] - ground_heights(xyz, cfg)
     band = np.flatnonzero((hag >= cfg.ground_height_m) & (hag < cfg.max_height_m))
     if band.size == 0:
         return out

@@ -18,16 +18,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import LidarConfig, OdometryConfig
 from fgnss.gnss.frames import rot_rpy
-from fgnss.lidar.detect import in_ego_box, movable_mask
+from fgnss.lidar.detect import ground_heights, in_ego_box, movable_mask
 
 FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
 
 OK, FIRST, FEW_POINTS, POOR_FIT, FAR = (
     "ok",
@@ -36,6 +37,7 @@ OK, FIRST, FEW_POINTS, POOR_FIT, FAR = (
     "poor_fit",
     "far_from_prediction",
 )
+ROAD_ITERATIONS = 3
 TIME_FIELDS = ("time", "t", "timestamp", "offset_time")  # per-point times (Velodyne, Ouster)
 
 
@@ -90,19 +92,28 @@ def cloud_xyz(points: npt.NDArray[Any]) -> FloatArray:
     return np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float64)
 
 
-def scan_xyz(
-    points: npt.NDArray[Any], odo: OdometryConfig, lidar: LidarConfig
-) -> tuple[FloatArray, FloatArray | None]:
-    """The points odometry registers (N, 3): finite, outside the ego-vehicle box, without
-    the movable objects (`movable_mask`: moving buses bias ICP towards their own motion), and
-    their times within the scan normalised to [0, 1] when the cloud has a time field."""
+class ScanPoints(NamedTuple):
+    """The points odometry registers, in the LiDAR frame."""
+
+    xyz: FloatArray  # (N, 3) m
+    times: FloatArray | None  # (N,) within the scan, normalised to [0, 1]; None: no time field
+    ground: BoolArray  # (N,) on the road: within lidar.ground_height_m of the local ground
+
+
+def scan_xyz(points: npt.NDArray[Any], odo: OdometryConfig, lidar: LidarConfig) -> ScanPoints:
+    """The points odometry registers: finite, outside the ego-vehicle box, without the
+    movable objects (`movable_mask`: moving buses bias ICP towards their own motion), their
+    times within the scan when the cloud has a time field, and which are ground."""
     names = points.dtype.names or ()
     xyz = cloud_xyz(points)
     keep = np.all(np.isfinite(xyz), axis=1)
     keep &= ~in_ego_box(xyz, lidar.ego_box_m)
-    if odo.movable_top_m > 0:
-        idx = np.flatnonzero(keep)
-        keep[idx[movable_mask(xyz[idx], lidar, odo.movable_size_m, odo.movable_top_m)]] = False
+    idx = np.flatnonzero(keep)
+    hag = xyz[idx, 2] - ground_heights(xyz[idx], lidar) if idx.size else np.zeros(0)
+    if odo.movable_top_m > 0 and idx.size:
+        moving = movable_mask(xyz[idx], lidar, odo.movable_size_m, odo.movable_top_m, hag)
+        keep[idx[moving]] = False
+        hag = hag[~moving]
     t = None
     field = next((f for f in TIME_FIELDS if f in names), None)
     if field is not None:
@@ -110,25 +121,27 @@ def scan_xyz(
         span = float(np.nanmax(tt) - np.nanmin(tt)) if tt.size else 0.0
         if span > 0 and np.all(np.isfinite(tt)):
             t = (tt - tt.min()) / span
-    return xyz[keep], t
+    return ScanPoints(xyz[keep], t, hag < lidar.ground_height_m)
 
 
 class ScanOdometry:
     """KISS-ICP's components (its C++ registration, voxel map, adaptive threshold and
     deskewing) driven scan by scan with our seeds and quality test."""
 
-    def __init__(self, cfg: OdometryConfig) -> None:
+    def __init__(self, cfg: OdometryConfig, body_t_lidar: FloatArray | None = None) -> None:
         from kiss_icp.pybind import kiss_icp_pybind as kp
 
         self.kp = kp
         self.cfg = cfg
-        self.map = kp._VoxelHashMap(
-            voxel_size=cfg.voxel_m,
-            max_distance=cfg.max_range_m,
-            max_points_per_voxel=cfg.max_points_per_voxel,
-        )
+        self.btl = np.eye(4) if body_t_lidar is None else np.asarray(body_t_lidar)
+        self.map = self._new_map()
         self.reg = kp._Registration(
             max_num_iterations=cfg.max_iterations, convergence_criterion=1e-4, max_num_threads=1
+        )
+        # the road pass starts where the first ended and is flat along the road: a few
+        # iterations settle its height (ICP would slide along it to max_iterations)
+        self.reg_road = kp._Registration(
+            max_num_iterations=ROAD_ITERATIONS, convergence_criterion=1e-4, max_num_threads=1
         )
         self.threshold = kp._AdaptiveThreshold(
             initial_threshold=cfg.initial_threshold_m, min_motion_th=0.1, max_range=cfg.max_range_m
@@ -139,6 +152,15 @@ class ScanOdometry:
         self.pose = np.eye(4)
         self.last_delta = np.eye(4)
         self.started = False
+        self.n_poor = 0  # consecutive poor fits
+
+    def _new_map(self) -> Any:
+        cfg = self.cfg
+        return self.kp._VoxelHashMap(
+            voxel_size=cfg.voxel_m,
+            max_distance=cfg.max_range_m,
+            max_points_per_voxel=cfg.max_points_per_voxel,
+        )
 
     def _voxels(self, xyz: FloatArray) -> npt.NDArray[np.int64]:
         """One integer key per point's map voxel."""
@@ -151,13 +173,57 @@ class ScanOdometry:
         cloud = np.asarray(self.map._point_cloud())
         if not len(cloud) or not len(source):
             return float("nan")
-        occupied = np.unique(self._voxels(cloud))
+        occupied = np.unique(self._voxels(cloud))  # sorted: looked up by bisection
         pts = source @ pose[:3, :3].T + pose[:3, 3]
         hit = np.zeros(len(pts), bool)
         step = self.cfg.voxel_m
         for d in (np.zeros(3), *np.vstack([np.eye(3), -np.eye(3)]) * 0.5 * step):
-            hit |= np.isin(self._voxels(pts + d), occupied)
+            k = self._voxels(pts + d)
+            at = np.minimum(np.searchsorted(occupied, k), occupied.size - 1)
+            hit |= occupied[at] == k
         return float(hit.mean())
+
+    def _prepare(
+        self, xyz: FloatArray, times: FloatArray | None, motion: FloatArray
+    ) -> tuple[FloatArray, FloatArray, int]:
+        """KISS-ICP's range filter and deskewing, then its two voxel grids: the points that
+        go into the map (0.5 voxel) and the ones registered (1.5 voxel); and the count kept."""
+        kp, v = self.kp, self.cfg.voxel_m
+        frame = np.asarray(
+            self.pre[times is not None]._preprocess(
+                kp._Vector3dVector(xyz), np.zeros(len(xyz)) if times is None else times, motion
+            )
+        )
+        down = np.asarray(kp._voxel_down_sample(kp._Vector3dVector(frame), v * 0.5))
+        source = np.asarray(kp._voxel_down_sample(kp._Vector3dVector(down), v * 1.5))
+        return down.reshape(-1, 3), source.reshape(-1, 3), len(frame)
+
+    def _align(
+        self, source: FloatArray, guess: FloatArray, sigma: float, road: bool = False
+    ) -> FloatArray:
+        return np.asarray(
+            (self.reg_road if road else self.reg)._align_points_to_map(
+                points=self.kp._Vector3dVector(source),
+                voxel_map=self.map,
+                initial_guess=guess,
+                max_correspondance_distance=3.0 * sigma,
+                kernel=sigma / 3.0,
+            )
+        )
+
+    def _compose(
+        self, rel_road: FloatArray, rel_all: FloatArray, seed: FloatArray | None
+    ) -> FloatArray:
+        """One motion (LiDAR frame) from parts, in the body frame: along the road (x, y, yaw)
+        from `rel_road` (the registration above the road), the height from `rel_all` (the
+        road's), roll and pitch from the `seed` (the INS attitude's change) with
+        `odometry.roll_pitch: ins`, else from `rel_all`."""
+        b, b_inv = self.btl, np.linalg.inv(self.btl)
+        road, full = b @ rel_road @ b_inv, b @ rel_all @ b_inv
+        tilt = rpy_of(full if seed is None else b @ seed @ b_inv)
+        yaw = rpy_of(road)[2]
+        mixed = pose_matrix(rot_rpy(tilt[0], tilt[1], yaw), np.r_[road[:2, 3], full[2, 3]])
+        return np.asarray(b_inv @ mixed @ b)
 
     def step(
         self,
@@ -165,43 +231,55 @@ class ScanOdometry:
         t_ns: int,
         point_times: FloatArray | None = None,
         seed: FloatArray | None = None,
+        ground: BoolArray | None = None,
     ) -> ScanResult:
         """Register one scan ((N, 3) in the LiDAR frame); `seed` is the predicted motion from
-        the last scan (4x4, last <- this)."""
+        the last scan (4x4, last <- this); `ground` marks the road's points (`ScanPoints`).
+
+        With `odometry.ground_split` the scan is registered twice: without the ground for
+        the motion along the road, then the road's points (from there) for the height (and
+        roll and pitch). A flat road returns the same rings around the sensor in every scan, and
+        point-to-point ICP drawn to them under-reads the motion (simulated 10 Hz drives:
+        0.5 m per 0.6 m). With `odometry.roll_pitch: ins` and a seed, roll and pitch are the
+        seed's (the INS attitude's change: gravity-referenced, where ICP's drift by ~0.03 deg
+        per registration, tilting the chained trajectory by degrees over a few hundred m)."""
         t0 = time.perf_counter()
         kp, cfg = self.kp, self.cfg
         motion = self.last_delta if seed is None else seed
-        deskew = point_times is not None
-        frame = np.asarray(
-            self.pre[deskew]._preprocess(
-                kp._Vector3dVector(points_xyz),
-                np.zeros(len(points_xyz)) if point_times is None else point_times,
-                motion,
-            )
-        )
-        if len(frame) < cfg.min_points:
+        parts = [np.ones(len(points_xyz), dtype=bool)]
+        split = cfg.ground_split and ground is not None and bool(np.any(ground))
+        if split and ground is not None:
+            parts = [~ground, ground]
+        prepared = [
+            self._prepare(points_xyz[m], None if point_times is None else point_times[m], motion)
+            for m in parts
+        ]
+        n_frame = sum(p[2] for p in prepared)
+        if n_frame < cfg.min_points:
             self.pose = self.pose @ motion
             return ScanResult(t_ns, self.pose.copy(), motion.copy(), FEW_POINTS, np.nan,
-                              len(frame), time.perf_counter() - t0)  # fmt: skip
-        down = np.asarray(kp._voxel_down_sample(kp._Vector3dVector(frame), cfg.voxel_m * 0.5))
-        source = np.asarray(kp._voxel_down_sample(kp._Vector3dVector(down), cfg.voxel_m * 1.5))
+                              n_frame, time.perf_counter() - t0)  # fmt: skip
+        down = np.vstack([p[0] for p in prepared])
+        source = np.vstack([p[1] for p in prepared])
+        # too little above the road (a view filled by filtered vehicles): registered whole;
+        # too little road: the height from the registration above it
+        above = prepared[0][1] if split and prepared[0][2] >= cfg.min_points else None
+        road = prepared[1][1] if above is not None and prepared[1][2] >= cfg.min_points else None
         if not self.started:
             self.map._update(kp._Vector3dVector(down), self.pose)
             self.started = True
-            return ScanResult(t_ns, self.pose.copy(), np.eye(4), FIRST, np.nan, len(frame),
+            return ScanResult(t_ns, self.pose.copy(), np.eye(4), FIRST, np.nan, n_frame,
                               time.perf_counter() - t0)  # fmt: skip
         sigma = self.threshold._compute_threshold()
         guess = self.pose @ motion
-        new = np.asarray(
-            self.reg._align_points_to_map(
-                points=kp._Vector3dVector(source),
-                voxel_map=self.map,
-                initial_guess=guess,
-                max_correspondance_distance=3.0 * sigma,
-                kernel=sigma / 3.0,
-            )
-        )
-        rel = np.linalg.inv(self.pose) @ new
+        new = self._align(source if above is None else above, guess, sigma)
+        rel = rel_all = np.linalg.inv(self.pose) @ new
+        if road is not None:
+            rel_all = np.linalg.inv(self.pose) @ self._align(road, new, sigma, road=True)
+        tilt_seed = seed if cfg.roll_pitch == "ins" else None
+        if above is not None or tilt_seed is not None:
+            rel = self._compose(rel, rel_all, tilt_seed)
+            new = self.pose @ rel
         fitness = self._fitness(source, new)
         status = OK
         if not fitness >= cfg.min_fitness:
@@ -214,9 +292,14 @@ class ScanOdometry:
             )
             if too_far or rotation_angle_deg(dev) > cfg.max_deviation_deg:
                 status = FAR
+        self.n_poor = self.n_poor + 1 if status == POOR_FIT else 0
         if status == POOR_FIT:  # the registration is not to be trusted: the prediction is
             rel = motion
             new = self.pose @ motion
+            if self.n_poor >= cfg.restart_after_poor:  # lost: a new map from this scan on
+                self.map = self._new_map()
+                self.map._update(kp._Vector3dVector(down), new)
+                self.n_poor = 0
         elif status == OK:
             self.threshold._update_model_deviation(np.linalg.inv(guess) @ new)
             self.map._update(kp._Vector3dVector(down), new)
@@ -225,7 +308,7 @@ class ScanOdometry:
         # follows the map (else every later scan would disagree with its seed too) and the
         # epochs around it get no odometry; the map is not updated from it
         self.pose = new
-        return ScanResult(t_ns, new.copy(), rel.copy(), status, fitness, len(frame),
+        return ScanResult(t_ns, new.copy(), rel.copy(), status, fitness, n_frame,
                           time.perf_counter() - t0)  # fmt: skip
 
 

@@ -68,6 +68,22 @@ class LidarSimulator:
         r_l = r_b @ rot_rpy(*np.radians(ext.lidar_rpy_deg))
         return p + r_b @ np.array(ext.lidar_xyz_m), r_l
 
+    def _rough_ground(self, origin: FloatArray, d: FloatArray, t_m: FloatArray) -> FloatArray:
+        """The ranges at which rays that hit the plane z = slope * x (at `t_m`) meet the
+        uneven road instead: z = slope * x + relief(x, y), by fixed-point iteration from the
+        plane (damped: at grazing incidence the relief's slope nears the ray's)."""
+        if not len(t_m) or not len(self.scene.ground_waves):
+            return t_m
+        s = self.scene.slope
+        den = d[:, 2] - s * d[:, 0]  # < 0 for rays going down onto the road
+        t = t_m.copy()
+        for _ in range(4):
+            p = origin + d * t[:, None]
+            h = self.scene.ground_relief_m(p[:, 0], p[:, 1])
+            t_new = (s * origin[0] + h - origin[2]) / np.where(den < -1e-6, den, -1e-6)
+            t = 0.5 * t + 0.5 * np.maximum(t_new, 0.0)
+        return t
+
     def scan(self, t: float) -> Scan:
         cfg = self.cfg
         faults = self.scene.scenario.faults
@@ -101,6 +117,8 @@ class LidarSimulator:
         d_s = self.dirs @ r_l.T
         hs = self.static.cast(origin, d_s)
         t_hit = hs.t_m
+        on_ground = hs.box_index == -2
+        t_hit[on_ground] = self._rough_ground(origin, d_s[on_ground], t_hit[on_ground])
         kind = np.where(hs.box_index == -2, "ground", "")
         box_id = np.full(t_hit.shape, -1, dtype=np.int64)
         st_hit = hs.box_index >= 0

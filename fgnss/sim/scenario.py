@@ -33,6 +33,15 @@ class StreetConfig(_M):
     gap_probability: float = 0.25
     azimuth_deg: float = 30.0  # street direction, clockwise from north
     slope_pct: float = 0.0  # road grade along the street (%)
+    # facade relief: pilasters standing out of every facade, full height, spaced and sized
+    # at random (a flat facade sampled by a beam pattern fixed to the sensor gives ICP no
+    # hold along the street: 10 Hz odometry locked to the sampling lattice); depth 0: flat
+    relief_spacing_m: tuple[float, float] = (2.0, 5.0)
+    relief_width_m: tuple[float, float] = (0.3, 0.8)
+    relief_depth_m: float = 0.3
+    # the road surface's unevenness (RMS, m): world-fixed waves of 2-20 m seen by the LiDAR
+    # (a perfect plane repeats the same rings in every scan and holds ICP at zero motion)
+    ground_roughness_m: float = 0.015
 
 
 class BusConfig(_M):

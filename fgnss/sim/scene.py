@@ -4,13 +4,14 @@ y to the left, z up; the road surface is z = slope * x)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from fgnss.sim.scenario import Scenario
+from fgnss.sim.scenario import Scenario, StreetConfig
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -108,6 +109,8 @@ class Scene:
     facades: list[Facade]
     ego: EgoTrajectory
     meta: dict[str, Any] = field(default_factory=dict)
+    # the road's unevenness: rows (kx, ky (rad/m), phase (rad), amplitude (m)) of cosine waves
+    ground_waves: FloatArray = field(default_factory=lambda: np.zeros((0, 4)))
 
     @property
     def slope(self) -> float:
@@ -116,6 +119,13 @@ class Scene:
     def boxes_at(self, t_s: float) -> list[Box]:
         L = self.scenario.street.length_m
         return self.static + [b.at(t_s, L, self.slope) for b in self.moving]
+
+    def ground_relief_m(self, x_m: FloatArray, y_m: FloatArray) -> FloatArray:
+        """The road surface above the plane z = slope * x at (x, y) (m, street frame)."""
+        out = np.zeros(np.shape(x_m))
+        for kx, ky, ph, amp in self.ground_waves:
+            out += amp * np.cos(kx * x_m + ky * y_m + ph)
+        return out
 
     def street_yaw_rad(self) -> float:
         """ENU yaw of the street +x axis (counter-clockwise from east)."""
@@ -330,5 +340,41 @@ def build_scene(sc: Scenario, seed: int) -> Scene:
         if any(abs(x - xs) < 40.0 for xs in bc.stops_x_m):
             continue
         add("car", 4.5, 1.8, 1.5, x, y, slope * x, 0.0, 0.0, "car")
+    _add_relief(st, facades, slope, np.random.default_rng([seed, 11]), add)
     ego = _ego_profile(sc)
-    return Scene(sc, boxes, moving, facades, ego, {"seed": seed})
+    waves = _ground_waves(st.ground_roughness_m, np.random.default_rng([seed, 12]))
+    return Scene(sc, boxes, moving, facades, ego, {"seed": seed}, waves)
+
+
+def _ground_waves(rms_m: float, rng: np.random.Generator, n: int = 12) -> FloatArray:
+    """`n` cosine waves of 2-20 m wavelength in random directions whose sum has RMS `rms_m`."""
+    if rms_m <= 0:
+        return np.zeros((0, 4))
+    lam = np.exp(rng.uniform(np.log(2.0), np.log(20.0), n))
+    ang = rng.uniform(0.0, np.pi, n)
+    k = 2 * np.pi / lam
+    amp = np.full(n, rms_m * np.sqrt(2.0 / n))
+    return np.column_stack([k * np.cos(ang), k * np.sin(ang), rng.uniform(0, 2 * np.pi, n), amp])
+
+
+def _add_relief(
+    st: StreetConfig,
+    facades: list[Facade],
+    slope: float,
+    rng: np.random.Generator,
+    add: Callable[..., Box],
+) -> None:
+    """Pilasters on every facade (`street.relief_*`; their own random stream, so the rest of
+    a seed's scene is unchanged): boxes centred on the facade plane, standing
+    `relief_depth_m` out of it, from the building's base to its roof."""
+    if st.relief_depth_m <= 0 or st.relief_spacing_m[1] <= 0:
+        return
+    for f in facades:
+        xc = (f.x0_m + f.x1_m) / 2
+        top = slope * xc - 1.0 + f.height_m  # the building's roof (its base is 1 m below)
+        x = f.x0_m + rng.uniform(0.0, st.relief_spacing_m[1])
+        while x < f.x1_m - 0.5:
+            w = float(rng.uniform(*st.relief_width_m))
+            base = slope * x - 1.0
+            add("building", w, 2 * st.relief_depth_m, top - base, x, f.y_m, base)
+            x += float(rng.uniform(*st.relief_spacing_m))

@@ -97,7 +97,7 @@ class MapStage:
         self.cfg = cfg
         ex = cfg.extrinsics
         self.btl = body_T_lidar(ex.lidar_xyz_m, ex.lidar_rpy_deg)
-        self.odo = ScanOdometry(cfg.odometry)
+        self.odo = ScanOdometry(cfg.odometry, self.btl)
         self.map = LocalMap(cfg.map)
         self.static_xyz = np.zeros((0, 3))  # the last scan's points without movable objects
         self.prev: tuple[int, FloatArray] | None = None  # (t_ns, body -> nav) of the last scan
@@ -119,9 +119,9 @@ class MapStage:
         if self.prev is not None and v_enu_mps is not None and np.all(np.isfinite(v_enu_mps)):
             seed = seed_motion(self.prev[1], r_nav_body, v_enu_mps, (t_ns - self.prev[0]) * 1e-9,
                                self.btl)  # fmt: skip
-        xyz, times = scan_xyz(points, self.cfg.odometry, self.cfg.lidar)
-        self.static_xyz = xyz
-        self.scan = self.odo.step(xyz, t_ns, times, seed)
+        sp = scan_xyz(points, self.cfg.odometry, self.cfg.lidar)
+        self.static_xyz = sp.xyz
+        self.scan = self.odo.step(sp.xyz, t_ns, sp.times, seed, sp.ground)
         self.prev = (t_ns, r_nav_body)
         if self.t0_ns is None:
             self.t0_ns = t_ns

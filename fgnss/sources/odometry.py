@@ -141,7 +141,7 @@ def drive_odometry(
     vel_at = velocity_seed(batch, ref)
     ex = cfg.extrinsics
     btl = body_T_lidar(ex.lidar_xyz_m, ex.lidar_rpy_deg)
-    odo = ScanOdometry(cfg.odometry)
+    odo = ScanOdometry(cfg.odometry, btl)
     scans: list[ScanResult] = []
     prev: tuple[int, FloatArray] | None = None
     for t_ns, load in drive.scans():
@@ -156,8 +156,8 @@ def drive_odometry(
             v = vel_at(t_ns)
             if v is not None:
                 seed = seed_motion(prev[1], r_nav_body, v, (t_ns - prev[0]) * 1e-9, btl)
-        xyz, times = scan_xyz(points, cfg.odometry, cfg.lidar)
-        scans.append(odo.step(xyz, t_ns, times, seed))
+        sp = scan_xyz(points, cfg.odometry, cfg.lidar)
+        scans.append(odo.step(sp.xyz, t_ns, sp.times, seed, sp.ground))
         prev = (t_ns, r_nav_body)
     if not scans:
         return None
@@ -199,7 +199,7 @@ class OnlineOdometry:
         self.cfg = cfg
         self.btl = body_T_lidar(ex.lidar_xyz_m, ex.lidar_rpy_deg)
         self.lidar_t_body = np.linalg.inv(self.btl)
-        self.odo = ScanOdometry(cfg.odometry)
+        self.odo = ScanOdometry(cfg.odometry, self.btl)
         self.scans: list[ScanResult] = []  # since the scan before the last epoch
         self.prev_scan: tuple[int, FloatArray] | None = None  # time, nav <- body
         self.prev_epoch: tuple[int, FloatArray] | None = None  # time, odom <- body
@@ -212,8 +212,8 @@ class OnlineOdometry:
         if self.prev_scan is not None and v_enu is not None:
             dt = (t_ns - self.prev_scan[0]) * 1e-9
             seed = seed_motion(self.prev_scan[1], r_nav_body, v_enu, dt, self.btl)
-        xyz, times = scan_xyz(points, self.cfg.odometry, self.cfg.lidar)
-        res = self.odo.step(xyz, t_ns, times, seed)
+        sp = scan_xyz(points, self.cfg.odometry, self.cfg.lidar)
+        res = self.odo.step(sp.xyz, t_ns, sp.times, seed, sp.ground)
         self.scans.append(res)
         self.prev_scan = (t_ns, r_nav_body)
         return res
