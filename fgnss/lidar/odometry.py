@@ -212,17 +212,17 @@ class ScanOdometry:
         )
 
     def _compose(
-        self, rel_road: FloatArray, rel_all: FloatArray, seed: FloatArray | None
+        self, rel_along: FloatArray, rel_height: FloatArray, seed: FloatArray | None
     ) -> FloatArray:
         """One motion (LiDAR frame) from parts, in the body frame: along the road (x, y, yaw)
-        from `rel_road` (the registration above the road), the height from `rel_all` (the
-        road's), roll and pitch from the `seed` (the INS attitude's change) with
-        `odometry.roll_pitch: ins`, else from `rel_all`."""
+        from `rel_along` (the registration above the road), the height from `rel_height`
+        (the road's), roll and pitch from the `seed` (the INS attitude's change) with
+        `odometry.roll_pitch: ins`, else from `rel_height`."""
         b, b_inv = self.btl, np.linalg.inv(self.btl)
-        road, full = b @ rel_road @ b_inv, b @ rel_all @ b_inv
-        tilt = rpy_of(full if seed is None else b @ seed @ b_inv)
-        yaw = rpy_of(road)[2]
-        mixed = pose_matrix(rot_rpy(tilt[0], tilt[1], yaw), np.r_[road[:2, 3], full[2, 3]])
+        along, height = b @ rel_along @ b_inv, b @ rel_height @ b_inv
+        tilt = rpy_of(height if seed is None else b @ seed @ b_inv)
+        yaw = rpy_of(along)[2]
+        mixed = pose_matrix(rot_rpy(tilt[0], tilt[1], yaw), np.r_[along[:2, 3], height[2, 3]])
         return np.asarray(b_inv @ mixed @ b)
 
     def step(
@@ -273,12 +273,12 @@ class ScanOdometry:
         sigma = self.threshold._compute_threshold()
         guess = self.pose @ motion
         new = self._align(source if above is None else above, guess, sigma)
-        rel = rel_all = np.linalg.inv(self.pose) @ new
+        rel = rel_height = np.linalg.inv(self.pose) @ new
         if road is not None:
-            rel_all = np.linalg.inv(self.pose) @ self._align(road, new, sigma, road=True)
+            rel_height = np.linalg.inv(self.pose) @ self._align(road, new, sigma, road=True)
         tilt_seed = seed if cfg.roll_pitch == "ins" else None
         if above is not None or tilt_seed is not None:
-            rel = self._compose(rel, rel_all, tilt_seed)
+            rel = self._compose(rel, rel_height, tilt_seed)
             new = self.pose @ rel
         fitness = self._fitness(source, new)
         status = OK
