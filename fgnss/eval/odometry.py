@@ -1,6 +1,7 @@
-"""LiDAR odometry against a reference trajectory (no I/O): per GNSS epoch the body-frame motion
-since the previous epoch against the truth's (positions + attitude), summed over the `ok`
-epochs as the issue's figures: translation error in % of the distance, yaw drift per 100 m."""
+"""LiDAR odometry against a reference trajectory: per GNSS epoch the body-frame motion since
+the previous epoch against the truth's (positions + attitude), summed over the `ok` epochs:
+translation error in % of the distance, KITTI's sub-sequence error, yaw drift per 100 m.
+`score_odometry` has no I/O; `score_simulated_drive` reads a simulator output folder."""
 
 from __future__ import annotations
 

@@ -134,6 +134,7 @@ class ScanOdometry:
         self.kp = kp
         self.cfg = cfg
         self.btl = np.eye(4) if body_t_lidar is None else np.asarray(body_t_lidar)
+        self.btl_inv = np.linalg.inv(self.btl)
         self.map = self._new_map()
         self.reg = kp._Registration(
             max_num_iterations=cfg.max_iterations, convergence_criterion=1e-4, max_num_threads=1
@@ -218,7 +219,7 @@ class ScanOdometry:
         from `rel_along` (the registration above the road), the height from `rel_height`
         (the road's), roll and pitch from the `seed` (the INS attitude's change) with
         `odometry.roll_pitch: ins`, else from `rel_height`."""
-        b, b_inv = self.btl, np.linalg.inv(self.btl)
+        b, b_inv = self.btl, self.btl_inv
         along, height = b @ rel_along @ b_inv, b @ rel_height @ b_inv
         tilt = rpy_of(height if seed is None else b @ seed @ b_inv)
         yaw = rpy_of(along)[2]

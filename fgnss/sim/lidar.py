@@ -119,7 +119,7 @@ class LidarSimulator:
         t_hit = hs.t_m
         on_ground = hs.box_index == -2
         t_hit[on_ground] = self._rough_ground(origin, d_s[on_ground], t_hit[on_ground])
-        kind = np.where(hs.box_index == -2, "ground", "")
+        kind = np.where(on_ground, "ground", "")
         box_id = np.full(t_hit.shape, -1, dtype=np.int64)
         st_hit = hs.box_index >= 0
         if np.any(st_hit):

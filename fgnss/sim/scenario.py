@@ -40,7 +40,8 @@ class StreetConfig(_M):
     relief_width_m: tuple[float, float] = (0.3, 0.8)
     relief_depth_m: float = 0.3
     # the road surface's unevenness (RMS, m): world-fixed waves of 2-20 m seen by the LiDAR
-    # (a perfect plane repeats the same rings in every scan and holds ICP at zero motion)
+    # (realism only: the rings a flat road repeats in every scan are the odometry's to handle,
+    # `odometry.ground_split`; 5 cm of it did not stop them pulling ICP towards zero motion)
     ground_roughness_m: float = 0.015
 
 
