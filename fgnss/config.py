@@ -291,6 +291,7 @@ class MapConfig(_Model):
     movable_size_m: NonNeg = 1000.0  # objects this long (footprint, m) ...
     movable_top_m: NonNeg = 4.8  # ... and lower than this above the ground are cut (m)
     vehicle_margin_m: NonNeg = 0.5  # the tracked vehicles' boxes, grown by this, are cut (m)
+    ground: bool = False  # the road too (errors between fixes blur it upwards; the gate's: kept)
     carve_margin_m: NonNeg = 1.0  # voxels this far in front of a beam's return are free (0: off)
     carve_az_deg: Pos = 0.5  # free-space carving: range-image cell, azimuth ...
     carve_el_deg: Pos = 1.0  # ... and elevation (deg)

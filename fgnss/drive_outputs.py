@@ -234,10 +234,11 @@ def map_epochs(
     obstacles: list[EpochObstacles | None] | None = None,
 ) -> Iterator[tuple[int, float, npt.NDArray[np.float64], Any]]:
     """The local map built epoch by epoch (`fgnss.lidar.localmap`): every paired scan, the
-    movable objects, the ego box and the epoch's tracked vehicles (`obstacles`, grown by
-    `map.vehicle_margin_m`) cut out, placed with the antenna fixes `x_ecef_m`, the INS
-    attitude and the extrinsics, in ENU at `origin_llh`; yields (epoch, t_s, the body's ENU
-    position, the map) after each scan placed."""
+    movable objects, the ego box, the road (unless `map.ground`: the fixes' errors between
+    epochs blur it upwards into the vehicles' volumes) and the epoch's tracked vehicles
+    (`obstacles`, grown by `map.vehicle_margin_m`) cut out, placed with the antenna fixes
+    `x_ecef_m`, the INS attitude and the extrinsics, in ENU at `origin_llh`; yields (epoch,
+    t_s, the body's ENU position, the map) after each scan placed."""
     from fgnss.gnss.frames import ecef_to_enu, rot_rpy
     from fgnss.lidar.localmap import LocalMap
     from fgnss.lidar.odometry import body_T_lidar, cloud_xyz, scan_xyz
@@ -262,7 +263,8 @@ def map_epochs(
             continue
         r_nav_body = rot_rpy(np.nan_to_num(fr.roll_rad), np.nan_to_num(fr.pitch_rad), fr.yaw_rad)
         body = ant_enu[e] - r_nav_body @ lever
-        xyz = scan_xyz(fr.scan, cut, cfg.lidar).xyz
+        sp = scan_xyz(fr.scan, cut, cfg.lidar)
+        xyz = sp.xyz if cfg.map.ground else sp.xyz[~sp.ground]
         p_body = xyz @ btl[:3, :3].T + btl[:3, 3]
         t_s = (int(batch.t_ns[e]) - t0) * 1e-9
         p_map = p_body @ r_nav_body.T + body

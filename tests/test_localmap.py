@@ -62,9 +62,10 @@ def test_ply_export_reads_back_in_open3d(tmp_path: Path) -> None:
 def test_map_of_the_embedded_drive_covers_the_facades(tmp_path: Path) -> None:
     """`map.enabled` on hk_drive_dynamic (1 Hz, placed with fgo-ne): map.json, the PLY exports
     and the top-down figure; seen from the estimated antenna, the map covers half or more
-    of the true façade surface within 30 m and below 25 m at the median epoch (0.75
-    measured), and the median epoch's map has under 1 % of its points inside true vehicles
-    (0.3 %; queued buses still leave ghosts at some epochs: docs/odometry.md)."""
+    of the true façade surface within 30 m and below 25 m at the median epoch (0.67
+    measured), and no epoch's map has 1 % of its points inside true vehicles (0 measured;
+    with the road kept, `map.ground`, its points blurred by the fixes' errors between epochs
+    reached 10 %: docs/odometry.md)."""
     import json
 
     from fgnss.datasets import ensure_dataset
@@ -94,7 +95,7 @@ def test_map_of_the_embedded_drive_covers_the_facades(tmp_path: Path) -> None:
         cover.append(facade_coverage(pts, truth, true_enu[e]))
         inside.append(share_in_vehicles(pts, truth, t_s))
     assert np.nanmedian(cover) >= 0.5
-    assert np.median(inside) <= 0.01
+    assert max(inside) <= 0.01
 
 
 def test_carving_drops_what_a_later_beam_passed_through() -> None:
