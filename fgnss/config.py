@@ -183,7 +183,7 @@ class GatingConfig(_Model):
     reject_facade_buses: bool = True  # map detectors: a "bus" with the map's facade above is none
     graph_guard: bool = False  # graph methods keep the geometry guard too (they need not)
     max_pdop: Pos = 10.0  # geometry guard: never drop below 4 + (systems - 1) or above this PDOP
-    inflate_factor: Pos = 100.0  # inflate (and the guard): variance factor of gated observations
+    inflate_factor: Pos = 1000.0  # inflate (and the guard): variance factor of gated observations
     huber_k: Pos = 1.345  # robust, epoch solvers: Huber threshold (normalised residual)
     irls_iterations: PosInt = 3  # robust, epoch solvers: re-weighting passes
 

@@ -11,7 +11,7 @@ import pytest
 
 from fgnss.gating.skyline import skyline, skyline_criterion
 from fgnss.lidar.detect import Obstacle
-from fgnss.sources.mapstage import facade_above
+from fgnss.sources.mapstage import facade_above, facade_in_line
 
 
 def _wall(x_m: float, top_m: float, y_half_m: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
@@ -118,12 +118,36 @@ def test_facade_above_rejects_a_facade_foot_not_a_bus() -> None:
     assert not facade_above(_bus(0.0, 8.5), np.zeros((0, 3)))
 
 
+def _plane(y_m: float, x0_m: float, x1_m: float, z0_m: float, z1_m: float) -> np.ndarray:
+    xs, zs = np.meshgrid(np.arange(x0_m, x1_m, 0.2), np.arange(z0_m, z1_m, 0.2))
+    return np.column_stack([xs.ravel(), np.full(xs.size, y_m), zs.ravel()])
+
+
+def test_facade_in_line_rejects_a_stretch_of_the_building_line() -> None:
+    """A "bus" whose face towards the sensor is the building line (the map's wall runs on
+    past its end, nothing behind it: its box was completed into the building) is a facade's
+    foot; a bus in a lane with ghosts of a queue in line with it is not, because the map
+    holds the street's facade behind it; an empty map proves nothing."""
+    foot = _bus(0.0, 9.0 + 1.275)  # face at y = 9, the box into the building
+    wall = np.vstack([_plane(9.0, -30.0, -6.5, -1.9, 2.0), _plane(9.0, 6.5, 30.0, -1.9, 2.0)])
+    assert facade_in_line(foot, wall)
+    bus = _bus(0.0, -3.5)  # face at y = -2.225; a queue's ghosts in line ahead and behind
+    ghosts = np.vstack([_plane(-2.225, -30, -6.5, -1.5, 2.0), _plane(-2.225, 6.5, 30, -1.5, 2.0)])
+    facade = _plane(-11.0, -30.0, 30.0, 3.0, 8.0)  # seen above the queue from farther back
+    assert not facade_in_line(bus, np.vstack([ghosts, facade]))
+    assert facade_in_line(bus, ghosts)  # (what the test cannot tell without the facade)
+    assert not facade_in_line(foot, np.zeros((0, 3)))
+    assert not facade_in_line(foot, _plane(9.0, -30.0, -6.5, 6.0, 9.0))  # only high: no foot
+
+
 @pytest.mark.slow
 def test_map_gate_on_the_narrow_canyon(tmp_path: Path) -> None:
     """bus+map against the simulator's labels on canyon_drive (building NLOS dominates):
     building-NLOS recall >= 85 % at precision >= 90 %, the bus part as good as bus-ray, and
     facade feet rejected as buses (false-bus scans halved at least); bus-ray alone finds no
-    building NLOS."""
+    building NLOS; wls-ef-ne 40 % below bus-ray's (19.22 vs 32.48 m measured)."""
+    import json
+
     from fgnss.config import load_config
     from fgnss.datasets import ensure_dataset
     from fgnss.eval.detection import false_bus_scans
@@ -132,13 +156,15 @@ def test_map_gate_on_the_narrow_canyon(tmp_path: Path) -> None:
     from fgnss.sources.drive import simulated
 
     d = ensure_dataset("canyon_drive")
-    scores, false_bus = {}, {}
+    scores, false_bus, mae = {}, {}, {}
     for det in ("bus-ray", "bus+map"):
         cfg = load_config(None, [f"gating.detector={det}"])
         out = tmp_path / det
         run_solve(simulated(d, "canyon"), cfg, ["wls-ef", "wls-ef-ne"], out)
         scores[det] = gating_scores(out / "satellites.csv", d / "labels.csv", 15.0)
         false_bus[det] = false_bus_scans(out, d / "objects.csv")["rate"]
+        metrics = json.loads((out / "metrics.json").read_text())["methods"]
+        mae[det] = metrics["wls-ef-ne"]["mae_3d_m"]
         if det == "bus+map":
             frames = (out / "frames.csv").read_text().splitlines()
             head = frames[0].split(",")
@@ -151,6 +177,7 @@ def test_map_gate_on_the_narrow_canyon(tmp_path: Path) -> None:
     # facades at the kerb read as buses in ~11 % of the scans without the map; with it 1.0 %
     # on the simulator's flat facades (v3), 4.0 % since they carry relief (v4: issue 16)
     assert false_bus["bus-ray"] >= 0.05 and false_bus["bus+map"] <= 0.5 * false_bus["bus-ray"]
+    assert mae["bus+map"] <= 0.6 * mae["bus-ray"]
 
 
 @pytest.mark.slow

@@ -38,7 +38,7 @@ gating:
   theta_thres_deg: 5.0
   s_threshold: 10.0
   max_pdop: 10.0             # geometry guard: never drop below 4 + (systems - 1) or above this PDOP
-  inflate_factor: 100.0      # inflate (and the guard): variance factor of gated observations
+  inflate_factor: 1000.0     # inflate (and the guard): variance factor of gated observations
   huber_k: 1.345             # robust, epoch solvers: Huber threshold on normalised residuals
   irls_iterations: 3         # robust, epoch solvers: re-weighting passes
 graph:

@@ -7,7 +7,7 @@ gnss:
   weighting: paper           # eq. (8) C/N0-elevation weights
 gating:
   detector: bus-ray          # LiDAR boxes ray-traced into the skyplot with the INS yaw
-  policy: drop               # dropped NLOS; `inflate` keeps them at sigma x 10
+  policy: drop               # dropped NLOS; `inflate` keeps them at sigma x 32
 lidar:
   ego_box_m: [-2.5, 2.5, -1.2, 1.2]  # the data-collection car around the roof LiDAR
 graph:

@@ -81,6 +81,36 @@ def facade_above(o: Obstacle, map_lidar: FloatArray, min_share: float = 0.5) -> 
     return occupied >= min_share * n_bins
 
 
+def facade_in_line(
+    o: Obstacle, map_lidar: FloatArray, reach_m: float = 8.0, min_share: float = 0.5
+) -> bool:
+    """Is this "vehicle" a stretch of the building line? The static map runs on past an end
+    of its box in line with its face towards the sensor (within 0.5 m, 0.5-3 m above its
+    base, over `min_share` of the `reach_m` beyond the end, 1 m bins) and holds nothing
+    behind that face (over 1 m farther from the sensor, along the box and that reach): a
+    facade's foot, its box completed into the building. A bus in a lane has a facade behind
+    it, so ghosts of a queue in line with it (the map keeps long clusters) leave it a bus."""
+    if not map_lidar.size:
+        return False
+    c, s = np.cos(o.yaw_rad), np.sin(o.yaw_rad)
+    dx, dy = map_lidar[:, 0] - o.center_m[0], map_lidar[:, 1] - o.center_m[1]
+    u, v = c * dx + s * dy, -s * dx + c * dy
+    away = -1.0 if s * o.center_m[0] - c * o.center_m[1] > 0 else 1.0  # sign of v off the sensor
+    depth = away * v + o.width_m / 2  # from the face towards the sensor, positive away from it
+    half = o.length_m / 2
+    beyond = np.abs(u) - half
+    if np.count_nonzero((depth > 1.0) & (depth <= 15.0) & (beyond <= reach_m)) >= 5:
+        return False  # something static behind it: a vehicle in front of a facade
+    z = map_lidar[:, 2] - o.base_z_m
+    line = (np.abs(depth) <= 0.5) & (z >= 0.5) & (z <= 3.0) & (beyond >= 0.5) & (beyond <= reach_m)
+    n_bins = int(np.ceil(reach_m))
+    for side in (-1.0, 1.0):
+        b = beyond[line & (np.sign(u) == side)]
+        if np.unique(np.floor(b).astype(int)).size >= min_share * n_bins:
+            return True
+    return False
+
+
 @dataclass
 class MapView:
     """The map at one epoch in the current LiDAR frame (m), with the voxels' cut flags."""

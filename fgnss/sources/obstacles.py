@@ -17,7 +17,7 @@ from fgnss.lidar.detect import Obstacle, detect
 from fgnss.lidar.odometry import cloud_xyz
 from fgnss.lidar.tracking import Tracker
 from fgnss.sources.drive import Frame
-from fgnss.sources.mapstage import MapStage, MapView, facade_above
+from fgnss.sources.mapstage import MapStage, MapView, facade_above, facade_in_line
 
 
 @dataclass
@@ -62,7 +62,11 @@ class FrameObstacles:
                               v_enu_mps)  # fmt: skip
             if self.cfg.gating.reject_facade_buses and detections:
                 before = self.map.view()
-                detections = [o for o in detections if not facade_above(o, before)]
+                detections = [
+                    o
+                    for o in detections
+                    if not (facade_above(o, before) or facade_in_line(o, before))
+                ]
                 n_facade = len(res.obstacles) - len(detections)
         yaw = fr.yaw_rad
         d_yaw = 0.0 if np.isnan(self.prev_yaw) or np.isnan(yaw) else yaw - self.prev_yaw
