@@ -11,7 +11,7 @@ from fgnss.config import load_config
 from fgnss.eval.detection import evaluate_detection
 from fgnss.io.pcd import read_pcd
 from fgnss.io.rosbag import CLOUD_DTYPE
-from fgnss.lidar.detect import Obstacle, detect
+from fgnss.lidar.detect import Obstacle, detect, ground_heights, movable_mask
 from fgnss.lidar.plots import plot_scan
 from fgnss.lidar.tracking import Tracker
 
@@ -143,3 +143,40 @@ def test_bad_scans_do_not_crash() -> None:
     assert any("max_points" in w for w in rb.warnings) and len(rb.obstacles) >= 1
     ground_only = detect(_cloud(xyz[:20000]), CFG)
     assert ground_only.obstacles == []
+
+
+def test_a_car_against_a_pole_is_not_a_partly_seen_bus() -> None:
+    """A parked car (4.7 m, 1.5 m tall) with a pole just behind it is one cluster, long enough
+    for a partly visible double-decker and tall enough (the pole, cut by the top beam): it is
+    tall at one spot only, so no bus (the narrow canyon's two false-bus scans at 45884-5). A
+    bus side seen over the same 4.7 m, tall along all of it, still is one."""
+    rng = np.random.default_rng(1)
+    g = np.column_stack([rng.uniform(-30, 30, (20000, 2)), rng.normal(-1.9, 0.01, 20000)])
+    car = np.column_stack([rng.uniform(-7, -2.3, 1500), rng.uniform(-7.0, -5.2, 1500),
+                           rng.uniform(-1.6, -0.4, 1500)])  # fmt: skip
+    pole = np.column_stack([rng.normal(-4.5, 0.05, 300), rng.normal(-7.1, 0.05, 300),
+                            rng.uniform(-1.9, 1.5, 300)])  # fmt: skip
+    res = detect(_cloud(np.concatenate([g, car, pole])), CFG)
+    assert res.obstacles == [] and any(not c["bus"] and c["h"] > 3.0 for c in res.clusters)
+    bx = rng.uniform(-7, -2.3, 3000)
+    side = np.column_stack([bx, np.full(3000, -5.2), rng.uniform(-1.6, 1.5, 3000)])
+    res = detect(_cloud(np.concatenate([g, side])), CFG)
+    assert [o.cls for o in res.obstacles] == ["double_decker"]
+
+
+def test_a_facade_seen_over_a_bus_stands_on_the_road() -> None:
+    """The lowest point near a facade whose foot a bus hides is no ground: the road plane
+    (z = -1.9 m, 1.5 % slope) is. Before, the facade's lowest visible point (4.6 m up) was
+    its ground, so its upper floors came out 0-1 m high and were cut as a movable object."""
+    rng = np.random.default_rng(3)
+    road = rng.uniform([-30, -15], [30, 15], (6000, 2))
+    wall_x = rng.uniform(-6, 6, 800)  # 20 m away, seen from 4.6 m up to the top beam (5.6)
+    wall_z = rng.uniform(4.6, 5.6, 800)
+    xyz = np.vstack([
+        np.column_stack([road, -1.9 + 0.015 * road[:, 0]]),
+        np.column_stack([wall_x, np.full(800, 20.0), wall_z - 1.9 + 0.015 * wall_x]),
+    ])  # fmt: skip
+    hag = xyz[:, 2] - ground_heights(xyz, CFG, road_plane=True)
+    assert np.abs(hag[:6000]).max() < 0.05
+    np.testing.assert_allclose(hag[6000:], wall_z, atol=0.1)
+    assert not movable_mask(xyz, CFG, 15.0, 4.8, hag)[6000:].any()

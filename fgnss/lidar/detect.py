@@ -4,7 +4,8 @@ Pipeline: sanitise (NaN/inf, units, size) -> range and ego crop -> ground remova
 clustering -> oriented boxes -> classification (Alg. 2) -> height extension -> top edge E-F.
 
 - Ground removal: a local ground height per 1 m cell (the lowest point of the 5 x 5 cells
-  around it), so slopes and kerbs (lower than `ground_height_m`) are handled; points higher
+  around it, or the scan's road plane where that lowest point is no road), so slopes and
+  kerbs (lower than `ground_height_m`) are handled; points higher
   than `max_height_m` above the ground are dropped (trees, upper facades).
 - Euclidean clustering (Alg. 1) as connected components of occupied `cluster_cell_m` cells
   (8-connectivity): points closer than one cell end up in one cluster; scipy.ndimage.label does
@@ -14,8 +15,9 @@ clustering -> oriented boxes -> classification (Alg. 2) -> height extension -> t
   the top.
   A bus seen from one side is completed away from the sensor to the class width.
 - Classification (Alg. 2): footprint within a class's length/width ranges, enough points, a
-  point spread along the long axis above `min_spread_m` (eq. 2-3), and an observed height that
-  is plausible for a vehicle (not a facade). The class decides the true height ("height
+  point spread along the long axis above `min_spread_m` (eq. 2-3), an observed height that
+  is plausible for a vehicle (not a facade), reached along half its length or more (a car
+  merged with a pole is tall at one spot only). The class decides the true height ("height
   extension"): the HDL-32E's +10.67 deg upper beam sees only ~2.5 m of a bus 3 m away, so a
   long vehicle whose top is cut by the field of view takes `default_tall_class`.
 - The top edge E-F is the top edge of the box face that looks at the sensor.
@@ -143,8 +145,35 @@ def crop(xyz: FloatArray, cfg: LidarConfig) -> FloatArray:
     return out
 
 
-def ground_heights(xyz: FloatArray, cfg: LidarConfig) -> FloatArray:
-    """Local ground height (m) under every point."""
+def _road_plane(
+    x_m: FloatArray, y_m: FloatArray, zmin_m: FloatArray, radius_m: float = 30.0
+) -> FloatArray | None:
+    """z = a + b x + c y (m) through the cells' lowest points that lie on the road: started
+    at the lower quartile of the cells within `radius_m` of the sensor, then refitted twice
+    to the cells within _ROAD_FIT_M of it. None when too few cells fit."""
+    near = np.hypot(x_m, y_m) <= radius_m
+    if np.count_nonzero(near) < 10:
+        return None
+    a = np.column_stack([np.ones(x_m.size), x_m, y_m])
+    coef = np.array([np.percentile(zmin_m[near], 25), 0.0, 0.0])
+    for _ in range(3):
+        fit = near & (np.abs(zmin_m - a @ coef) < _ROAD_FIT_M)
+        if np.count_nonzero(fit) < 10:
+            return None
+        coef = np.linalg.lstsq(a[fit], zmin_m[fit], rcond=None)[0]
+    return np.asarray(coef, dtype=np.float64)
+
+
+_ROAD_FIT_M = 0.3  # cells this close to the road plane fit it (m)
+_ROAD_TOL_M = 1.0  # a local ground this far above the road plane is no ground seen (m)
+
+
+def ground_heights(xyz: FloatArray, cfg: LidarConfig, road_plane: bool = False) -> FloatArray:
+    """Local ground height (m) under every point: the lowest point of the 5 x 5 cells around
+    it; with `road_plane`, not where that is more than _ROAD_TOL_M above the scan's road
+    plane — no ground was seen there (a facade seen over a bus, a pole behind a car) and
+    the plane is the ground. The detector uses the plane; the movable filter of odometry
+    and the map does not yet (docs/lidar.md: it costs the map gate raised facade tops)."""
     c = cfg.ground_cell_m
     ij = np.floor(xyz[:, :2] / c).astype(np.int64)
     lo = ij.min(axis=0)
@@ -153,6 +182,16 @@ def ground_heights(xyz: FloatArray, cfg: LidarConfig) -> FloatArray:
     zmin = np.full(shape, np.inf)
     np.minimum.at(zmin, (ij[:, 0], ij[:, 1]), xyz[:, 2])
     ground = ndimage.minimum_filter(zmin, size=5, mode="constant", cval=np.inf)
+    if road_plane:
+        cells = np.flatnonzero(np.isfinite(zmin))
+        ci, cj = np.unravel_index(cells, shape)
+        cx, cy = (ci + lo[0] + 0.5) * c, (cj + lo[1] + 0.5) * c
+        plane = _road_plane(cx, cy, zmin.ravel()[cells])
+        if plane is not None:  # per occupied cell: the plane where the window saw no road
+            road = plane[0] + plane[1] * cx + plane[2] * cy
+            flat = ground.ravel()
+            flat[cells] = np.where(flat[cells] > road + _ROAD_TOL_M, road, flat[cells])
+            ground = flat.reshape(shape)
     g = ground[ij[:, 0], ij[:, 1]]
     return np.where(np.isfinite(g), g, xyz[:, 2])
 
@@ -227,7 +266,7 @@ def detect(points: npt.NDArray[Any], cfg: LidarConfig) -> ScanResult:
     xyz = crop(xyz, cfg)
     if xyz.shape[0] == 0:
         return ScanResult([], n_in, 0, 0, [*warn, "no points after cropping"])
-    gz = ground_heights(xyz, cfg)
+    gz = ground_heights(xyz, cfg, road_plane=True)
     hag = xyz[:, 2] - gz
     is_ground = hag < cfg.ground_height_m
     near = is_ground & (np.hypot(xyz[:, 0], xyz[:, 1]) < 15.0)
@@ -286,6 +325,8 @@ def detect(points: npt.NDArray[Any], cfg: LidarConfig) -> ScanResult:
         axis = np.array([np.cos(yaw), np.sin(yaw)])
         spread = float(np.std(p[:, :2] @ axis))
         cls = classify(du, dv, obs_h, cut, spread, idx.size, cfg)
+        if cls is not None and _tall_share(p[:, :2] @ axis, p[:, 2] - base, du) < _MIN_TALL_SHARE:
+            cls = None  # tall at one spot only: a car against a pole, a sign, a tree trunk
         clusters.append(
             {
                 "xy": p[:, :2].mean(axis=0),
@@ -302,6 +343,18 @@ def detect(points: npt.NDArray[Any], cfg: LidarConfig) -> ScanResult:
             _extended_box(cls, cfg, yaw, u0, u1, v0, v1, base, obs_h, idx.size, spread)
         )
     return ScanResult(obstacles, n_in, int(is_ground.sum()), int(n_lab), warn, clusters)
+
+
+_TALL_M = 1.7  # a tall vehicle's side is this high above its base ...
+_MIN_TALL_SHARE = 0.5  # ... along this share of its length (1 m bins)
+
+
+def _tall_share(u_m: FloatArray, h_m: FloatArray, length_m: float) -> float:
+    """The share of a cluster's length (1 m bins along its long axis, points at `u_m`) where
+    it stands `_TALL_M` above its base (`h_m`: the points' heights above it)."""
+    n_bins = max(int(np.ceil(length_m)), 1)
+    b = np.clip(np.floor(u_m - u_m.min()).astype(np.int64), 0, n_bins - 1)
+    return float(np.unique(b[h_m >= _TALL_M]).size / n_bins)
 
 
 def _merge_fragments(

@@ -12,6 +12,7 @@ goes on); the epochs it affects are still gated, their map is as good as the see
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -85,11 +86,12 @@ def facade_in_line(
     o: Obstacle, map_lidar: FloatArray, reach_m: float = 8.0, min_share: float = 0.5
 ) -> bool:
     """Is this "vehicle" a stretch of the building line? The static map runs on past an end
-    of its box in line with its face towards the sensor (within 0.5 m, 0.5-3 m above its
-    base, over `min_share` of the `reach_m` beyond the end, 1 m bins) and holds nothing
-    behind that face (over 1 m farther from the sensor, along the box and that reach): a
-    facade's foot, its box completed into the building. A bus in a lane has a facade behind
-    it, so ghosts of a queue in line with it (the map keeps long clusters) leave it a bus."""
+    of its box in line with its face towards the sensor (within 0.5 m, 1-3 m above its base:
+    above railings and bollards, over `min_share` of the `reach_m` beyond the end, 1 m bins)
+    and holds nothing behind that face (1-40 m farther from the sensor, along the box and
+    that reach): a facade's foot, its box completed into the building. A bus in a lane has a
+    facade behind it, so ghosts of a queue in line with it (the map keeps long clusters)
+    leave it a bus."""
     if not map_lidar.size:
         return False
     c, s = np.cos(o.yaw_rad), np.sin(o.yaw_rad)
@@ -99,10 +101,10 @@ def facade_in_line(
     depth = away * v + o.width_m / 2  # from the face towards the sensor, positive away from it
     half = o.length_m / 2
     beyond = np.abs(u) - half
-    if np.count_nonzero((depth > 1.0) & (depth <= 15.0) & (beyond <= reach_m)) >= 5:
+    if np.count_nonzero((depth > 1.0) & (depth <= 40.0) & (beyond <= reach_m)) >= 5:
         return False  # something static behind it: a vehicle in front of a facade
     z = map_lidar[:, 2] - o.base_z_m
-    line = (np.abs(depth) <= 0.5) & (z >= 0.5) & (z <= 3.0) & (beyond >= 0.5) & (beyond <= reach_m)
+    line = (np.abs(depth) <= 0.5) & (z >= 1.0) & (z <= 3.0) & (beyond >= 0.5) & (beyond <= reach_m)
     n_bins = int(np.ceil(reach_m))
     for side in (-1.0, 1.0):
         b = beyond[line & (np.sign(u) == side)]
@@ -164,22 +166,28 @@ class MapStage:
         pose = self.scan.pose
         return np.asarray((self.map.points - pose[:3, 3]) @ pose[:3, :3])
 
-    def insert(self, points: npt.NDArray[Any], vehicles: list[Obstacle]) -> MapView:
+    def insert(
+        self, points: npt.NDArray[Any], vehicles: list[Obstacle], facades: Sequence[Obstacle] = ()
+    ) -> MapView:
         """Carve with the scan's beams, insert its static points (those odometry registered:
         without objects of a vehicle's size, `odometry.movable_*`, and without the tracked
         vehicles) with cut flags from the top beam, and return the map as the current scan
         sees it. Not `map.movable_*`, which cuts every low object whatever its length: in a
-        narrow street the foot of a facade beside the car is seen no higher than a bus."""
+        narrow street the foot of a facade beside the car is seen no higher than a bus —
+        which the movable filter cuts too, so the points of the "buses" found to be facades
+        (`facades`) go in whole: the next scan finds the facade there."""
         assert self.scan is not None and self.t0_ns is not None, "register() first"
         cfg = self.cfg
         pose = self.scan.pose
         xyz = self.static_xyz
         if vehicles:
             xyz = xyz[~in_vehicles(xyz, vehicles, cfg.map.vehicle_margin_m)]
-        el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
-        cut = el >= cfg.lidar.top_beam_deg - cfg.gating.top_beam_tol_deg
         beams = cloud_xyz(points)
         beams = beams[np.all(np.isfinite(beams), axis=1) & (np.linalg.norm(beams, axis=1) > 1.0)]
+        if facades:
+            xyz = np.vstack([xyz, beams[in_vehicles(beams, list(facades), 0.3)]])
+        el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+        cut = el >= cfg.lidar.top_beam_deg - cfg.gating.top_beam_tol_deg
         self.map.carve(pose[:3, 3], pose[:3, :3], beams)
         t_s = (self.scan.t_ns - self.t0_ns) * 1e-9
         self.map.insert(xyz @ pose[:3, :3].T + pose[:3, 3], t_s, pose[:3, 3], cut)

@@ -55,24 +55,23 @@ class FrameObstacles:
         res = detect(fr.scan, self.cfg.lidar)
         if res.warnings:
             status = (status + ";" + ";".join(res.warnings)).replace(",", " ")
-        detections, n_facade = res.obstacles, 0
+        detections, facades = res.obstacles, []
         if self.map is not None:
             assert fr.scan_t_ns is not None
             self.map.register(fr.scan, fr.scan_t_ns, (fr.roll_rad, fr.pitch_rad, fr.yaw_rad),
                               v_enu_mps)  # fmt: skip
             if self.cfg.gating.reject_facade_buses and detections:
                 before = self.map.view()
-                detections = [
-                    o
-                    for o in detections
-                    if not (facade_above(o, before) or facade_in_line(o, before))
-                ]
-                n_facade = len(res.obstacles) - len(detections)
+                is_facade = [facade_above(o, before) or facade_in_line(o, before)
+                             for o in detections]  # fmt: skip
+                facades = [o for o, f in zip(detections, is_facade, strict=True) if f]
+                detections = [o for o, f in zip(detections, is_facade, strict=True) if not f]
+        n_facade = len(facades)
         yaw = fr.yaw_rad
         d_yaw = 0.0 if np.isnan(self.prev_yaw) or np.isnan(yaw) else yaw - self.prev_yaw
         self.prev_yaw = yaw
         tracked = self.tracker.update(fr.t_ns / 1e9, detections, d_yaw)
-        view = None if self.map is None else self.map.insert(fr.scan, tracked)
+        view = None if self.map is None else self.map.insert(fr.scan, tracked, facades)
         if np.isnan(yaw):
             return FrameResult(None, tracked, res, status, view, n_facade)
         r, t = self.extr.lidar_to_antenna_enu(fr.roll_rad, fr.pitch_rad, yaw)
