@@ -158,7 +158,7 @@ MAP_DETECTORS = ("map", "bus+map")  # the detectors that build and test the stat
 class GatingConfig(_Model):
     # bus (the paper), bus-ray (exact ray test on the tracked vehicles), panorama (one scan,
     # Kumar's image), map (the accumulated static map), bus+map (bus-ray + map), none
-    detector: Literal["bus", "bus-ray", "panorama", "map", "bus+map", "none"] = "bus-ray"
+    detector: Literal["bus", "bus-ray", "panorama", "map", "bus+map", "none"] = "bus+map"
     policy: Literal["drop", "robust", "inflate"] = "drop"
     theta_thres_deg: Deg90 = 5.0  # paper criterion: elevation margin above the bus edge (deg)
     s_threshold: NonNeg = 10.0  # paper criterion: S threshold (Table I)

@@ -9,7 +9,7 @@ from fgnss.errors import ConfigError
 def test_defaults_and_presets() -> None:
     cfg = load_config()
     assert cfg.gnss.systems == ["G", "C"] and cfg.gnss.elevation_mask_deg == 20.0
-    assert cfg.gnss.weighting == "paper" and cfg.gating.detector == "bus-ray"
+    assert cfg.gnss.weighting == "paper" and cfg.gating.detector == "bus+map"  # issue 16
     paper = load_config("paper")
     assert paper.gating.detector == "bus"
     assert paper.gnss.snr_threshold_dbhz == 45.0 and paper.gating.theta_thres_deg == 5.0

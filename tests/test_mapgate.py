@@ -144,7 +144,7 @@ def test_facade_in_line_rejects_a_stretch_of_the_building_line() -> None:
 def test_map_gate_on_the_narrow_canyon(tmp_path: Path) -> None:
     """bus+map against the simulator's labels on canyon_drive (building NLOS dominates):
     building-NLOS recall >= 85 % at precision >= 90 %, the bus part as good as bus-ray, and
-    facade feet rejected as buses (false-bus scans halved at least); bus-ray alone finds no
+    facade feet rejected as buses (false-bus scans <= 1 %, 0 measured); bus-ray alone finds no
     building NLOS; wls-ef-ne 40 % below bus-ray's (19.22 vs 32.48 m measured)."""
     import json
 
@@ -174,9 +174,9 @@ def test_map_gate_on_the_narrow_canyon(tmp_path: Path) -> None:
     assert s["recall_building"] >= 0.85 and s["precision_building"] >= 0.90
     assert s["precision_bus_nlos_only"] >= 0.97 and s["recall_bus"] >= 0.95
     assert b["recall_building"] <= 0.05
-    # facades at the kerb read as buses in ~11 % of the scans without the map; with it 1.0 %
-    # on the simulator's flat facades (v3), 4.0 % since they carry relief (v4: issue 16)
-    assert false_bus["bus-ray"] >= 0.05 and false_bus["bus+map"] <= 0.5 * false_bus["bus-ray"]
+    # facades at the kerb read as buses in 10 % of the scans without the map; with it 0 %
+    # (issue 16: <= 1 %; 4.0 % before facade_in_line and the detector's road plane)
+    assert false_bus["bus-ray"] >= 0.05 and false_bus["bus+map"] <= 0.01
     assert mae["bus+map"] <= 0.6 * mae["bus-ray"]
 
 

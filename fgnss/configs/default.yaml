@@ -30,7 +30,7 @@ solver:
   lm_rel_tol: 1.0e-12        # LM relative step criterion |h| <= eps (|x| + eps)
   max_gdop: 30.0             # epochs with a larger GDOP get status high_gdop (RTKLIB: 30)
 gating:
-  detector: bus-ray          # bus (paper's Alg. 3) | bus-ray | panorama | map | bus+map | none
+  detector: bus+map          # bus (paper's Alg. 3) | bus-ray | panorama | map | bus+map | none
   map_test: ray              # map detectors: ray (height-map skyline) | panorama (Kumar)
   facade_extension_m: 60.0   # map: a facade whose top the top beam cut may go this much higher
   cn0_drop_db: 5.0           # map: under such a facade, NLOS if this far below line-of-sight C/N0

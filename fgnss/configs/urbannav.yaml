@@ -6,7 +6,7 @@ gnss:
   elevation_mask_deg: 15.0   # a moving car in TST: 20 deg leaves too few satellites at times
   weighting: paper           # eq. (8) C/N0-elevation weights
 gating:
-  detector: bus-ray          # LiDAR boxes ray-traced into the skyplot with the INS yaw
+  detector: bus+map          # LiDAR boxes ray-traced with the INS yaw + the static map
   policy: drop               # dropped NLOS; `inflate` keeps them at sigma x 32
 lidar:
   ego_box_m: [-2.5, 2.5, -1.2, 1.2]  # the data-collection car around the roof LiDAR
