@@ -272,7 +272,7 @@ class OdometryConfig(_Model):
     max_doppler_gap_m: NonNeg = 0.3  # an epoch's odometry this far from the Doppler motion ...
     max_doppler_gap_frac: NonNeg = 0.05  # ... plus this share of it gets no factor
     sigma_m: Pos = 0.05  # relative-pose factor: translation sigma per epoch (m) ...
-    sigma_frac: NonNeg = 0.01  # ... plus this share of the distance travelled
+    sigma_frac: NonNeg = 0.01  # ... plus, along the motion, this share of the distance
     sigma_deg: Pos = 0.1  # rotation sigma per epoch (deg)
     max_chain_s: Pos = 2.0  # epochs farther apart than this get no odometry factor (s)
 

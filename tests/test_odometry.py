@@ -272,3 +272,25 @@ def test_ten_hz_simulated_drives_against_truth(tmp_path, preset: str, seed: int)
     assert s.segment_error_pct <= 1.0, s
     assert s.translation_error_pct <= 2.0, s
     assert abs(s.yaw_drift_deg_per_100m) <= 0.5, s
+
+
+def test_the_odometry_factor_is_looser_along_the_motion() -> None:
+    """The relative-pose factor's translation sigma is `sigma_along_m` along the measured
+    displacement and `sigma_m` across it (scan registration errs in scale along a street)."""
+    import gtsam
+
+    from fgnss.graph.factors import RelativePose, key_pose, odometry_factor
+
+    rel = np.eye(4)
+    rel[:3, 3] = [3.0, 4.0, 0.0]  # 5 m, along (0.6, 0.8, 0)
+    f = odometry_factor(1, RelativePose(rel, np.radians(0.1), 0.05, 0.10))
+
+    def cost(offset_m: list[float]) -> float:
+        v = gtsam.Values()
+        v.insert(key_pose(0), gtsam.Pose3())
+        v.insert(key_pose(1), gtsam.Pose3(gtsam.Rot3(), rel[:3, 3] + np.asarray(offset_m)))
+        return float(f.error(v))
+
+    assert cost([0.06, 0.08, 0.0]) == pytest.approx(0.5 * (0.1 / 0.10) ** 2, rel=1e-6)
+    assert cost([-0.08, 0.06, 0.0]) == pytest.approx(0.5 * (0.1 / 0.05) ** 2, rel=1e-6)
+    assert cost([0.0, 0.0, 0.1]) == pytest.approx(0.5 * (0.1 / 0.05) ** 2, rel=1e-6)

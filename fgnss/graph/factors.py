@@ -326,19 +326,28 @@ def clock_factor(
 @dataclass(frozen=True)
 class RelativePose:
     """A measured body motion from the previous epoch (4x4: previous <- this) with its
-    sigmas (rotation rad, translation m), for a BetweenFactorPose3."""
+    sigmas (rotation rad; translation m across the motion, and along it), for a
+    BetweenFactorPose3."""
 
     rel: FloatArray
     sigma_rot_rad: float
     sigma_m: float
+    sigma_along_m: float | None = None  # None: sigma_m
 
 
 def odometry_factor(k: int, odo: RelativePose) -> gtsam.NonlinearFactor:
-    """BetweenFactorPose3 from p_{k-1} to p_k (GTSAM's tangent order: rotation, translation)."""
-    sigmas = np.r_[np.full(3, odo.sigma_rot_rad), np.full(3, odo.sigma_m)]
-    return gtsam.BetweenFactorPose3(
-        key_pose(k - 1), key_pose(k), gtsam.Pose3(odo.rel), gtsam.noiseModel.Diagonal.Sigmas(sigmas)
-    )
+    """BetweenFactorPose3 from p_{k-1} to p_k (GTSAM's tangent order: rotation, translation)
+    with `sigma_along_m` along the measured displacement and `sigma_m` across it."""
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = np.eye(3) * odo.sigma_rot_rad**2
+    cov[3:, 3:] = np.eye(3) * odo.sigma_m**2
+    d = odo.rel[:3, 3]
+    n = float(np.linalg.norm(d))
+    if odo.sigma_along_m is not None and n > 0:
+        u = d / n
+        cov[3:, 3:] += (odo.sigma_along_m**2 - odo.sigma_m**2) * np.outer(u, u)
+    noise = gtsam.noiseModel.Gaussian.Covariance(cov)
+    return gtsam.BetweenFactorPose3(key_pose(k - 1), key_pose(k), gtsam.Pose3(odo.rel), noise)
 
 
 LOOSE_ROT_SIGMA_RAD = 10.0  # a displacement factor leaves the attitude to its priors

@@ -56,12 +56,14 @@ class DriveOdometry:
 
 def relative_pose(e: OdometryEpoch | None, cfg: Config) -> RelativePose | None:
     """An `ok` epoch's odometry as the graph's relative-pose input, with sigmas from
-    `odometry.sigma_*` (translation: the base plus a share of the distance)."""
+    `odometry.sigma_*`: translation `sigma_m` across the motion and, along it, plus the
+    share `sigma_frac` of the distance (registration errs in scale along the street: hk
+    1 Hz RMS 6.6 cm along, 2.8 across, 2.5 vertical for 4.9 m per epoch)."""
     if e is None or e.status != OK:
         return None
     o = cfg.odometry
     dist = float(np.linalg.norm(e.rel[:3, 3]))
-    return RelativePose(e.rel, np.radians(o.sigma_deg), o.sigma_m + o.sigma_frac * dist)
+    return RelativePose(e.rel, np.radians(o.sigma_deg), o.sigma_m, o.sigma_m + o.sigma_frac * dist)
 
 
 def disagrees_with_doppler(
