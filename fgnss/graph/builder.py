@@ -103,6 +103,7 @@ class EpochUpdate:
     keys: list[int]
     status: str
     n_pr: int = 0  # the last n_pr factors of `graph` are pseudoranges
+    tdcp: tuple[int, gtsam.NonlinearFactor] | None = None  # (index in `graph`, true factor)
 
 
 @dataclass
@@ -202,6 +203,7 @@ class DriveGraphBuilder:
         self.att_sigma_rad = np.radians(np.asarray(cfg.graph.attitude_sigma_deg, dtype=float))
         self.jumps = ClockJumpDetector(cfg.graph.clock_jump_m)
         self.tdcp_huber_k = cfg.tdcp.huber_k
+        self.tdcp_scale = 1.0  # batch continuation: the displacements' covariance factor
 
     @property
     def started(self) -> bool:
@@ -263,6 +265,7 @@ class DriveGraphBuilder:
             return None
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
+        tdcp: tuple[int, gtsam.NonlinearFactor] | None = None
         linked = k > 0 and not restart
         dt, jump = 0.0, False
         if linked:
@@ -286,9 +289,10 @@ class DriveGraphBuilder:
             if inp.odometry is not None:
                 graph.add(odometry_factor(k, inp.odometry))
             if inp.tdcp is not None:
-                graph.add(
-                    self._displacement(k, inp.tdcp, (rot_prev, rot), (arm_prev, self.prev_arm))
-                )
+                args = (k, inp.tdcp, (rot_prev, rot), (arm_prev, self.prev_arm))
+                if self.tdcp_scale != 1.0:  # the loose factor in the graph, the true one kept
+                    tdcp = (graph.size(), self._displacement(*args, scale=1.0))
+                graph.add(self._displacement(*args, scale=self.tdcp_scale))
         self.prev_values = values
         self.prev_clk_s, self.prev_drift = self.clk_s.copy(), float(self.drift)
         n_meas = self._pseudoranges(graph, inp, k, robust_mask)
@@ -297,7 +301,7 @@ class DriveGraphBuilder:
         keys = [key_pose(k), key_vel(k), key_drift(k)] + [key_clk(c, k) for c in range(self.n_clk)]
         self.k, self.t_prev = k, inp.t_s
         self.prev_stationary = inp.stationary
-        return EpochUpdate(graph, values, keys, status, n_meas)
+        return EpochUpdate(graph, values, keys, status, n_meas, tdcp)
 
     def _displacement(
         self,
@@ -305,13 +309,14 @@ class DriveGraphBuilder:
         disp: Displacement,
         rots: tuple[FloatArray, FloatArray],
         arms: tuple[FloatArray, FloatArray],
+        scale: float = 1.0,
     ) -> gtsam.NonlinearFactor:
         """The carrier-phase displacement of the antenna from the last epoch, as the body's
-        (the lever arm's turn taken off), in the nav frame."""
+        (the lever arm's turn taken off), in the nav frame; its covariance times `scale`."""
         assert self.frame is not None
         r = self.frame.ecef_r_nav
         d_nav = r.T @ disp.d_ecef_m - (arms[1] - arms[0])
-        cov_nav = r.T @ disp.cov_ecef_m2 @ r
+        cov_nav = r.T @ disp.cov_ecef_m2 @ r * scale
         return displacement_factor(k, d_nav, cov_nav, rots, self.tdcp_huber_k)
 
     def _min_sats(self, meas: EpochMeasurements) -> int:

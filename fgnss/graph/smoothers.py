@@ -162,17 +162,22 @@ def solve_batch_graph(
     n_ep = len(inputs.epochs)
     run = _empty(n_ep, n_clk)
     builder = DriveGraphBuilder(cfg, n_clk, kernels=not gnc)
+    if not gnc:
+        builder.tdcp_scale = TDCP_START_SCALE
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     rows: dict[int, int] = {}
     inliers: list[int] = []
     keys: list[int] = []
+    tdcp: list[tuple[int, gtsam.NonlinearFactor]] = []  # (index, true factor)
     for e, (inp, mask) in enumerate(_epochs(inputs, f"{name}: building the graph", progress)):
         up = builder.add(inp, mask)
         if up is None:
             continue
         keys += up.keys
         n0 = graph.size()
+        if up.tdcp is not None:
+            tdcp.append((n0 + up.tdcp[0], up.tdcp[1]))
         inliers += range(n0, n0 + up.graph.size() - up.n_pr)
         graph.push_back(up.graph)
         values.insert(up.values)
@@ -188,7 +193,12 @@ def solve_batch_graph(
     if gnc:
         result = _gnc(graph, values, keys, inliers)
     else:
-        result = optimize(graph, values, cfg.graph.batch_rel_tol, chrono_ordering(keys))
+        order = chrono_ordering(keys)
+        result = optimize(graph, values, cfg.graph.batch_rel_tol, order)
+        if tdcp:  # the carrier phase at its own sigma, from where the loose chain settled
+            for i, f in tdcp:
+                graph.replace(i, f)
+            result = optimize(graph, result, cfg.graph.batch_rel_tol, order)
     for k, e in rows.items():
         _store(run, e, builder.fix(builder.read(result, k), k, 0.0, ""))
     run.ecef_r_nav = None if builder.frame is None else builder.frame.ecef_r_nav
@@ -198,6 +208,12 @@ def solve_batch_graph(
 
 
 GNC_INNER_ITERATIONS = 1
+# Batch with carrier phase is solved twice: first with every displacement's covariance times
+# this, then at its own from there. A phase-tight chain from the WLS start can settle in a
+# basin where a stop's NLOS carries the whole chain (tst2019: MAE 13.8 m against 9.9 without
+# TDCP); loose, the pseudoranges place it, and the true phase then barely moves it (9.4 m).
+# x100 is not loose enough there (14.98 m), x900 and x1e4 are (docs/tdcp.md).
+TDCP_START_SCALE = 1e4
 
 
 def _gnc(
