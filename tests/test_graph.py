@@ -123,6 +123,21 @@ def test_the_cauchy_default_on_tst2019(dataset) -> None:  # type: ignore[no-unty
     assert m["fgo"]["rmse_h_m"] <= min(6.0, 0.3 * m["wls-ef"]["rmse_h_m"]), m
 
 
+@pytest.mark.slow
+def test_carrier_phase_does_not_make_tst2019_worse(dataset) -> None:  # type: ignore[no-untyped-def]
+    """Batch FGO with TDCP, solved loose first (TDCP_START_SCALE) and then at the phase's own
+    sigma, beats FGO without it on every figure (9.39 / 5.05 / 9.85 m against 9.87 / 5.22 /
+    10.57 measured); in one solve the phase-tight chain followed a stop's NLOS (13.80 m)."""
+    cfg, b, d = _tst(dataset)
+    truth = read_truth(d / "groundTruth_TST.csv")
+    m0 = evaluate_methods(b, solve_batch(b, cfg, ["fgo"]), truth, 1.5)["fgo"]
+    cfg1 = load_config(None, ["graph.tdcp=true"])
+    m1 = evaluate_methods(b, solve_batch(b, cfg1, ["fgo"]), truth, 1.5)["fgo"]
+    for k in ("mae_3d_m", "rmse_h_m", "rmse_v_m"):
+        assert m1[k] < m0[k], (k, m0, m1)
+    assert m1["mae_3d_m"] <= 10.0, m1
+
+
 def test_clock_jump_and_outage_are_bridged(dataset) -> None:  # type: ignore[no-untyped-def]
     cfg, b = _geonet(dataset)
     base = solve_batch(b, cfg, ["fgo"])["fgo"].sol
