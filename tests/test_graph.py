@@ -44,12 +44,12 @@ def _tst(dataset, sets: list[str] | None = None) -> tuple[Config, EpochBatch, Pa
     return cfg, b, d
 
 
-def _epoch_equivalence(cfg: Config, batch: EpochBatch) -> None:
+def _epoch_equivalence(cfg: Config, batch: EpochBatch, min_ok: int = 100) -> None:
     res = solve_batch(batch, cfg, ["wls-ef", "fgo-epoch"])
     ref, g = res["wls-ef"].sol, res["fgo-epoch"].sol
     assert np.array_equal(ref.status, g.status)
     ok = ref.status == "ok"
-    assert ok.sum() > 100
+    assert ok.sum() >= min_ok
     d = np.linalg.norm(g.x_ecef_m[ok] - ref.x_ecef_m[ok], axis=1)
     assert d.max() <= 1e-3  # every epoch within 1 mm
     assert np.nanmax(np.abs(g.clock_m[ok] - ref.clock_m[ok])) <= 1e-3
@@ -443,3 +443,27 @@ def test_a_bridged_epoch_reports_the_pseudoranges_it_holds(dataset) -> None:  # 
     assert np.all(np.isfinite(sol.residual_m[e, used])) and np.all(
         abs(sol.residual_m[e, used]) < 50
     )
+
+
+def test_four_receiver_clocks_in_the_graph(dataset) -> None:  # type: ignore[no-untyped-def]
+    """GPS, GLONASS, Galileo and BeiDou: four clocks (QZSS shares GPS's). The fourth clock's
+    key was the drift's ("d"): every graph method failed on a 4-system drive."""
+    from fgnss.graph.factors import key_clk, key_drift, key_pose, key_vel
+
+    keys = [key_clk(i, 7) for i in range(5)] + [key_drift(7), key_pose(7), key_vel(7)]
+    assert len(set(keys)) == len(keys)
+    d = dataset("ubx")
+    cfg = load_config(None, ["gnss.systems=[G,R,E,J,C]"])
+    obs, nav = d / "f9p_rawx_sfrbx.convbin.obs", d / "f9p_rawx_sfrbx.convbin_gal_logiono.nav"
+    batch = prepare_epochs(read_obs(obs), read_navs([nav]), cfg.gnss)
+    assert len(batch.clock_systems) == 4
+    _epoch_equivalence(cfg, batch, min_ok=50)
+    res = solve_batch(batch, cfg, ["wls-ef", "fgo", "isam2"])
+    ok = res["wls-ef"].sol.status == "ok"
+    for m in ("fgo", "isam2"):
+        sol = res[m].sol
+        assert np.all(sol.status[ok] == "ok")
+        # a (nearly) static receiver whose WLS fixes wander ~10 m: the graph's stay with them
+        x_wls = res["wls-ef"].sol.x_ecef_m[ok]
+        assert np.linalg.norm(sol.x_ecef_m[ok] - np.median(x_wls, 0), axis=1).max() < 15.0
+

@@ -29,7 +29,9 @@ def key_drift(k: int) -> int:
 
 
 def key_clk(sys_index: int, k: int) -> int:
-    return int(gtsam.symbol(chr(ord("a") + sys_index), k))
+    """Receiver clock (s) of clock system `sys_index` (0-4: A-E, apart from the other keys;
+    with lower-case letters the fourth system's clock was the drift's key "d")."""
+    return int(gtsam.symbol(chr(ord("A") + sys_index), k))
 
 
 ROBUST_KERNELS = ("huber", "cauchy", "dcs", "gm", "tukey")
