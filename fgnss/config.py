@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from fgnss.errors import ConfigError
 
 SystemLetter = Literal["G", "R", "E", "C", "J"]
+SYSTEMS: tuple[SystemLetter, ...] = ("G", "C")  # gnss.systems by default
 SATELLITE_PATTERN = r"^[GRECJ](0[1-9]|[1-9][0-9])$"  # G05, C06, R24: RINEX letter + 2 digits
 # value ranges of the numeric keys (a value outside is an error naming the key)
 Pos = Annotated[float, Field(gt=0)]
@@ -63,17 +64,14 @@ class RtklibWeightConfig(_Model):
 
 
 class GnssConfig(_Model):
-    systems: list[SystemLetter] = Field(
-        default_factory=lambda: list[SystemLetter](["G", "C"]), min_length=1
-    )
+    systems: list[SystemLetter] = Field(default_factory=lambda: list(SYSTEMS), min_length=1)
     elevation_mask_deg: Deg90 = 20.0
     weighting: Literal["paper", "rtklib", "unit"] = "paper"
     iono: Literal["klobuchar", "none"] = "klobuchar"
     tropo: Literal["saastamoinen", "none"] = "saastamoinen"
     snr_threshold_dbhz: NonNeg = 45.0
-    codes: dict[str, list[str]] = Field(
-        default_factory=lambda: dict(DEFAULT_CODES)
-    )  # pseudorange code priority per system
+    # pseudorange code priority per system
+    codes: dict[str, list[str]] = Field(default_factory=lambda: dict(DEFAULT_CODES))
     compat: Literal["icd", "rtklib"] = "icd"
     paper_weight: PaperWeightConfig = Field(default_factory=PaperWeightConfig)
     rtklib_weight: RtklibWeightConfig = Field(default_factory=RtklibWeightConfig)
@@ -194,8 +192,10 @@ class GraphConfig(_Model):
     robust_kernel: Literal["huber", "cauchy", "dcs", "gm", "tukey", "none"] = "cauchy"
     robust_all: bool = True  # drive graphs: the kernel on every pseudorange, not only gated ones
     accel_psd_m2ps3: Pos = 1.0  # constant-velocity model: white-acceleration PSD
+    accel_psd_up_m2ps3: Pos = 0.01  # its vertical (nav up) component: cars climb gently
     clock_rw_m: Pos = 1.0  # receiver clock random walk (m / sqrt(s))
     drift_rw_mps: Pos = 0.1  # clock drift random walk (m/s / sqrt(s))
+    isb_rw_m: NonNeg = 0.01  # inter-system clock bias random walk (m / sqrt(s)); 0: unlinked
     clock_jump_m: Pos = 1000.0  # a clock step larger than this (vs the drift) is a jump
     prior_pos_m: Pos = 100.0  # first epoch: position prior sigma about the WLS fix
     prior_vel_mps: Pos = 30.0  # first-epoch velocity prior sigma (m/s)

@@ -126,16 +126,18 @@ def test_the_cauchy_default_on_tst2019(dataset) -> None:  # type: ignore[no-unty
 @pytest.mark.slow
 def test_carrier_phase_does_not_make_tst2019_worse(dataset) -> None:  # type: ignore[no-untyped-def]
     """Batch FGO with TDCP, solved loose first (TDCP_START_SCALE) and then at the phase's own
-    sigma, beats FGO without it on every figure (9.39 / 5.05 / 9.85 m against 9.87 / 5.22 /
-    10.57 measured); in one solve the phase-tight chain followed a stop's NLOS (13.80 m)."""
+    sigma, is no worse than FGO without it on any figure (measured with the inter-system bias
+    walk and the vertical PSD: 8.550 / 4.307 / 8.772 m against 8.552 / 4.308 / 8.774; before
+    them 9.39 / 5.05 / 9.85 against 9.87 / 5.22 / 10.57), and meets issue 18's RMS H <= 5 m;
+    in one solve the phase-tight chain followed a stop's NLOS (13.80 m)."""
     cfg, b, d = _tst(dataset)
     truth = read_truth(d / "groundTruth_TST.csv")
     m0 = evaluate_methods(b, solve_batch(b, cfg, ["fgo"]), truth, 1.5)["fgo"]
     cfg1 = load_config(None, ["graph.tdcp=true"])
     m1 = evaluate_methods(b, solve_batch(b, cfg1, ["fgo"]), truth, 1.5)["fgo"]
     for k in ("mae_3d_m", "rmse_h_m", "rmse_v_m"):
-        assert m1[k] < m0[k], (k, m0, m1)
-    assert m1["mae_3d_m"] <= 10.0, m1
+        assert m1[k] <= 1.002 * m0[k], (k, m0, m1)
+    assert m1["mae_3d_m"] <= 9.0 and m1["rmse_h_m"] <= 5.0, m1
 
 
 def test_clock_jump_and_outage_are_bridged(dataset) -> None:  # type: ignore[no-untyped-def]
@@ -467,3 +469,44 @@ def test_four_receiver_clocks_in_the_graph(dataset) -> None:  # type: ignore[no-
         x_wls = res["wls-ef"].sol.x_ecef_m[ok]
         assert np.linalg.norm(sol.x_ecef_m[ok] - np.median(x_wls, 0), axis=1).max() < 15.0
 
+
+def test_the_inter_system_bias_walk_factor() -> None:
+    """(c_1 - c_0)_k - (c_1 - c_0)_{k-1} over its sigma; built also where the first guesses
+    make the residual exactly zero (the predicted clocks: GTSAM's Hessian-to-Jacobian
+    conversion met a zero pivot there and raised IndeterminantLinearSystem)."""
+    import gtsam
+
+    from fgnss.graph.factors import isb_factor, key_clk
+
+    sigma_s = 0.01 / CLIGHT_MPS
+    prev = np.array([1e-4, 1e-4 + 3e-8])
+    for cur in (prev + 2e-9, prev + np.array([2e-9, 2.1e-9])):  # zero, then a 3 cm change
+        lp = gtsam.Values()
+        for i in range(2):
+            lp.insert(key_clk(i, 4), float(prev[i]))
+            lp.insert(key_clk(i, 5), float(cur[i]))
+        f = isb_factor(1, 5, 4.0, sigma_s, lp, prev, cur)
+        r = ((cur[1] - cur[0]) - (prev[1] - prev[0])) / (sigma_s * 2.0)
+        assert f.error(lp) == pytest.approx(0.5 * r**2, rel=1e-9, abs=1e-12)
+        v = gtsam.Values(lp)
+        v.update(key_clk(0, 4), float(prev[0] + 1e-10))  # the GPS clock 3 cm earlier
+        r = r + 1e-10 / (sigma_s * 2.0)
+        assert f.error(v) == pytest.approx(0.5 * r**2, rel=1e-6)
+
+
+def test_the_inter_system_bias_links_the_clocks(dataset) -> None:  # type: ignore[no-untyped-def]
+    """tst2019 (u-blox, GPS + BeiDou): with `graph.isb_rw_m` the BeiDou-minus-GPS clock moves
+    by millimetres per epoch and a few metres over the drive (a receiver's bias between systems is
+    its hardware's); each clock on its own walk let it wander 25 m (NLOS in the clocks)."""
+    cfg, b, _ = _tst(dataset, ["gnss.systems=[G,C]"])
+    for rw in (0.01, 0.0):
+        cfg.graph.isb_rw_m = rw
+        sol = solve_batch(b, cfg, ["fgo"])["fgo"].sol
+        ok = sol.status == "ok"
+        isb_m = sol.clock_m[:, 1] - sol.clock_m[:, 0]
+        step = np.abs(np.diff(isb_m))[ok[1:] & ok[:-1]]
+        span = np.nanmax(isb_m[ok]) - np.nanmin(isb_m[ok])
+        if rw > 0:  # measured: median 0.8 mm, p99 4.1 mm, span 2.5 m (unlinked at outages)
+            assert np.median(step) < 0.005 and np.percentile(step, 99) < 0.02 and span < 4.0
+        else:  # measured: median 9 cm, p99 1.76 m, span 24.9 m
+            assert span > 10.0

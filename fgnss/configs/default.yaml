@@ -45,8 +45,10 @@ graph:
   robust_kernel: cauchy      # cauchy | huber | dcs | gm | tukey | none (docs/graph.md)
   robust_all: true           # drive graphs: kernel on every pseudorange (else only gated ones)
   accel_psd_m2ps3: 1.0       # constant velocity, white-noise acceleration PSD
+  accel_psd_up_m2ps3: 0.01   # its vertical (nav up) component: cars climb gently
   clock_rw_m: 1.0            # receiver clock random walk (m/sqrt(s))
   drift_rw_mps: 0.1          # clock drift random walk (m/s/sqrt(s))
+  isb_rw_m: 0.01             # inter-system clock bias random walk (m/sqrt(s)); 0: unlinked
   clock_jump_m: 1000.0       # larger clock steps are treated as receiver clock jumps
   prior_pos_m: 100.0         # first-epoch priors about the WLS fix
   prior_vel_mps: 30.0

@@ -37,6 +37,7 @@ from fgnss.graph.factors import (
     cv_factor,
     displacement_factor,
     doppler_factors,
+    isb_factor,
     key_clk,
     key_drift,
     key_pose,
@@ -185,6 +186,8 @@ class DriveGraphBuilder:
             None if cfg.graph.robust_kernel == "none" or not kernels else cfg.graph.robust_kernel
         )
         self.n_clk = n_clk
+        self.isb = cfg.graph.isb_rw_m > 0
+        self.prev_seen = np.zeros(n_clk, dtype=bool)  # clock systems the last epoch observed
         self.k = -1
         self.t_prev = 0.0
         self.frame: NavFrame | None = None
@@ -284,8 +287,11 @@ class DriveGraphBuilder:
         for c in range(self.n_clk):
             values.insert(key_clk(c, k), float(self.clk_s[c]))
         values.insert(key_drift(k), float(self.drift))
+        seen = np.zeros(self.n_clk, dtype=bool)  # the clock systems this epoch observes
+        if inp.meas is not None:
+            seen[inp.meas.sys_index] = True
         if linked:
-            self._clock_links(graph, values, k, dt, jump)
+            self._clock_links(graph, values, k, dt, jump, seen)
             if inp.odometry is not None:
                 graph.add(odometry_factor(k, inp.odometry))
             if inp.tdcp is not None:
@@ -293,7 +299,7 @@ class DriveGraphBuilder:
                 if self.tdcp_scale != 1.0:  # the loose factor in the graph, the true one kept
                     tdcp = (graph.size(), self._displacement(*args, scale=1.0))
                 graph.add(self._displacement(*args, scale=self.tdcp_scale))
-        self.prev_values = values
+        self.prev_values, self.prev_seen = values, seen
         self.prev_clk_s, self.prev_drift = self.clk_s.copy(), float(self.drift)
         n_meas = self._pseudoranges(graph, inp, k, robust_mask)
         if inp.meas is None or n_meas < self._min_sats(inp.meas):
@@ -395,7 +401,8 @@ class DriveGraphBuilder:
         v_lin = frame.ecef_r_nav @ self.v
         if dt > 0.0:
             still = inp.stationary and self.prev_stationary
-            q = self.g.static_accel_psd_m2ps3 if still else self.g.accel_psd_m2ps3
+            q_still = self.g.static_accel_psd_m2ps3
+            q = (q_still, q_still) if still else (self.g.accel_psd_m2ps3, self.g.accel_psd_up_m2ps3)
             poses, vels = (self.prev_pose_lin, pose_lin), (self.prev_v_lin, v_lin)
             graph.add(cv_factor(k, dt, q, frame.ecef_r_nav, poses, vels))
         self.prev_pose_lin, self.prev_v_lin = pose_lin, v_lin
@@ -415,9 +422,13 @@ class DriveGraphBuilder:
         k: int,
         dt: float,
         jump: bool,
+        seen: BoolArray,
     ) -> None:
         """Each clock's random walk driven by the drift, linearised at this and the last
-        epoch's first guesses; loose (`graph.jump_clock_sigma_s`) across a clock jump."""
+        epoch's first guesses; loose (`graph.jump_clock_sigma_s`) across a clock jump. With
+        `graph.isb_rw_m`, each further clock's bias against the first walks slowly too, across
+        jumps (a jump moves every clock), between epochs of which one observes that system (a
+        system never observed has no level to link: its clock stays on its own walk)."""
         sigma = self.g.jump_clock_sigma_s / np.sqrt(dt) if jump else self.g.clock_rw_m / CLIGHT_MPS
         lp = gtsam.Values()
         lp.insert(self.prev_values)
@@ -435,6 +446,9 @@ class DriveGraphBuilder:
                     float(self.clk_s[c]),
                 )
             )
+            if c > 0 and self.isb and (seen[c] or self.prev_seen[c]):
+                sigma_isb = self.g.isb_rw_m / CLIGHT_MPS
+                graph.add(isb_factor(c, k, dt, sigma_isb, lp, self.prev_clk_s, self.clk_s))
 
     def _pseudoranges(
         self,

@@ -160,10 +160,31 @@ def multi_key_factor(
     `lp` (its own values of those keys), as one C++ factor. GTSAM's Python JacobianFactor
     takes at most three keys, so the factor is assembled in information form (a sum of
     two-key HessianFactors: the diagonal blocks in the first pair touching a key, the cross
-    blocks in their pair) and converted back to a JacobianFactor."""
+    blocks in their pair) and converted back to a JacobianFactor. That conversion is a
+    Cholesky of a rank-deficient matrix: where round-off makes a pivot negative it is done
+    again with 1e-9 of the largest information added on the diagonal (a prior at `lp` no
+    solution feels)."""
     n = len(terms)
     gram = [[terms[i][1].T @ terms[j][1] for j in range(n)] for i in range(n)]
     lin = [-(terms[i][1].T @ r0) for i in range(n)]
+    try:
+        jf = gtsam.JacobianFactor(_hessian(terms, gram, lin, r0))
+    except RuntimeError:  # gtsam's IndeterminantLinearSystemException
+        eps = 1e-9 * max(float(np.max(np.diag(gram[i][i]))) for i in range(n))
+        for i in range(n):
+            gram[i][i] = gram[i][i] + eps * np.eye(gram[i][i].shape[0])
+        jf = gtsam.JacobianFactor(_hessian(terms, gram, lin, r0))
+    return gtsam.LinearContainerFactor(jf, lp)
+
+
+def _hessian(
+    terms: list[tuple[int, FloatArray]],
+    gram: list[list[FloatArray]],
+    lin: list[FloatArray],
+    r0: FloatArray,
+) -> gtsam.HessianFactor:
+    """One HessianFactor from the pairs of `terms` (multi_key_factor)."""
+    n = len(terms)
     gfg = gtsam.GaussianFactorGraph()
     done: set[int] = set()
     for i in range(n):
@@ -177,20 +198,15 @@ def multi_key_factor(
             f = float(r0 @ r0) if not done else 0.0
             done |= {i, j}
             gfg.add(gtsam.HessianFactor(ki, kj, gii, gram[i][j], gi, gjj, gj, f))
-    jf = gtsam.JacobianFactor(gtsam.HessianFactor(gfg))
-    return gtsam.LinearContainerFactor(jf, lp)
+    return gtsam.HessianFactor(gfg)
 
 
 @lru_cache(maxsize=256)
-def _cv_sqrt_info(dt: float, q_acc: float) -> FloatArray:
-    """The constant-velocity model's whitening for one interval (the same for most epochs)."""
-    eye = np.eye(3)
-    q = np.block(
-        [
-            [q_acc * dt**3 / 3 * eye, q_acc * dt**2 / 2 * eye],
-            [q_acc * dt**2 / 2 * eye, q_acc * dt * eye],
-        ]
-    )
+def _cv_sqrt_info(dt: float, q_acc: float, q_up: float) -> FloatArray:
+    """The constant-velocity model's whitening for one interval (the same for most epochs):
+    PSD `q_acc` along nav east and north, `q_up` along up."""
+    q_axes = np.diag([q_acc, q_acc, q_up])
+    q = np.block([[q_axes * dt**3 / 3, q_axes * dt**2 / 2], [q_axes * dt**2 / 2, q_axes * dt]])
     w = _sqrt_info(q)
     w.setflags(write=False)
     return w
@@ -199,17 +215,17 @@ def _cv_sqrt_info(dt: float, q_acc: float) -> FloatArray:
 def cv_factor(
     k: int,
     dt: float,
-    q_acc: float,
+    q_acc: tuple[float, float],
     ecef_r_nav: FloatArray,
     poses: tuple[gtsam.Pose3, gtsam.Pose3],
     v0_ecef_mps: tuple[FloatArray, FloatArray],
 ) -> gtsam.LinearContainerFactor:
-    """Constant velocity with white-noise acceleration of PSD q_acc (m^2/s^3) from epoch k-1
-    to k, on the poses' nav translations and the ECEF velocities v_{k-1}, v_k:
+    """Constant velocity with white-noise acceleration of PSD q_acc (m^2/s^3: horizontal, up)
+    from epoch k-1 to k, on the poses' nav translations and the ECEF velocities v_{k-1}, v_k:
     (t_k - t_{k-1} - dt v_{k-1}, v_k - v_{k-1}) in nav ~ N(0, Q). Linearised at `poses`
     (GTSAM moves a translation along the body axes: t + R dv, exact while the rotation stays
     at its attitude prior) and at the velocities `v0_ecef_mps`."""
-    w = _cv_sqrt_info(dt, q_acc)
+    w = _cv_sqrt_info(dt, *q_acc)
     nav_r_ecef = ecef_r_nav.T
     (p0, p1), (u0, u1) = poses, v0_ecef_mps
     r_prev = np.asarray(p0.rotation().matrix())
@@ -323,6 +339,29 @@ def clock_factor(
     ]
     r0 = None if lp is None else np.array([clk_s - clk_prev_s - drift_prev * dt])
     return linear_factor(terms, w, lp, r0)
+
+
+def isb_factor(
+    sys_index: int,
+    k: int,
+    dt: float,
+    sigma_s: float,
+    lp: gtsam.Values,
+    clk_prev_s: FloatArray,
+    clk_s: FloatArray,
+) -> gtsam.LinearContainerFactor:
+    """The inter-system bias's random walk: (c_i - c_0)_k - (c_i - c_0)_{k-1} (s), `sigma_s`
+    per sqrt(s); linearised at `lp` (holding both epochs' clocks `clk_prev_s`, `clk_s`)."""
+    w = 1.0 / (sigma_s * np.sqrt(dt))
+    terms = [
+        (key_clk(sys_index, k), np.array([[w]])),
+        (key_clk(sys_index, k - 1), np.array([[-w]])),
+        (key_clk(0, k), np.array([[-w]])),
+        (key_clk(0, k - 1), np.array([[w]])),
+    ]
+    i = sys_index
+    r0 = np.array([(clk_s[i] - clk_s[0]) - (clk_prev_s[i] - clk_prev_s[0])]) * w
+    return multi_key_factor(terms, r0, lp)
 
 
 @dataclass(frozen=True)
