@@ -70,8 +70,9 @@ class GnssConfig(_Model):
     iono: Literal["klobuchar", "none"] = "klobuchar"
     tropo: Literal["saastamoinen", "none"] = "saastamoinen"
     snr_threshold_dbhz: NonNeg = 45.0
-    # pseudorange code priority per system
-    codes: dict[str, list[str]] = Field(default_factory=lambda: dict(DEFAULT_CODES))
+    codes: dict[str, list[str]] = Field(
+        default_factory=lambda: dict(DEFAULT_CODES)
+    )  # pseudorange code priority per system
     compat: Literal["icd", "rtklib"] = "icd"
     paper_weight: PaperWeightConfig = Field(default_factory=PaperWeightConfig)
     rtklib_weight: RtklibWeightConfig = Field(default_factory=RtklibWeightConfig)
@@ -298,8 +299,7 @@ class MapConfig(_Model):
 
 
 class TdcpConfig(_Model):
-    """Time-differenced carrier phase: displacements between epochs, their slip tests and
-    their graph factor (`graph.tdcp`)."""
+    """Time-differenced carrier phase: displacements, slip tests, graph factor (`graph.tdcp`)."""
 
     sigma_m: Pos = 0.01  # carrier-phase sigma at zenith per epoch (m; / sin(el))
     cn0_ref_dbhz: NonNeg = 45.0  # below this C/N0 the sigma grows by the amplitude ratio

@@ -63,6 +63,8 @@ METHODS: dict[str, Method] = {
                description="online iSAM2 (causal fixes)"),
         Method("isam2-ne", "graph", gated=True, graph_mode="isam2", reference=REFERENCE,
                description="online iSAM2 with the NLOS gate"),
+        Method("fixed-lag", "graph", graph_mode="fixed-lag", reference=REFERENCE,
+               description="online fixed-lag smoother: its window solved again each epoch"),
         Method("fixed-lag-ne", "graph", gated=True, graph_mode="fixed-lag", reference=REFERENCE,
                description="online fixed-lag smoother with the NLOS gate"),
     )

@@ -20,7 +20,8 @@ G = Path(__file__).resolve().parent.parent / "datasets" / "geonet0759"
 
 def test_the_design_names_and_their_records() -> None:
     assert list(METHODS) == ["ls", "ls-ef", "wls-ef", "wls-ef-ne", "fgo-epoch", "fgo", "fgo-ne",
-                             "fgo-gnc", "isam2", "isam2-ne", "fixed-lag-ne"]  # fmt: skip
+                             "fgo-gnc", "isam2", "isam2-ne",
+                             "fixed-lag", "fixed-lag-ne"]  # fmt: skip
     assert {m for m, r in METHODS.items() if r.gated} == {m for m in METHODS if m.endswith("-ne")}
     cfg = load_config(None, ["gnss.elevation_mask_deg=15"])
     assert epoch_options("ls", cfg).elevation_mask_deg is None

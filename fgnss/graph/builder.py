@@ -427,8 +427,8 @@ class DriveGraphBuilder:
         """Each clock's random walk driven by the drift, linearised at this and the last
         epoch's first guesses; loose (`graph.jump_clock_sigma_s`) across a clock jump. With
         `graph.isb_rw_m`, each further clock's bias against the first walks slowly too, across
-        jumps (a jump moves every clock), between epochs of which one observes that system (a
-        system never observed has no level to link: its clock stays on its own walk)."""
+        jumps (a jump moves every clock), where both systems are seen in one of the two epochs
+        (a system not observed has no level to link: its clock stays on its own walk)."""
         sigma = self.g.jump_clock_sigma_s / np.sqrt(dt) if jump else self.g.clock_rw_m / CLIGHT_MPS
         lp = gtsam.Values()
         lp.insert(self.prev_values)
@@ -446,7 +446,7 @@ class DriveGraphBuilder:
                     float(self.clk_s[c]),
                 )
             )
-            if c > 0 and self.isb and (seen[c] or self.prev_seen[c]):
+            if c > 0 and self.isb and np.all((seen | self.prev_seen)[[0, c]]):
                 sigma_isb = self.g.isb_rw_m / CLIGHT_MPS
                 graph.add(isb_factor(c, k, dt, sigma_isb, lp, self.prev_clk_s, self.clk_s))
 

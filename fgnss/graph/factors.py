@@ -161,16 +161,16 @@ def multi_key_factor(
     takes at most three keys, so the factor is assembled in information form (a sum of
     two-key HessianFactors: the diagonal blocks in the first pair touching a key, the cross
     blocks in their pair) and converted back to a JacobianFactor. That conversion is a
-    Cholesky of a rank-deficient matrix: where round-off makes a pivot negative it is done
-    again with 1e-9 of the largest information added on the diagonal (a prior at `lp` no
-    solution feels)."""
+    Cholesky of a rank-deficient matrix: where a pivot comes out zero (a residual that is
+    exactly zero at the first guesses, e.g. predicted clocks) it is done again with 1e-12 of
+    the largest information added on the diagonal (a prior at `lp` no solution feels)."""
     n = len(terms)
     gram = [[terms[i][1].T @ terms[j][1] for j in range(n)] for i in range(n)]
     lin = [-(terms[i][1].T @ r0) for i in range(n)]
     try:
         jf = gtsam.JacobianFactor(_hessian(terms, gram, lin, r0))
     except RuntimeError:  # gtsam's IndeterminantLinearSystemException
-        eps = 1e-9 * max(float(np.max(np.diag(gram[i][i]))) for i in range(n))
+        eps = 1e-12 * max(float(np.max(np.diag(gram[i][i]))) for i in range(n))
         for i in range(n):
             gram[i][i] = gram[i][i] + eps * np.eye(gram[i][i].shape[0])
         jf = gtsam.JacobianFactor(_hessian(terms, gram, lin, r0))

@@ -275,8 +275,13 @@ class OnlineEngine:
     """Online positioning: `step()` takes one epoch and returns its causal fix at once.
 
     `mode="isam2"` keeps the whole drive in iSAM2 (smoothed estimates of every epoch at the
-    end via `smoothed()`); `mode="fixed-lag"` marginalises states older than `graph.lag_s`
-    (bounded memory). Each update adds only the new epoch's factors and values."""
+    end via `smoothed()`): each update adds only the new epoch's factors and relinearises
+    what moved past `graph.relinearize_threshold`. `mode="fixed-lag"` keeps the last
+    `graph.lag_s` (older states marginalised: bounded memory) and solves that window again
+    (Levenberg-Marquardt, every kernel's weight from the current estimate) at every epoch:
+    on tst2019 its causal fixes are 11.1 m MAE where iSAM2's are 22.1 (and GTSAM's
+    IncrementalFixedLagSmoother's 22.8): incremental updates leave a redescending kernel's
+    weights where the first guess put them, in an NLOS-heavy stop tens of metres off."""
 
     def __init__(self, cfg: Config, n_clk: int, mode: str = "isam2") -> None:
         self.cfg, self.n_clk, self.mode = cfg, n_clk, mode
@@ -288,10 +293,14 @@ class OnlineEngine:
         params.setFactorization("QR")
         if mode == "isam2":
             self.isam: gtsam.ISAM2 | None = gtsam.ISAM2(params)
-            self.lag: gtsam.IncrementalFixedLagSmoother | None = None
+            self.lag: gtsam.BatchFixedLagSmoother | None = None
         elif mode == "fixed-lag":
             self.isam = None
-            self.lag = gtsam.IncrementalFixedLagSmoother(cfg.graph.lag_s, params)
+            lm = gtsam.LevenbergMarquardtParams()
+            lm.setLinearSolverType(LINEAR_SOLVER)
+            lm.setlambdaInitial(1e-9)  # from the last estimate: begin as Gauss-Newton
+            lm.setRelativeErrorTol(cfg.graph.batch_rel_tol)
+            self.lag = gtsam.BatchFixedLagSmoother(cfg.graph.lag_s, lm)
         else:
             raise ValueError(f"unknown online mode {mode!r}: isam2 | fixed-lag")
 
@@ -319,10 +328,14 @@ class OnlineEngine:
             st = self.builder.read(self.lag.calculateEstimate(), k)
         self.builder.set_state(st)
         cov = None
-        smoother: Any = self.isam if self.isam is not None else self.lag
         try:  # the causal covariance of this epoch's position, at the state just read
             assert st.rot_nav_body is not None  # read() always sets it
-            cov6 = smoother.marginalCovariance(key_pose(k))
+            if self.isam is not None:
+                cov6 = self.isam.marginalCovariance(key_pose(k))
+            else:  # the window's factors (its marginal prior included) at their estimate
+                assert self.lag is not None
+                marg = gtsam.Marginals(self.lag.getFactors(), self.lag.calculateEstimate())
+                cov6 = marg.marginalCovariance(key_pose(k))
             cov = pose_cov_ecef(self.builder, st.rot_nav_body, cov6)
         except RuntimeError:  # an indefinite marginal: no covariance for this epoch
             cov = None
