@@ -127,7 +127,7 @@ def test_the_cauchy_default_on_tst2019(dataset) -> None:  # type: ignore[no-unty
 def test_carrier_phase_does_not_make_tst2019_worse(dataset) -> None:  # type: ignore[no-untyped-def]
     """Batch FGO with TDCP, solved loose first (TDCP_START_SCALE) and then at the phase's own
     sigma, is no worse than FGO without it on any figure (measured with the inter-system bias
-    walk and the vertical PSD: 8.550 / 4.307 / 8.772 m against 8.552 / 4.308 / 8.774; before
+    walk and the vertical PSD: 8.535 / 4.305 / 8.761 m against 8.537 / 4.306 / 8.762; before
     them 9.39 / 5.05 / 9.85 against 9.87 / 5.22 / 10.57), and meets issue 18's RMS H <= 5 m;
     in one solve the phase-tight chain followed a stop's NLOS (13.80 m)."""
     cfg, b, d = _tst(dataset)
@@ -145,7 +145,7 @@ def test_the_fixed_lag_window_solved_again_is_causal_and_close_to_the_batch(data
     """tst2019: the fixed-lag smoother solves its 10 s window again at every epoch, so every
     kernel weight follows the current estimate; its causal fixes (measured 11.1 m MAE) are
     half iSAM2's (22.1 m: incremental updates keep the weights of the first guess through
-    an NLOS-heavy stop) and within 1.4x the batch smoother's (8.55 m)."""
+    an NLOS-heavy stop) and within 1.4x the batch smoother's (8.54 m)."""
     cfg, b, d = _tst(dataset)
     res = solve_batch(b, cfg, ["fgo", "isam2", "fixed-lag"])
     m = evaluate_methods(b, res, read_truth(d / "groundTruth_TST.csv"), 1.5)
