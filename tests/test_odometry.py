@@ -176,8 +176,14 @@ def test_odometry_in_the_graph_on_the_simulated_drive(tmp_path) -> None:  # type
     mae = {}
     for on in ("false", "true"):
         cfg = load_config(None, ["output.report=false", f"graph.lidar_odometry={on}"])
-        res = run_solve(simulated(d), cfg, ["fgo-ne"], tmp_path / on)
+        methods = ["fgo-ne", "fixed-lag-ne"] if on == "true" else ["fgo-ne"]
+        res = run_solve(simulated(d), cfg, methods, tmp_path / on)
         mae[on] = res.metrics["fgo-ne"]["mae_3d_m"]
+    # the fixed-lag window with odometry leaves each stop with the car: its stop links at a
+    # floor of 1e-4 (measured RMSE 1.51, MAE 1.16x fgo-ne); at 1e-8 the window's marginal
+    # prior sent the fix 13 m off after each stop (RMSE 2.06, MAE 1.33x)
+    lag = res.metrics["fixed-lag-ne"]
+    assert lag["rmse_3d_m"] <= 1.8 and lag["mae_3d_m"] <= 1.25 * res.metrics["fgo-ne"]["mae_3d_m"]
     rows = list(csv.DictReader((tmp_path / "true" / "odometry.csv").open()))
     assert len(rows) == res.batch.n_epochs
     known = {"ok", "no_odometry", "poor_fit", "far_from_prediction", "few_points",

@@ -271,6 +271,9 @@ def _marginal_covariances(
         log.warning("batch graph: no marginal covariance at %d of %d epochs", failed, len(rows))
 
 
+FIXED_LAG_STATIC_PSD = 1e-4  # m^2/s^3: the fixed-lag window's floor for the stop links
+
+
 class OnlineEngine:
     """Online positioning: `step()` takes one epoch and returns its causal fix at once.
 
@@ -284,6 +287,11 @@ class OnlineEngine:
     weights where the first guess put them, in an NLOS-heavy stop tens of metres off."""
 
     def __init__(self, cfg: Config, n_clk: int, mode: str = "isam2") -> None:
+        if mode == "fixed-lag" and cfg.graph.static_accel_psd_m2ps3 < FIXED_LAG_STATIC_PSD:
+            # the window solver's marginal prior of a stop's 1e-8 links is near-singular: on
+            # hk_drive_dynamic with odometry the fix left each stop 13 m off (RMSE 2.06 -> 1.51)
+            g = cfg.graph.model_copy(update={"static_accel_psd_m2ps3": FIXED_LAG_STATIC_PSD})
+            cfg = cfg.model_copy(update={"graph": g})
         self.cfg, self.n_clk, self.mode = cfg, n_clk, mode
         self.builder = DriveGraphBuilder(cfg, n_clk, predict_init=True)
         self.keys: list[int] = []  # iSAM2: every state key in time order (smoothed())
