@@ -208,7 +208,7 @@ class GraphConfig(_Model):
     max_gap_s: Pos = 120.0  # a longer gap between epochs cuts the motion and clock links
     relinearize_threshold: NonNeg = 5.0  # iSAM2 (m, m/s, rad): see docs/graph.md
     relinearize_skip: PosInt = 10  # iSAM2: check for relinearisation every this many updates
-    online_extra_updates: NonNegInt = 0  # online: relinearisation passes per epoch after its update
+    online_extra_updates: NonNegInt = 0  # iSAM2: relinearisation passes per epoch after its update
     covariance: bool = True  # batch: marginal covariances per epoch
     batch_rel_tol: Pos = 1e-5  # LM stop: relative cost decrease (1e-10 for um agreement)
     motion: Literal["auto", "static", "dynamic"] = "auto"  # static: the WLS fixes stay put

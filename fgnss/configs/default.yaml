@@ -61,7 +61,7 @@ graph:
   relinearize_threshold: 5.0 # iSAM2: relinearise a state that moved more (m, m/s, rad); pseudoranges
                              # are linear to 1e-7 m over metres; 0.1 put tst2019's p99 update at 190 ms
   relinearize_skip: 10       # iSAM2: relinearisation check every N updates
-  online_extra_updates: 0    # online: extra relinearisation passes per epoch
+  online_extra_updates: 0    # iSAM2: extra relinearisation passes per epoch
   covariance: true           # batch: per-epoch marginal covariances
   batch_rel_tol: 1.0e-5      # LM stop (relative cost decrease); 1e-10 for um-level agreement
   motion: auto               # auto | static | dynamic (zero-velocity factors when static)

@@ -175,7 +175,12 @@ class DriveGraphBuilder:
     """Turns epochs, one at a time, into new factors and initial values (no optimisation)."""
 
     def __init__(
-        self, cfg: Config, n_clk: int, predict_init: bool = False, kernels: bool = True
+        self,
+        cfg: Config,
+        n_clk: int,
+        predict_init: bool = False,
+        kernels: bool = True,
+        tdcp_scale: float = 1.0,
     ) -> None:
         """`predict_init`: start each new epoch from the motion model's prediction rather
         than from its WLS fix (online modes, whose state is current; NLOS-biased fixes make
@@ -206,7 +211,7 @@ class DriveGraphBuilder:
         self.att_sigma_rad = np.radians(np.asarray(cfg.graph.attitude_sigma_deg, dtype=float))
         self.jumps = ClockJumpDetector(cfg.graph.clock_jump_m)
         self.tdcp_huber_k = cfg.tdcp.huber_k
-        self.tdcp_scale = 1.0  # batch continuation: the displacements' covariance factor
+        self.tdcp_scale = tdcp_scale  # batch continuation: the displacements' covariance factor
 
     @property
     def started(self) -> bool:
@@ -433,6 +438,7 @@ class DriveGraphBuilder:
         lp = gtsam.Values()
         lp.insert(self.prev_values)
         lp.insert(values)
+        sigma_isb = self.g.isb_rw_m / CLIGHT_MPS
         for c in range(self.n_clk):
             graph.add(
                 clock_factor(
@@ -447,7 +453,6 @@ class DriveGraphBuilder:
                 )
             )
             if c > 0 and self.isb and np.all((seen | self.prev_seen)[[0, c]]):
-                sigma_isb = self.g.isb_rw_m / CLIGHT_MPS
                 graph.add(isb_factor(c, k, dt, sigma_isb, lp, self.prev_clk_s, self.clk_s))
 
     def _pseudoranges(

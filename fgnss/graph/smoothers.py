@@ -161,9 +161,9 @@ def solve_batch_graph(
     squares) instead of M-estimators; the motion and clock factors are known inliers."""
     n_ep = len(inputs.epochs)
     run = _empty(n_ep, n_clk)
-    builder = DriveGraphBuilder(cfg, n_clk, kernels=not gnc)
-    if not gnc:
-        builder.tdcp_scale = TDCP_START_SCALE
+    builder = DriveGraphBuilder(
+        cfg, n_clk, kernels=not gnc, tdcp_scale=1.0 if gnc else TDCP_START_SCALE
+    )
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     rows: dict[int, int] = {}
@@ -330,10 +330,9 @@ class OnlineEngine:
             stamps = gtsam.FixedLagSmootherKeyTimestampMap()
             for key in up.keys:
                 stamps.insert((key, inp.t_s))
-            self.lag.update(up.graph, up.values, stamps)
-            for _ in range(self.cfg.graph.online_extra_updates):
-                self.lag.update()
-            st = self.builder.read(self.lag.calculateEstimate(), k)
+            self.lag.update(up.graph, up.values, stamps)  # the window solved to convergence
+            window = self.lag.calculateEstimate()
+            st = self.builder.read(window, k)
         self.builder.set_state(st)
         cov = None
         try:  # the causal covariance of this epoch's position, at the state just read
@@ -342,7 +341,7 @@ class OnlineEngine:
                 cov6 = self.isam.marginalCovariance(key_pose(k))
             else:  # the window's factors (its marginal prior included) at their estimate
                 assert self.lag is not None
-                marg = gtsam.Marginals(self.lag.getFactors(), self.lag.calculateEstimate())
+                marg = gtsam.Marginals(self.lag.getFactors(), window)
                 cov6 = marg.marginalCovariance(key_pose(k))
             cov = pose_cov_ecef(self.builder, st.rot_nav_body, cov6)
         except RuntimeError:  # an indefinite marginal: no covariance for this epoch
