@@ -14,7 +14,8 @@ import numpy.typing as npt
 
 from fgnss.config import MAP_DETECTORS, Config
 from fgnss.gnss.observables import EpochBatch
-from fgnss.io.results import atomic_write, note_written
+from fgnss.io.figures import draw
+from fgnss.io.results import atomic_write
 from fgnss.methods import MethodResult
 
 if TYPE_CHECKING:  # annotations only (the gate and the drives are imported where used)
@@ -117,13 +118,8 @@ def write_frames_and_detections(
         )
     if best is not None:
         (out / "plots").mkdir(exist_ok=True)
-        note_written(out / "plots" / "scan_topdown.png")
-        plot_scan(
-            best[1],
-            best[2],
-            out / "plots" / "scan_topdown.png",
-            f"scan at GPS {best[3]}: {best[0]} vehicles",
-        )
+        title = f"scan at GPS {best[3]}: {best[0]} vehicles"
+        draw(plot_scan, out / "plots" / "scan_topdown.png", best[1], best[2], title)
     return stats.with_scan / max(stats.epochs, 1), per_epoch
 
 
@@ -210,8 +206,8 @@ def plot_gated_skyplots(
         m = batch.valid[e]
         names = [f"{s}{int(p):02d}" for s, p in zip(batch.sys[e][m], batch.prn[e][m], strict=True)]
         tow = float(batch.tow_s[e])
-        note_written(out / "plots" / f"skyplot_{tow:.0f}.png")
-        plot_skyplot(
+        draw(
+            plot_skyplot,
             out / "plots" / f"skyplot_{tow:.0f}.png",
             f"GPS week {int(batch.week[e])} TOW {tow:.1f}: "
             f"{int(gated.gate.gated[e].sum())} gated ({gated.name})",
@@ -343,7 +339,8 @@ def write_local_map(
         if not exports or exports[-1] != f"map_{tow}.ply":
             export(tow)
         title = f"local map ({len(lm)} voxels of {cfg.map.voxel_m} m), {name}"
-        plot_map_topdown(out / "plots" / "map_topdown.png", lm.points, np.array(track), title)
+        draw(plot_map_topdown, out / "plots" / "map_topdown.png", lm.points, np.array(track),
+             title)  # fmt: skip
     return {"frame": "ENU", "origin_llh": origin.tolist(), "method": name, "epochs_placed":
             len(track), "voxels": 0 if lm is None else len(lm), "peak_bytes": peak,
             "exports": exports}  # fmt: skip

@@ -4,16 +4,19 @@ log (by content), static obstacle boxes (CSV) and the epochs an RTKLIB .pos hold
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
+from fgnss.config import Config
 from fgnss.errors import FgnssError, InputError
 from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.files import DESCRIPTION, require_text, sniff
 from fgnss.gnss.obsdata import ObsData
+from fgnss.gnss.observables import EpochBatch, prepare_epochs
 from fgnss.gnss.rinex import read_obs
 from fgnss.gnss.rinex_nav import read_nav, read_navs
 from fgnss.io.ubx import UbxLog, is_ubx, read_ubx
@@ -23,6 +26,18 @@ if TYPE_CHECKING:  # the gate is imported where used (scipy.ndimage via the LiDA
 
 
 log = logging.getLogger(__name__)
+
+
+def read_drive(
+    obs_path: Path, nav_paths: list[Path], cfg: Config
+) -> tuple[EpochBatch, NavData, UbxLog | None, dict[str, float]]:
+    """A drive's GNSS files (read_inputs) through the measurement model, with the time each
+    step took (s)."""
+    t0 = time.perf_counter()
+    obs, nav, ubx = read_inputs(obs_path, nav_paths)
+    t1 = time.perf_counter()
+    batch = prepare_epochs(obs, nav, cfg.gnss)
+    return batch, nav, ubx, {"read_s": t1 - t0, "model_s": time.perf_counter() - t1}
 
 
 def read_inputs(obs_path: Path, nav_paths: list[Path]) -> tuple[ObsData, NavData, UbxLog | None]:

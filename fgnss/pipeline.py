@@ -27,8 +27,9 @@ from fgnss.drive_outputs import (
 from fgnss.errors import ConfigError, FgnssError
 from fgnss.gnss.epoch_solvers import EpochSolutions, solve_epochs
 from fgnss.gnss.frames import ecef_to_geodetic
-from fgnss.gnss.observables import EpochBatch, prepare_epochs
-from fgnss.inputs import read_inputs, read_obstacles_file, rtklib_epochs
+from fgnss.gnss.observables import EpochBatch
+from fgnss.inputs import read_drive, read_obstacles_file, rtklib_epochs
+from fgnss.io.figures import background_figures
 from fgnss.io.results import prepare_out_dir, write_json, write_text
 from fgnss.methods import (
     METHODS,
@@ -159,12 +160,19 @@ def run_solve(
     paper_mae_m: dict[str, float] | None = None,
 ) -> SolveResult:
     """Read the drive, solve every method, write all outputs to `out_dir` (each method's files
-    as soon as it is done)."""
-    lidar, opts_ref = drive.lidar is not None, epoch_options(REFERENCE, cfg)
+    as soon as it is done); the figures in a process of their own (fgnss.io.figures)."""
+    lidar = drive.lidar is not None
     check_methods(methods, cfg, lidar or drive.obstacles is not None, lidar)
     drive.validate()
-    out = Path(out_dir)
-    batch, nav, ubx, timings = _read_drive(drive, cfg)
+    with background_figures(cfg.output.report):
+        return _run(drive, cfg, methods, Path(out_dir), force, progress, report_title,
+                    paper_mae_m)  # fmt: skip
+
+
+def _run(drive: Drive, cfg: Config, methods: list[str], out: Path, force: bool, progress: bool,
+         title: str | None, paper_mae_m: dict[str, float] | None) -> SolveResult:  # fmt: skip
+    opts_ref = epoch_options(REFERENCE, cfg)
+    batch, nav, ubx, timings = read_drive(drive.obs, drive.navs, cfg)
     obstacles: list[EpochObstacles | None] | None = None
     if drive.obstacles is not None:
         obstacles = read_obstacles_file(drive.obstacles, batch.n_epochs)
@@ -219,7 +227,7 @@ def run_solve(
             )
         if cfg.output.report:
             report(out, res, truth_llh, obstacles, [str(p) for p in drive.paths], consistency,
-                   report_title, paper_mae_m, writer.origin)  # fmt: skip
+                   title, paper_mae_m, writer.origin)  # fmt: skip
     _check_scored(res, drive, out)
     return res
 
@@ -232,15 +240,6 @@ def _map_method(results: dict[str, MethodResult], cfg: Config) -> str:
         return cfg.map.method
     graphs = [m for m in results if METHODS[m].family == "graph"]
     return graphs[0] if graphs else next(iter(results))
-
-
-def _read_drive(drive: Drive, cfg: Config) -> tuple[EpochBatch, Any, Any, dict[str, float]]:
-    """The drive's GNSS files through the measurement model, with the time each step took."""
-    t0 = time.perf_counter()
-    obs, nav, ubx = read_inputs(drive.obs, drive.navs)
-    t1 = time.perf_counter()
-    batch = prepare_epochs(obs, nav, cfg.gnss)
-    return batch, nav, ubx, {"read_s": t1 - t0, "model_s": time.perf_counter() - t1}
 
 
 class _MethodWriter:

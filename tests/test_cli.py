@@ -177,7 +177,7 @@ def test_an_unexpected_error_is_one_line(tmp_path: Path, monkeypatch: pytest.Mon
     import sys
 
     code = (
-        "import sys, fgnss.pipeline as p\n"
+        "import sys, fgnss.inputs as p\n"
         "def boom(*a, **k): raise ZeroDivisionError('deep inside')\n"
         "p.prepare_epochs = boom\n"
         "from fgnss.cli import main\n"

@@ -60,7 +60,7 @@ def test_real_urbannav_frames(dataset, tmp_path: Path) -> None:  # type: ignore[
     assert (
         res.n_points == 64672 and res.n_ground > 10000 and res.n_clusters > 50 and not res.warnings
     )
-    plot_scan(frame, res, tmp_path / "top.png")
+    plot_scan(tmp_path / "top.png", frame, res)
     assert (tmp_path / "top.png").stat().st_size > 20_000
     cluster = read_pcd(d / "urbannav_pillar_car_cluster.pcd")
     res_c = detect(cluster, CFG)

@@ -310,3 +310,39 @@ def test_tum_carries_the_attitude_and_either_time_scale(tmp_path: Path) -> None:
     write_tum(p, wk, tow, x, origin)
     assert np.loadtxt(p)[0, 0] == pytest.approx(2051 * 604800 + 45874.0)
     assert np.allclose(np.loadtxt(p)[:, 4:], [0, 0, 0, 1])
+
+
+def _pid_figure(path: Path, fail: bool = False) -> None:
+    """A stand-in figure: the drawing process's pid (for fgnss.io.figures)."""
+    import os
+
+    if fail:
+        raise ValueError(f"cannot draw {path.name}")
+    path.write_text(str(os.getpid()))
+
+
+def test_figures_are_drawn_in_the_background_and_their_errors_surface(tmp_path: Path) -> None:
+    import os
+
+    from fgnss.io.figures import background_figures, draw, wait_figures
+    from fgnss.io.results import RUN_MARKER, prepare_out_dir
+
+    draw(_pid_figure, tmp_path / "here.txt")  # no worker: drawn in this process
+    assert (tmp_path / "here.txt").read_text() == str(os.getpid())
+    out = tmp_path / "run"
+    with prepare_out_dir(out), background_figures():
+        draw(_pid_figure, out / "a.txt")
+        draw(_pid_figure, out / "b.txt")
+        wait_figures()
+        pids = {(out / n).read_text() for n in ("a.txt", "b.txt")}
+        assert len(pids) == 1 and str(os.getpid()) not in pids  # one worker, not this process
+        draw(_pid_figure, out / "c.txt", fail=True)
+        with pytest.raises(ValueError, match="cannot draw c.txt"):
+            wait_figures()
+        draw(_pid_figure, out / "d.txt")  # left to the context's exit to wait for
+    assert (out / "d.txt").exists()
+    manifest = (out / RUN_MARKER).read_text().splitlines()
+    assert {"a.txt", "b.txt", "c.txt", "d.txt"} <= set(manifest)  # noted in this process
+    with pytest.raises(RuntimeError, match="stop"), background_figures():
+        draw(_pid_figure, tmp_path / "e.txt")
+        raise RuntimeError("stop")  # an error in the run: the worker is stopped, no wait

@@ -16,6 +16,7 @@ import numpy.typing as npt
 from fgnss import __version__
 from fgnss.eval import plots
 from fgnss.gnss.frames import ecef_to_enu
+from fgnss.io.figures import draw, wait_figures
 from fgnss.io.results import write_text
 
 FloatArray = npt.NDArray[np.float64]
@@ -103,11 +104,11 @@ def make_figures(r: ReportInputs, plot_dir: Path) -> list[tuple[str, Path]]:
     err = _errors(r)
     if err:
         p = plot_dir / "error_time.png"
-        plots.plot_error_time(p, r.t_s, err, r.n_sats, r.n_vehicles, r.title)
+        draw(plots.plot_error_time, p, r.t_s, err, r.n_sats, r.n_vehicles, r.title)
         panels = "tall vehicles detected, " if r.n_vehicles is not None else ""
         figs.append((f"3D error over time, {panels}satellites used", p))
         p = plot_dir / "error_cdf.png"
-        plots.plot_error_cdf(p, err, r.title)
+        draw(plots.plot_error_cdf, p, err, r.title)
         figs.append(("Cumulative distribution of the 3D error", p))
     # trajectories in ENU about the run's origin (that of the TUM exports), else the first fix
     origin = r.origin_llh
@@ -133,14 +134,14 @@ def make_figures(r: ReportInputs, plot_dir: Path) -> list[tuple[str, Path]]:
         if err:
             errs = {m: err[m][np.all(np.isfinite(r.x_ecef_m[m]), axis=1)] for m in enu}
         p = plot_dir / "trajectory.png"
-        plots.plot_trajectory(p, enu, errs, truth_enu, r.title)
+        draw(plots.plot_trajectory, p, enu, errs, truth_enu, r.title)
         figs.append(("Trajectories (ENU), fixes coloured by 3D error", p))
     dops = {m: d for m, d in r.dop.items() if m in ("wls-ef", "wls-ef-ne")} or dict(
         list(r.dop.items())[:3]
     )
     if dops:
         p = plot_dir / "dop.png"
-        plots.plot_dop(p, r.t_s, dops, r.title)
+        draw(plots.plot_dop, p, r.t_s, dops, r.title)
         cap = (
             "DOP before (wls-ef) and after (wls-ef-ne) the NLOS exclusion"
             if set(dops) == {"wls-ef", "wls-ef-ne"}
@@ -265,7 +266,10 @@ def render_html(blocks: list[Block], out: Path) -> str:
 def write_report(out: Path, r: ReportInputs) -> list[Path]:
     """plots/*.png, report.md and report.html in `out`; the skyplot and scan figures the
     pipeline already wrote to plots/ are included. Returns the figure paths."""
-    figs = make_figures(r, out / "plots")
+    try:
+        figs = make_figures(r, out / "plots")
+    finally:  # the figures drawn in the background (fgnss.io.figures), these and earlier
+        wait_figures()
     for p in sorted((out / "plots").glob("skyplot_*.png")):
         figs.append(("Skyplot with the bus outlines; red: gated satellites", p))
     for p in sorted((out / "plots").glob("scan_*.png")):

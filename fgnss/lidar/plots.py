@@ -12,9 +12,9 @@ from fgnss.lidar.detect import ScanResult
 
 
 def plot_scan(
+    path: Path,
     points: npt.NDArray[Any],
     result: ScanResult,
-    path: Path,
     title: str = "",
     extent_m: float = 40.0,
 ) -> None:
