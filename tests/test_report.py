@@ -337,7 +337,7 @@ def test_figures_are_drawn_in_the_background_and_their_errors_surface(tmp_path: 
         pids = {(out / n).read_text() for n in ("a.txt", "b.txt")}
         assert len(pids) == 1 and str(os.getpid()) not in pids  # one worker, not this process
         draw(_pid_figure, out / "c.txt", fail=True)
-        with pytest.raises(ValueError, match="cannot draw c.txt"):
+        with pytest.raises(ValueError, match=r"cannot draw c\.txt"):
             wait_figures()
         draw(_pid_figure, out / "d.txt")  # left to the context's exit to wait for
     assert (out / "d.txt").exists()
