@@ -1,8 +1,7 @@
 """Configuration: pydantic models per stage, YAML presets, `--set key=value` overrides.
 
 Resolution order: the packaged `default.yaml`, then a user YAML (`--config`), then each
-`--set` (value parsed as YAML). Unknown keys are errors that name the closest valid key.
-"""
+`--set` (value parsed as YAML). Unknown keys are errors that name the closest valid key."""
 
 from __future__ import annotations
 
@@ -202,7 +201,8 @@ class GraphConfig(_Model):
     prior_vel_mps: Pos = 30.0  # first-epoch velocity prior sigma (m/s)
     prior_clock_s: Pos = 1e-2  # first epoch: receiver clock prior sigma about the WLS clock (s)
     prior_drift: Pos = 1e-5  # first epoch: clock drift prior sigma (s/s)
-    static_accel_psd_m2ps3: Pos = 1e-4  # motion PSD between two stationary epochs (docs/graph.md)
+    static_accel_psd_m2ps3: Pos = 1e-8  # motion PSD between two epochs of a static drive
+    stop_accel_psd_m2ps3: Pos = 1e-4  # ... of a stop in a drive (a car at a light; docs/graph.md)
     jump_clock_sigma_s: Pos = 1e-2  # a cut clock link (3000 km): the clock after a jump is free
     lag_s: Pos = 10.0  # fixed-lag smoother window
     max_gap_s: Pos = 120.0  # a longer gap between epochs cuts the motion and clock links

@@ -150,7 +150,8 @@ class LivePositioner:
         speed = np.nan if inp.v0_ecef_mps is None else float(np.linalg.norm(inp.v0_ecef_mps))
         inp.stationary = self._stationary(t_ns, speed)
         if self.engine is None:
-            self.engine = OnlineEngine(self.cfg, len(batch.clock_systems), self.mode)
+            static = self.cfg.graph.motion == "static"
+            self.engine = OnlineEngine(self.cfg, len(batch.clock_systems), self.mode, static)
         n_sat = 0 if inp.meas is None else len(inp.meas.pr_m)
         try:
             fix = self.engine.step(inp, mask)

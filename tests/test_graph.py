@@ -180,7 +180,7 @@ def test_online_engine_one_epoch_at_a_time(dataset) -> None:  # type: ignore[no-
     inputs = drive_inputs(b, cfg, opts, ref)
     truth = np.array(GEONET_XYZ)
     for mode in ("isam2", "fixed-lag"):
-        eng = OnlineEngine(cfg, len(b.clock_systems), mode)
+        eng = OnlineEngine(cfg, len(b.clock_systems), mode, inputs.static)
         fixes = [eng.step(inp) for inp in inputs.epochs]
         got = [f for f in fixes if f is not None]
         assert len(got) == b.n_epochs - int(np.argmax(ref.status == "ok"))
@@ -373,7 +373,7 @@ def test_marginal_covariances_equal_the_dense_inverse(dataset) -> None:  # type:
     sol = res.graph  # the graph's own marginals (the solution scales them, see below)
     # the same graph, by hand, and its dense information matrix
     inputs = drive_inputs(b, cfg, opts, ref)
-    builder = DriveGraphBuilder(cfg, len(b.clock_systems))
+    builder = DriveGraphBuilder(cfg, len(b.clock_systems), static_drive=inputs.static)
     g, v, keys = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
     for inp, mask in zip(inputs.epochs, inputs.robust_masks, strict=True):
         up = builder.add(inp, mask)
@@ -527,3 +527,81 @@ def test_the_inter_system_bias_links_the_clocks(dataset) -> None:  # type: ignor
             assert np.median(step) < 0.005 and np.percentile(step, 99) < 0.02 and span < 12.0
         else:  # measured: median 9 cm, p99 1.76 m, span 24.9 m
             assert span > 12.0
+
+
+def test_extrapolated_gauss_newton_reaches_the_optimum(dataset, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """The batch optimiser (Gauss-Newton with extrapolated steps) on geonet's fgo graph
+    (Cauchy kernels): at a tight tolerance the same optimum as GTSAM's Levenberg-Marquardt,
+    at no higher cost; at the default tolerance within 2 cm of it."""
+    import gtsam
+
+    from fgnss.graph import smoothers
+
+    cfg, b = _geonet(dataset)
+    seen: list[tuple[gtsam.NonlinearFactorGraph, gtsam.Values, gtsam.Ordering]] = []
+    real = smoothers.optimize
+
+    def spy(graph, values, rel_tol, ordering=None):  # type: ignore[no-untyped-def]
+        seen.append((graph, gtsam.Values(values), ordering))
+        return real(graph, values, rel_tol, ordering)
+
+    monkeypatch.setattr(smoothers, "optimize", spy)
+    solve_batch(b, cfg, ["fgo"])
+    graph, start, order = seen[0]
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-12)
+    params.setMaxIterations(2000)
+    params.setLinearSolverType(smoothers.LINEAR_SOLVER)
+    params.setOrdering(order)
+    lm = gtsam.LevenbergMarquardtOptimizer(graph, start, params).optimize()
+    tight, ok = smoothers._gauss_newton(graph, start, 1e-12, order)
+    loose, ok_loose = smoothers._gauss_newton(graph, start, cfg.graph.batch_rel_tol, order)
+    assert ok and ok_loose
+    assert graph.error(tight) <= graph.error(lm) * (1 + 1e-9)
+    all_keys = start.keys()  # a gtsam KeyVector
+    keys = [k for k in all_keys if gtsam.Symbol(k).chr() == ord("p")]
+
+    def gap(vals: gtsam.Values) -> float:
+        return max(
+            float(np.linalg.norm(vals.atPose3(k).translation() - lm.atPose3(k).translation()))
+            for k in keys
+        )
+
+    assert gap(tight) < 1e-4 and gap(loose) < 0.02
+
+
+def test_a_static_drive_and_a_stop_have_their_own_motion_psd(dataset) -> None:  # type: ignore[no-untyped-def]
+    """Between two stationary epochs the constant-velocity link is `graph.static_accel_psd_m2ps3`
+    on a static drive and `graph.stop_accel_psd_m2ps3` at a stop: the same 1 cm step costs
+    their ratio (1e4) more on the static drive."""
+    import gtsam
+
+    from fgnss.graph.builder import DriveGraphBuilder
+    from fgnss.graph.factors import key_pose
+
+    cfg, b = _geonet(dataset)
+    opts = epoch_options(REFERENCE, cfg)
+    ref = solve_epochs(b, cfg.gnss, cfg.solver, opts)
+    inputs = drive_inputs(b, cfg, opts, ref)
+    assert inputs.static and all(inp.stationary for inp in inputs.epochs)
+    cost = {}
+    for static in (True, False):
+        builder = DriveGraphBuilder(cfg, len(b.clock_systems), static_drive=static)
+        ups = [builder.add(inp) for inp in inputs.epochs[:2]]
+        assert ups[0] is not None and ups[1] is not None
+        values = gtsam.Values(ups[0].values)
+        values.insert(ups[1].values)
+        motion = [
+            f
+            for i in range(ups[1].graph.size())
+            if isinstance(f := ups[1].graph.at(i), gtsam.LinearContainerFactor)
+            and {key_pose(0), key_pose(1)} <= set(f.keys())
+        ]
+        assert len(motion) == 1
+        moved = gtsam.Values(values)
+        p1 = values.atPose3(key_pose(1))
+        step = np.array([0.01, 0.0, 0.0])
+        moved.update(key_pose(1), gtsam.Pose3(p1.rotation(), p1.translation() + step))
+        cost[static] = motion[0].error(moved) - motion[0].error(values)
+    psd = cfg.graph.stop_accel_psd_m2ps3 / cfg.graph.static_accel_psd_m2ps3
+    assert cost[True] == pytest.approx(psd * cost[False], rel=1e-3)

@@ -179,11 +179,11 @@ def test_odometry_in_the_graph_on_the_simulated_drive(tmp_path) -> None:  # type
         methods = ["fgo-ne", "fixed-lag-ne"] if on == "true" else ["fgo-ne"]
         res = run_solve(simulated(d), cfg, methods, tmp_path / on)
         mae[on] = res.metrics["fgo-ne"]["mae_3d_m"]
-    # the fixed-lag window with odometry leaves each stop with the car: its stop links at a
-    # floor of 1e-4 (measured RMSE 1.51, MAE 1.16x fgo-ne); at 1e-8 the window's marginal
-    # prior sent the fix 13 m off after each stop (RMSE 2.06, MAE 1.33x)
+    # the fixed-lag window with odometry leaves each stop with the car: its stop links at
+    # graph.stop_accel_psd_m2ps3 = 1e-4 (measured RMSE 1.51, MAE 1.20x fgo-ne); at 1e-8 the
+    # window's marginal prior sent the fix 13 m off after each stop (RMSE 2.06)
     lag = res.metrics["fixed-lag-ne"]
-    assert lag["rmse_3d_m"] <= 1.8 and lag["mae_3d_m"] <= 1.25 * res.metrics["fgo-ne"]["mae_3d_m"]
+    assert lag["rmse_3d_m"] <= 1.8 and lag["mae_3d_m"] <= 1.3 * res.metrics["fgo-ne"]["mae_3d_m"]
     rows = list(csv.DictReader((tmp_path / "true" / "odometry.csv").open()))
     assert len(rows) == res.batch.n_epochs
     known = {"ok", "no_odometry", "poor_fit", "far_from_prediction", "few_points",
@@ -191,7 +191,10 @@ def test_odometry_in_the_graph_on_the_simulated_drive(tmp_path) -> None:  # type
     assert {r["status"] for r in rows} <= known
     assert rows[0]["status"] == "no_odometry"
     assert sum(r["status"] == "ok" for r in rows) >= 0.9 * len(rows)
-    assert mae["true"] <= 0.8 * mae["false"], mae
+    # issue 15's target; measured 0.68x. With stops' links at 1e-8 Gauss-Newton stalled
+    # after two iterations at 5000x the optimum's cost (the links are linear in a pose chart
+    # the odometry's rotations bend), and the stalled fixes gave 0.71x
+    assert mae["true"] <= 0.7 * mae["false"], mae
 
 
 def test_score_odometry_against_known_errors() -> None:

@@ -54,7 +54,8 @@ graph:
   prior_vel_mps: 30.0
   prior_clock_s: 1.0e-2      # first-epoch receiver clock prior (s) about the WLS clock
   prior_drift: 1.0e-5        # first-epoch clock drift prior (s/s)
-  static_accel_psd_m2ps3: 1.0e-4  # motion PSD between two stationary epochs (m^2/s^3)
+  static_accel_psd_m2ps3: 1.0e-8  # motion PSD between two epochs of a static drive (m^2/s^3)
+  stop_accel_psd_m2ps3: 1.0e-4    # ... between two epochs of a stop in a drive (a car at a light)
   jump_clock_sigma_s: 1.0e-2 # after a receiver clock jump the clock link is this loose (s)
   lag_s: 10.0                # fixed-lag-ne window (s)
   max_gap_s: 120.0          # a longer time gap restarts the graph (status gap_restart)

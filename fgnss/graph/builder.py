@@ -181,11 +181,14 @@ class DriveGraphBuilder:
         predict_init: bool = False,
         kernels: bool = True,
         tdcp_scale: float = 1.0,
+        static_drive: bool = False,
     ) -> None:
         """`predict_init`: start each new epoch from the motion model's prediction rather
         than from its WLS fix (online modes, whose state is current; NLOS-biased fixes make
-        poor linearisation points for the one update an epoch gets)."""
+        poor linearisation points for the one update an epoch gets). `static_drive`: the
+        stationary epochs are a static drive's (else stops: `graph.stop_accel_psd_m2ps3`)."""
         self.predict_init = predict_init
+        self.static_drive = static_drive
         self.g = cfg.graph
         self.kernel = (
             None if cfg.graph.robust_kernel == "none" or not kernels else cfg.graph.robust_kernel
@@ -406,7 +409,9 @@ class DriveGraphBuilder:
         v_lin = frame.ecef_r_nav @ self.v
         if dt > 0.0:
             still = inp.stationary and self.prev_stationary
-            q_still = self.g.static_accel_psd_m2ps3
+            q_still = (
+                self.g.static_accel_psd_m2ps3 if self.static_drive else self.g.stop_accel_psd_m2ps3
+            )
             q = (q_still, q_still) if still else (self.g.accel_psd_m2ps3, self.g.accel_psd_up_m2ps3)
             poses, vels = (self.prev_pose_lin, pose_lin), (self.prev_v_lin, v_lin)
             graph.add(cv_factor(k, dt, q, frame.ecef_r_nav, poses, vels))

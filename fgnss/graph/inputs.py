@@ -74,6 +74,7 @@ class DriveInputs:
     ref: EpochSolutions
     tdcp: list[PairResult] | None = None  # graph.tdcp: each epoch's pair from the last
     last_phase: PhaseEpoch | None = None  # the batch's last epoch (the next one's previous)
+    static: bool = False  # a static drive (is_static): every epoch stationary
 
 
 def drive_inputs(
@@ -143,9 +144,10 @@ def drive_inputs(
         if meas is not None and not cfg.graph.robust_all:
             mask = np.zeros(len(meas.pr_m), bool) if marked is None else marked[e, meas.slots]
         masks.append(mask)
+    static = is_static(ref, cfg)
     if tdcp is None:
-        return DriveInputs(out, masks, ref)
-    return DriveInputs(out, masks, ref, tdcp.pairs, tdcp.last)
+        return DriveInputs(out, masks, ref, static=static)
+    return DriveInputs(out, masks, ref, tdcp.pairs, tdcp.last, static)
 
 
 def stationary_epochs(

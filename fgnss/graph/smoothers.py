@@ -178,9 +178,9 @@ def solve_batch_graph(
     squares) instead of M-estimators; the motion and clock factors are known inliers."""
     n_ep = len(inputs.epochs)
     run = _empty(n_ep, n_clk)
-    builder = DriveGraphBuilder(
-        cfg, n_clk, kernels=not gnc, tdcp_scale=1.0 if gnc else TDCP_START_SCALE
-    )
+    tdcp_scale = 1.0 if gnc else TDCP_START_SCALE
+    builder = DriveGraphBuilder(cfg, n_clk, kernels=not gnc, tdcp_scale=tdcp_scale,
+                                static_drive=inputs.static)  # fmt: skip
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     rows: dict[int, int] = {}
@@ -300,9 +300,11 @@ class OnlineEngine:
     IncrementalFixedLagSmoother's 22.8): incremental updates leave a redescending kernel's
     weights where the first guess put them, in an NLOS-heavy stop tens of metres off."""
 
-    def __init__(self, cfg: Config, n_clk: int, mode: str = "isam2") -> None:
+    def __init__(
+        self, cfg: Config, n_clk: int, mode: str = "isam2", static_drive: bool = False
+    ) -> None:
         self.cfg, self.n_clk, self.mode = cfg, n_clk, mode
-        self.builder = DriveGraphBuilder(cfg, n_clk, predict_init=True)
+        self.builder = DriveGraphBuilder(cfg, n_clk, predict_init=True, static_drive=static_drive)
         self.keys: list[int] = []  # iSAM2: every state key in time order (smoothed())
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(cfg.graph.relinearize_threshold)
@@ -387,7 +389,7 @@ def solve_online(
     smoothed end state (iSAM2) is kept for the batch-vs-online check."""
     n_ep = len(inputs.epochs)
     run = _empty(n_ep, n_clk)
-    eng = OnlineEngine(cfg, n_clk, mode)
+    eng = OnlineEngine(cfg, n_clk, mode, inputs.static)
     rows: dict[int, int] = {}
     for e, (inp, mask) in enumerate(_epochs(inputs, f"{name}: epoch by epoch", progress)):
         fix = eng.step(inp, mask)
