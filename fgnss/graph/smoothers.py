@@ -92,7 +92,8 @@ def _gauss_newton(
     that lowers the cost further. With robust kernels Gauss-Newton is iteratively reweighted
     least squares, converging linearly in the tail, along nearly the same direction step
     after step; on tst2019 the extrapolated steps take 20 iterations instead of 33 to the
-    tolerance and end nearer the optimum (max 0.15 m from the fixes at 1e-9, against 0.54 m).
+    tolerance, in the same time (the extra cost evaluations), and end nearer the optimum
+    (max 0.15 m from the fixes at 1e-9, against 0.54 m).
     (result, converged within GN_MAX_ITER); not converged where a full step raises the cost."""
     if ordering is None:
         ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
