@@ -445,6 +445,12 @@ def test_one_stop_detector_causal_and_backfilled() -> None:
         if det.update(k, t[k], speed[k]) and det.run_start is not None:
             batch[det.run_start : k + 1] = True
     assert np.flatnonzero(batch).tolist() == [2, 3, 4, 5, 6, 11, 12, 13, 14, 15]
+    # hysteresis: a declared stop holds through a speed below twice the threshold (0.3),
+    # not through one above (0.5); a run not yet declared ends at the threshold itself
+    speed = np.array([0.1, 0.1, 0.1, 0.1, 0.3, 0.1, 0.5, 0.1, 0.3, 0.1, 0.1, 0.1, 0.1])
+    det = StopDetector(0.2, 3.0)
+    held = [det.update(k, float(k), float(v)) for k, v in enumerate(speed)]
+    assert np.flatnonzero(held).tolist() == [3, 4, 5, 12]
 
 
 def test_a_bridged_epoch_reports_the_pseudoranges_it_holds(dataset) -> None:  # type: ignore[no-untyped-def]
@@ -605,3 +611,32 @@ def test_a_static_drive_and_a_stop_have_their_own_motion_psd(dataset) -> None:  
         cost[static] = motion[0].error(moved) - motion[0].error(values)
     psd = cfg.graph.stop_accel_psd_m2ps3 / cfg.graph.static_accel_psd_m2ps3
     assert cost[True] == pytest.approx(psd * cost[False], rel=1e-3)
+
+
+@pytest.mark.slow
+def test_the_doppler_velocity_of_a_car_at_a_stop(dataset) -> None:  # type: ignore[no-untyped-def]
+    """tst2019 (u-blox in Hong Kong's canyons): at the epochs the SPAN truth moves < 0.2 m/s
+    the C/N0-weighted Cauchy Doppler velocity's speed has median <= 0.2 m/s (least squares
+    with one 1 m/s rejection: 0.45), and while the car drives > 2 m/s it is >= 1 m/s at
+    99 % of epochs; the detector then finds >= 100 of the 158 stop epochs."""
+    from fgnss.gnss.frames import geodetic_to_ecef
+    from fgnss.gnss.velocity import doppler_velocity
+    from fgnss.graph.inputs import ref_fixes, stationary_epochs
+    from fgnss.io.truth import read_truth
+
+    cfg, b, d = _tst(dataset)
+    ref = solve_epochs(b, cfg.gnss, cfg.solver, epoch_options(REFERENCE, cfg))
+    llh = read_truth(d / "groundTruth_TST.csv").at(b.t_ns)
+    has = np.all(np.isfinite(llh), axis=1)
+    x = np.full((b.n_epochs, 3), np.nan)
+    x[has] = geodetic_to_ecef(llh[has])
+    truth_mps = np.full(b.n_epochs, np.nan)
+    truth_mps[1:] = np.linalg.norm(np.diff(x, axis=0), axis=1) / np.diff(b.t_ns * 1e-9)
+    slow, fast = has & (truth_mps < 0.2), has & (truth_mps > 2.0)
+    vel = doppler_velocity(b, ref.x_ecef_m, ref_fixes(ref))
+    speed = np.linalg.norm(vel.v_ecef_mps, axis=1)
+    assert slow.sum() == 158
+    assert np.nanmedian(speed[slow]) <= 0.2
+    assert np.nanpercentile(speed[fast], 1) >= 1.0
+    stops = stationary_epochs(b, ref, cfg, vel)
+    assert (stops & slow).sum() >= 100 and (stops & has & (truth_mps > 1.0)).sum() == 0

@@ -80,11 +80,16 @@ class YawGuard:
         return self.verdict
 
 
+STOP_EXIT_FACTOR = 2.0  # a declared stop ends above this times graph.stationary_speed_mps
+
+
 class StopDetector:
     """Stop detection, one epoch at a time: a stop is declared once the Doppler speed has
-    stayed below `graph.stationary_speed_mps` for `graph.stationary_min_s` (NaN speed: no
-    evidence, the run ends). Causal (`update`); the batch modes also mark the run's first
-    seconds (`stationary_epochs` backfills from `run_start`)."""
+    stayed below `graph.stationary_speed_mps` for `graph.stationary_min_s`, and ends when it
+    exceeds STOP_EXIT_FACTOR times that (hysteresis: a single noisy speed does not split a
+    stop, whose first seconds would then be lost again; NaN speed: no evidence, the run
+    ends). Causal (`update`); the batch modes also mark the run's first seconds
+    (`stationary_epochs` backfills from `run_start`)."""
 
     def __init__(self, speed_mps: float, min_s: float) -> None:
         self.speed_mps, self.min_s = speed_mps, min_s
@@ -92,7 +97,9 @@ class StopDetector:
         self.run_start_s = 0.0
 
     def update(self, k: int, t_s: float, speed_mps: float) -> bool:
-        if not (np.isfinite(speed_mps) and speed_mps < self.speed_mps):
+        stopped = self.run_start is not None and t_s - self.run_start_s >= self.min_s
+        limit = self.speed_mps * (STOP_EXIT_FACTOR if stopped else 1.0)
+        if not (np.isfinite(speed_mps) and speed_mps < limit):
             self.run_start = None
             return False
         if self.run_start is None:
