@@ -297,7 +297,7 @@ class OnlineEngine:
     what moved past `graph.relinearize_threshold`. `mode="fixed-lag"` keeps the last
     `graph.lag_s` (older states marginalised: bounded memory) and solves that window again
     (Levenberg-Marquardt, every kernel's weight from the current estimate) at every epoch:
-    on tst2019 its causal fixes are 11.1 m MAE where iSAM2's are 22.1 (and GTSAM's
+    on tst2019 its causal fixes are 10.1 m MAE where iSAM2's are 19.6 (and GTSAM's
     IncrementalFixedLagSmoother's 22.8): incremental updates leave a redescending kernel's
     weights where the first guess put them, in an NLOS-heavy stop tens of metres off."""
 
