@@ -223,7 +223,7 @@ class GraphConfig(_Model):
     lidar_odometry: bool = False  # LiDAR drives: KISS-ICP relative-pose factors (odometry.*)
     tdcp: bool = False  # carrier-phase displacement factors between epochs (tdcp.*)
     stationary_detection: bool = True  # dynamic drives: zero velocity where the car stands
-    stationary_speed_mps: NonNeg = 0.2  # Doppler speed below this ...
+    stationary_speed_mps: NonNeg = 0.2  # Doppler speed below this (a stop ends above 2x) ...
     stationary_min_s: NonNeg = 3.0  # ... for at least this long is a stop
 
 

@@ -69,7 +69,7 @@ graph:
   static_spread_m: 30.0      # auto: static when 68 % of WLS fixes lie within this of their median
   zero_velocity_mps: 0.01    # zero-velocity factor sigma (static drives and detected stops)
   stationary_detection: true # moving drives: stops = Doppler speed below stationary_speed_mps ...
-  stationary_speed_mps: 0.2
+  stationary_speed_mps: 0.2  # ... (m/s); a declared stop ends above twice this
   stationary_min_s: 3.0      # ... for at least this long
   doppler: true              # GTSAM DopplerFactors when the observations carry Doppler
   doppler_sigma_mps: 0.2     # range-rate sigma (m/s)
