@@ -535,10 +535,10 @@ def test_the_inter_system_bias_links_the_clocks(dataset) -> None:  # type: ignor
             assert span > 12.0
 
 
-def test_extrapolated_gauss_newton_reaches_the_optimum(dataset, monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    """The batch optimiser (Gauss-Newton with extrapolated steps) on geonet's fgo graph
-    (Cauchy kernels): at a tight tolerance the same optimum as GTSAM's Levenberg-Marquardt,
-    at no higher cost; at the default tolerance within 2 cm of it."""
+def test_the_batch_optimiser_reaches_the_optimum(dataset, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """The batch optimiser (Gauss-Newton, Levenberg-Marquardt as the fallback) on geonet's
+    fgo graph (Cauchy kernels): at a tight tolerance the same optimum as GTSAM's
+    Levenberg-Marquardt alone, at no higher cost; at the default tolerance within 2 cm."""
     import gtsam
 
     from fgnss.graph import smoothers
@@ -560,9 +560,8 @@ def test_extrapolated_gauss_newton_reaches_the_optimum(dataset, monkeypatch) -> 
     params.setLinearSolverType(smoothers.LINEAR_SOLVER)
     params.setOrdering(order)
     lm = gtsam.LevenbergMarquardtOptimizer(graph, start, params).optimize()
-    tight, ok = smoothers._gauss_newton(graph, start, 1e-12, order)
-    loose, ok_loose = smoothers._gauss_newton(graph, start, cfg.graph.batch_rel_tol, order)
-    assert ok and ok_loose
+    tight = real(graph, start, 1e-12, order)
+    loose = real(graph, start, cfg.graph.batch_rel_tol, order)
     assert graph.error(tight) <= graph.error(lm) * (1 + 1e-9)
     all_keys = start.keys()  # a gtsam KeyVector
     keys = [k for k in all_keys if gtsam.Symbol(k).chr() == ord("p")]

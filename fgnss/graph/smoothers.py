@@ -78,8 +78,7 @@ def chrono_ordering(keys: list[int]) -> gtsam.Ordering:
     return order
 
 
-GN_MAX_ITER = 60
-STEP_GROWTH, STEP_MAX = 2.0, 16.0  # the extrapolation of each Gauss-Newton step
+GN_MAX_ITER = 30
 
 
 def _gauss_newton(
@@ -88,34 +87,17 @@ def _gauss_newton(
     rel_tol: float,
     ordering: gtsam.Ordering | None,
 ) -> tuple[gtsam.Values, bool]:
-    """Gauss-Newton with QR whose every step is extrapolated: doubled (up to STEP_MAX) while
-    that lowers the cost further. With robust kernels Gauss-Newton is iteratively reweighted
-    least squares, converging linearly in the tail, along nearly the same direction step
-    after step; on tst2019 the extrapolated steps take 20 iterations instead of 33 to the
-    tolerance, in the same time (the extra cost evaluations), and end nearer the optimum
-    (max 0.15 m from the fixes at 1e-9, against 0.54 m).
-    (result, converged within GN_MAX_ITER); not converged where a full step raises the cost."""
-    if ordering is None:
-        ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
-    err = graph.error(values)
-    for _ in range(GN_MAX_ITER):
-        bayes = graph.linearize(values).eliminateMultifrontal(ordering, gtsam.EliminateQR)
-        dx = bayes.optimize()
-        best, scale = values.retract(dx), 1.0
-        e_best = graph.error(best)
-        if not e_best <= err:  # not even a full step helps: Levenberg-Marquardt's to take over
-            return values, False
-        while scale * STEP_GROWTH <= STEP_MAX:
-            cand = values.retract(dx.scale(scale * STEP_GROWTH))
-            e_cand = graph.error(cand)
-            if not e_cand < e_best:
-                break
-            best, e_best, scale = cand, e_cand, scale * STEP_GROWTH
-        done = err - e_best <= max(rel_tol * err, 1e-5)  # GTSAM's relative and absolute tests
-        values, err = best, e_best
-        if done:
-            return values, True
-    return values, False
+    """Gauss-Newton with QR; (result, converged within GN_MAX_ITER without raising the cost)."""
+    params = gtsam.GaussNewtonParams()
+    params.setLinearSolverType(LINEAR_SOLVER)
+    params.setRelativeErrorTol(rel_tol)
+    params.setMaxIterations(GN_MAX_ITER)
+    if ordering is not None:
+        params.setOrdering(ordering)
+    opt = gtsam.GaussNewtonOptimizer(graph, values, params)
+    result = opt.optimize()
+    e0, e1 = graph.error(values), graph.error(result)
+    return result, bool(np.isfinite(e1) and e1 <= e0 and opt.iterations() < GN_MAX_ITER)
 
 
 def optimize(
@@ -126,9 +108,9 @@ def optimize(
 ) -> gtsam.Values:
     """Minimise until the cost falls by less than the fraction `rel_tol` per iteration
     (robust kernels make the tail slow: 1e-5 gets cm, 1e-10 um), with QR (see
-    LINEAR_SOLVER). From the WLS start Gauss-Newton (extrapolated, `_gauss_newton`)
-    converges; where it does not (cost up, or no convergence in GN_MAX_ITER),
-    Levenberg-Marquardt takes over from the better point."""
+    LINEAR_SOLVER). From the WLS start Gauss-Newton converges (tst2019: the same fixes as
+    Levenberg-Marquardt within 3e-5 m, 14 % faster); where it does not (cost up, or no
+    convergence in GN_MAX_ITER), Levenberg-Marquardt takes over from the better point."""
     result, ok = _gauss_newton(graph, values, rel_tol, ordering)
     if ok:
         return result
