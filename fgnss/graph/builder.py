@@ -188,8 +188,9 @@ class DriveGraphBuilder:
         poor linearisation points for the one update an epoch gets). `static_drive`: the
         stationary epochs are a static drive's (else stops: `graph.stop_accel_psd_m2ps3`)."""
         self.predict_init = predict_init
-        self.static_drive = static_drive
         self.g = cfg.graph
+        g = cfg.graph  # the motion PSD between two stationary epochs
+        self.still_psd = g.static_accel_psd_m2ps3 if static_drive else g.stop_accel_psd_m2ps3
         self.kernel = (
             None if cfg.graph.robust_kernel == "none" or not kernels else cfg.graph.robust_kernel
         )
@@ -409,10 +410,8 @@ class DriveGraphBuilder:
         v_lin = frame.ecef_r_nav @ self.v
         if dt > 0.0:
             still = inp.stationary and self.prev_stationary
-            q_still = (
-                self.g.static_accel_psd_m2ps3 if self.static_drive else self.g.stop_accel_psd_m2ps3
-            )
-            q = (q_still, q_still) if still else (self.g.accel_psd_m2ps3, self.g.accel_psd_up_m2ps3)
+            moving = (self.g.accel_psd_m2ps3, self.g.accel_psd_up_m2ps3)
+            q = (self.still_psd, self.still_psd) if still else moving
             poses, vels = (self.prev_pose_lin, pose_lin), (self.prev_v_lin, v_lin)
             graph.add(cv_factor(k, dt, q, frame.ecef_r_nav, poses, vels))
         self.prev_pose_lin, self.prev_v_lin = pose_lin, v_lin
