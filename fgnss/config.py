@@ -309,7 +309,6 @@ class TdcpConfig(_Model):
     max_variance_factor: Pos = 25.0  # a pair with a larger a-posteriori variance factor: none
     min_redundancy: PosInt = 2  # satellites beyond the unknowns (3 + one per clock) a pair needs
     doppler_gate_m: Pos = 1.5  # a displacement this far from the Doppler's (same satellites): none
-    huber_k: Pos = 1.345  # the displacement factor's Huber kernel (sigma units)
 
 
 class Config(_Model):

@@ -125,11 +125,11 @@ def test_the_cauchy_default_on_tst2019(dataset) -> None:  # type: ignore[no-unty
 
 @pytest.mark.slow
 def test_carrier_phase_does_not_make_tst2019_worse(dataset) -> None:  # type: ignore[no-untyped-def]
-    """Batch FGO with TDCP, solved loose first (TDCP_START_SCALE) and then at the phase's own
-    sigma, is no worse than FGO without it on any figure (measured with the inter-system bias
-    walk and the vertical PSD: 8.535 / 4.305 / 8.761 m against 8.537 / 4.306 / 8.762; before
-    them 9.39 / 5.05 / 9.85 against 9.87 / 5.22 / 10.57), and meets issue 18's RMS H <= 5 m;
-    in one solve the phase-tight chain followed a stop's NLOS (13.80 m)."""
+    """Batch FGO with TDCP is no worse than FGO without it on any figure and meets issue 18's
+    RMS H <= 5 m and MAE <= 8 m (measured 7.723 / 4.011 / 7.564 m against 8.252 / 4.255 /
+    8.304). The displacement factor was a Pose3 between factor, the displacement in
+    p_{k-1}'s axes, which tied the yaw to the phase (1 mrad = 1 cm over 10 m): 8.246 m, and
+    Gauss-Newton raised the cost where the phase went in tight (docs/tdcp.md)."""
     cfg, b, d = _tst(dataset)
     truth = read_truth(d / "groundTruth_TST.csv")
     m0 = evaluate_methods(b, solve_batch(b, cfg, ["fgo"]), truth, 1.5)["fgo"]
@@ -137,7 +137,7 @@ def test_carrier_phase_does_not_make_tst2019_worse(dataset) -> None:  # type: ig
     m1 = evaluate_methods(b, solve_batch(b, cfg1, ["fgo"]), truth, 1.5)["fgo"]
     for k in ("mae_3d_m", "rmse_h_m", "rmse_v_m"):
         assert m1[k] <= 1.002 * m0[k], (k, m0, m1)
-    assert m1["mae_3d_m"] <= 9.0 and m1["rmse_h_m"] <= 5.0, m1
+    assert m1["mae_3d_m"] <= 8.0 and m1["rmse_h_m"] <= 5.0, m1
 
 
 @pytest.mark.slow

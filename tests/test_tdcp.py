@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -191,3 +192,58 @@ def test_tdcp_that_finds_no_pair_says_so(tmp_path: Path, caplog: pytest.LogCaptu
     assert "no carrier-phase pair passed (gap 119" in caplog.text
     rows = list(csv.DictReader((tmp_path / "o" / "tdcp.csv").open()))
     assert {r["status"] for r in rows} == {"first_epoch", "gap"}
+
+
+def _pose(yaw_rad: float, t_m: list[float]) -> gtsam.Pose3:
+    return gtsam.Pose3(gtsam.Rot3.Yaw(yaw_rad), gtsam.Point3(*t_m))
+
+
+def test_the_displacement_factor_is_free_of_the_attitude() -> None:
+    """t_k - t_{k-1} - d, whitened, whatever the poses' rotations: the same residual from
+    factors linearised at two yaws 0.3 rad apart (a Pose3 between factor, the displacement
+    in p_{k-1}'s axes, would differ by 0.3 rad x 10 m = 3 m), and zero where the poses
+    move by d."""
+    from fgnss.graph.factors import displacement_factor, key_pose
+
+    d = np.array([10.0, 0.0, 0.0])
+    cov = np.diag([0.01, 0.01, 0.04]) ** 2
+    t0, t1 = [0.0, 0.0, 0.0], [10.05, 0.02, 0.0]  # 5 cm, 2 cm off the measured displacement
+    want = 0.5 * ((0.05 / 0.01) ** 2 + (0.02 / 0.01) ** 2)
+    for yaw in (0.0, 0.3):
+        poses = (_pose(yaw, t0), _pose(yaw, t1))
+        f = displacement_factor(1, d, cov, poses)
+        v = gtsam.Values()
+        v.insert(key_pose(0), poses[0])
+        v.insert(key_pose(1), poses[1])
+        assert f.error(v) == pytest.approx(want, rel=1e-9)
+        v.update(key_pose(1), _pose(yaw, [10.0, 0.0, 0.0]))
+        assert f.error(v) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_turned_pose_relinearises_the_displacement() -> None:
+    """The factor is linear in GTSAM's Pose3 chart at its poses; a solution that turned the
+    rotations (LiDAR odometry) and lies metres away (here: linearised at a standstill) bends
+    it (0.05 rad x 10 m / 2), and `relinearise_tdcp` builds
+    it again there: the true residual back, to the nm; a factor within TDCP_BEND_M stays."""
+    from fgnss.config import load_config
+    from fgnss.gnss.tdcp import Displacement
+    from fgnss.graph.builder import DriveGraphBuilder, NavFrame, TdcpLink
+    from fgnss.graph.factors import key_pose
+    from fgnss.graph.smoothers import relinearise_tdcp
+
+    builder = DriveGraphBuilder(load_config(None, []), 1)
+    builder.frame = NavFrame.at(np.array([-2418000.0, 5385000.0, 2405000.0]))
+    r = builder.frame.ecef_r_nav
+    disp = Displacement(r @ np.array([10.0, 0.0, 0.0]), np.eye(3) * 1e-4, n_used=8, rms_m=0.01)
+    arms = (np.zeros(3), np.zeros(3))
+    link = TdcpLink(0, 1, disp, (_pose(0.0, [0, 0, 0]), _pose(0.0, [0, 0, 0])), arms)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(builder.displacement(link))
+    v = gtsam.Values()  # 0.05 rad turned, 5 m away, moved by the measured displacement
+    v.insert(key_pose(0), _pose(0.05, [5.0, 5.0, 0.0]))
+    v.insert(key_pose(1), _pose(0.05, [15.0, 5.0, 0.0]))
+    assert graph.error(v) > 1.0  # bent: the chart's translation turned with the rotation
+    assert relinearise_tdcp(graph, v, builder, [link])
+    assert graph.error(v) == pytest.approx(0.0, abs=1e-9)
+    near = TdcpLink(0, 1, disp, (v.atPose3(key_pose(0)), v.atPose3(key_pose(1))), arms)
+    assert not relinearise_tdcp(graph, v, builder, [near])

@@ -104,7 +104,19 @@ class EpochUpdate:
     keys: list[int]
     status: str
     n_pr: int = 0  # the last n_pr factors of `graph` are pseudoranges
-    tdcp: tuple[int, gtsam.NonlinearFactor] | None = None  # (index in `graph`, true factor)
+    tdcp: TdcpLink | None = None  # the carrier-phase displacement factor, if any
+
+
+@dataclass(frozen=True)
+class TdcpLink:
+    """Where a displacement factor sits in its update's graph and what it was built from
+    (to build it again at other linearisation poses: `DriveGraphBuilder.displacement`)."""
+
+    index: int
+    k: int
+    disp: Displacement
+    poses: tuple[gtsam.Pose3, gtsam.Pose3]  # its linearisation poses (k-1, k)
+    arms: tuple[FloatArray, FloatArray]  # the antenna offsets in nav at k-1, k (m)
 
 
 @dataclass
@@ -180,7 +192,6 @@ class DriveGraphBuilder:
         n_clk: int,
         predict_init: bool = False,
         kernels: bool = True,
-        tdcp_scale: float = 1.0,
         static_drive: bool = False,
     ) -> None:
         """`predict_init`: start each new epoch from the motion model's prediction rather
@@ -214,8 +225,6 @@ class DriveGraphBuilder:
         self.lever_m = np.asarray(cfg.extrinsics.antenna_xyz_m, dtype=float)
         self.att_sigma_rad = np.radians(np.asarray(cfg.graph.attitude_sigma_deg, dtype=float))
         self.jumps = ClockJumpDetector(cfg.graph.clock_jump_m)
-        self.tdcp_huber_k = cfg.tdcp.huber_k
-        self.tdcp_scale = tdcp_scale  # batch continuation: the displacements' covariance factor
 
     @property
     def started(self) -> bool:
@@ -277,7 +286,7 @@ class DriveGraphBuilder:
             return None
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
-        tdcp: tuple[int, gtsam.NonlinearFactor] | None = None
+        tdcp: TdcpLink | None = None
         linked = k > 0 and not restart
         dt, jump = 0.0, False
         if linked:
@@ -287,7 +296,7 @@ class DriveGraphBuilder:
         else:
             self._start_segment(graph, k, inp)
         status = "gap_restart" if restart else "clock_jump" if jump else "ok"
-        rot_prev, arm_prev = np.asarray(self.prev_pose_lin.rotation().matrix()), self.prev_arm
+        pose_prev, arm_prev = self.prev_pose_lin, self.prev_arm
         rot = nav_r_body(inp.yaw_rad)
         self.prev_arm = self._arm_nav(inp.yaw_rad)
         v_lin = self._motion(graph, k, inp, rot, dt, linked and not jump)
@@ -304,10 +313,9 @@ class DriveGraphBuilder:
             if inp.odometry is not None:
                 graph.add(odometry_factor(k, inp.odometry))
             if inp.tdcp is not None:
-                args = (k, inp.tdcp, (rot_prev, rot), (arm_prev, self.prev_arm))
-                if self.tdcp_scale != 1.0:  # the loose factor in the graph, the true one kept
-                    tdcp = (graph.size(), self._displacement(*args, scale=1.0))
-                graph.add(self._displacement(*args, scale=self.tdcp_scale))
+                poses = (pose_prev, self.prev_pose_lin)  # the motion factors' points
+                tdcp = TdcpLink(graph.size(), k, inp.tdcp, poses, (arm_prev, self.prev_arm))
+                graph.add(self.displacement(tdcp))
         self.prev_values, self.prev_seen = values, seen
         self.prev_clk_s, self.prev_drift = self.clk_s.copy(), float(self.drift)
         n_meas = self._pseudoranges(graph, inp, k, robust_mask)
@@ -318,21 +326,17 @@ class DriveGraphBuilder:
         self.prev_stationary = inp.stationary
         return EpochUpdate(graph, values, keys, status, n_meas, tdcp)
 
-    def _displacement(
-        self,
-        k: int,
-        disp: Displacement,
-        rots: tuple[FloatArray, FloatArray],
-        arms: tuple[FloatArray, FloatArray],
-        scale: float = 1.0,
+    def displacement(
+        self, link: TdcpLink, poses: tuple[gtsam.Pose3, gtsam.Pose3] | None = None
     ) -> gtsam.NonlinearFactor:
         """The carrier-phase displacement of the antenna from the last epoch, as the body's
-        (the lever arm's turn taken off), in the nav frame; its covariance times `scale`."""
+        (the lever arm's turn taken off), in the nav frame, linearised at `poses` (default:
+        the link's)."""
         assert self.frame is not None
         r = self.frame.ecef_r_nav
-        d_nav = r.T @ disp.d_ecef_m - (arms[1] - arms[0])
-        cov_nav = r.T @ disp.cov_ecef_m2 @ r * scale
-        return displacement_factor(k, d_nav, cov_nav, rots, self.tdcp_huber_k)
+        d_nav = r.T @ link.disp.d_ecef_m - (link.arms[1] - link.arms[0])
+        cov_nav = r.T @ link.disp.cov_ecef_m2 @ r
+        return displacement_factor(link.k, d_nav, cov_nav, poses or link.poses)
 
     def _min_sats(self, meas: EpochMeasurements) -> int:
         used = np.ones((1, len(meas.pr_m)), bool)

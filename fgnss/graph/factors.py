@@ -391,29 +391,25 @@ def odometry_factor(k: int, odo: RelativePose) -> gtsam.NonlinearFactor:
     return gtsam.BetweenFactorPose3(key_pose(k - 1), key_pose(k), gtsam.Pose3(odo.rel), noise)
 
 
-LOOSE_ROT_SIGMA_RAD = 10.0  # a displacement factor leaves the attitude to its priors
-
-
 def displacement_factor(
     k: int,
     d_nav_m: FloatArray,
     cov_nav_m2: FloatArray,
-    rots: tuple[FloatArray, FloatArray],
-    huber_k: float,
-) -> gtsam.NonlinearFactor:
+    poses: tuple[gtsam.Pose3, gtsam.Pose3],
+) -> gtsam.LinearContainerFactor:
     """A measured displacement of the body from epoch k-1 to k (nav m, covariance m^2; the
-    carrier phase's) as a BetweenFactorPose3 whose translation is it in p_{k-1}'s axes and
-    whose rotation is the change between the attitudes `rots` (nav <- body at k-1 and k)
-    with a loose sigma; the covariance is taken into the error's frame (p_k's axes), and a
-    Huber kernel wraps the whole."""
-    r0, r1 = rots
-    rel = np.eye(4)
-    rel[:3, :3] = r0.T @ r1
-    rel[:3, 3] = r0.T @ d_nav_m
-    cov = np.zeros((6, 6))
-    cov[:3, :3] = np.eye(3) * LOOSE_ROT_SIGMA_RAD**2
-    cov[3:, 3:] = r1.T @ cov_nav_m2 @ r1
-    noise = gtsam.noiseModel.Robust.Create(
-        gtsam.noiseModel.mEstimator.Huber.Create(huber_k), gtsam.noiseModel.Gaussian.Covariance(cov)
-    )
-    return gtsam.BetweenFactorPose3(key_pose(k - 1), key_pose(k), gtsam.Pose3(rel), noise)
+    carrier phase's) on the poses' nav translations: t_k - t_{k-1} - d ~ N(0, cov), free of
+    the attitudes (a Pose3 between factor puts the displacement in p_{k-1}'s axes, which ties
+    the yaw to it: 1 mrad is 1 cm over 10 m). Linear in GTSAM's chart at `poses`, as
+    `cv_factor` (translations move along the body axes: exact while the rotations stay at
+    their linearisation point)."""
+    p0, p1 = poses
+    r0 = np.asarray(p1.translation()) - np.asarray(p0.translation()) - d_nav_m
+    a_prev, a_cur = np.zeros((3, 6)), np.zeros((3, 6))
+    a_prev[:, 3:] = -np.asarray(p0.rotation().matrix())
+    a_cur[:, 3:] = np.asarray(p1.rotation().matrix())
+    lp = gtsam.Values()
+    lp.insert(key_pose(k - 1), p0)
+    lp.insert(key_pose(k), p1)
+    terms = [(key_pose(k - 1), a_prev), (key_pose(k), a_cur)]
+    return linear_factor(terms, _sqrt_info(np.asarray(cov_nav_m2)), lp, r0)

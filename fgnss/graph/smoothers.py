@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import gtsam
@@ -16,7 +16,7 @@ import numpy.typing as npt
 
 from fgnss.config import Config
 from fgnss.gnss.tdcp import PairResult
-from fgnss.graph.builder import DriveGraphBuilder, EpochInput, Fix
+from fgnss.graph.builder import DriveGraphBuilder, EpochInput, Fix, TdcpLink
 from fgnss.graph.factors import key_pose
 from fgnss.graph.inputs import DriveInputs
 
@@ -128,6 +128,38 @@ def optimize(
     return result
 
 
+# A displacement factor whose chart bends its translations by more than this (m) at the
+# solution is built again there (relinearise_tdcp).
+TDCP_BEND_M = 1e-3
+
+
+def relinearise_tdcp(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    builder: DriveGraphBuilder,
+    links: list[TdcpLink],
+) -> bool:
+    """Carrier-phase displacements are linear in GTSAM's Pose3 chart at their linearisation
+    poses, and that chart turns a translation with the rotation: where the solve `values`
+    turned a pose by w rad from there (LiDAR odometry does), the factor's translation is off
+    by ~w/2 times the pose's distance from its point (hk with odometry and TDCP: fgo-ne
+    1.007 m, relinearised once 0.954, twice the same). Replaces (`graph.replace`, at
+    `link.index`) each factor bent by more than TDCP_BEND_M with one linearised at
+    `values`; whether any was."""
+    done = False
+    for link in links:
+        poses = (values.atPose3(key_pose(link.k - 1)), values.atPose3(key_pose(link.k)))
+        bend_m = max(
+            0.5 * float(np.linalg.norm(gtsam.Rot3.Logmap(lp.rotation().between(p.rotation()))))
+            * float(np.linalg.norm(np.asarray(p.translation()) - np.asarray(lp.translation())))
+            for lp, p in zip(link.poses, poses, strict=True)
+        )  # fmt: skip
+        if bend_m > TDCP_BEND_M:
+            graph.replace(link.index, builder.displacement(link, poses))
+            done = True
+    return done
+
+
 def pose_cov_ecef(
     builder: DriveGraphBuilder, rot: npt.ArrayLike, cov6: npt.ArrayLike
 ) -> FloatArray:
@@ -161,15 +193,13 @@ def solve_batch_graph(
     squares) instead of M-estimators; the motion and clock factors are known inliers."""
     n_ep = len(inputs.epochs)
     run = _empty(n_ep, n_clk)
-    tdcp_scale = 1.0 if gnc else TDCP_START_SCALE
-    builder = DriveGraphBuilder(cfg, n_clk, kernels=not gnc, tdcp_scale=tdcp_scale,
-                                static_drive=inputs.static)  # fmt: skip
+    builder = DriveGraphBuilder(cfg, n_clk, kernels=not gnc, static_drive=inputs.static)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     rows: dict[int, int] = {}
     inliers: list[int] = []
     keys: list[int] = []
-    tdcp: list[tuple[int, gtsam.NonlinearFactor]] = []  # (index, true factor)
+    tdcp: list[TdcpLink] = []  # index in `graph`
     for e, (inp, mask) in enumerate(_epochs(inputs, f"{name}: building the graph", progress)):
         up = builder.add(inp, mask)
         if up is None:
@@ -177,7 +207,7 @@ def solve_batch_graph(
         keys += up.keys
         n0 = graph.size()
         if up.tdcp is not None:
-            tdcp.append((n0 + up.tdcp[0], up.tdcp[1]))
+            tdcp.append(replace(up.tdcp, index=n0 + up.tdcp.index))
         inliers += range(n0, n0 + up.graph.size() - up.n_pr)
         graph.push_back(up.graph)
         values.insert(up.values)
@@ -195,9 +225,7 @@ def solve_batch_graph(
     else:
         order = chrono_ordering(keys)
         result = optimize(graph, values, cfg.graph.batch_rel_tol, order)
-        if tdcp:  # the carrier phase at its own sigma, from where the loose chain settled
-            for i, f in tdcp:
-                graph.replace(i, f)
+        if relinearise_tdcp(graph, result, builder, tdcp):
             result = optimize(graph, result, cfg.graph.batch_rel_tol, order)
     for k, e in rows.items():
         _store(run, e, builder.fix(builder.read(result, k), k, 0.0, ""))
@@ -208,12 +236,6 @@ def solve_batch_graph(
 
 
 GNC_INNER_ITERATIONS = 1
-# Batch with carrier phase is solved twice: first with every displacement's covariance times
-# this, then at its own from there. A phase-tight chain from the WLS start can settle in a
-# basin where a stop's NLOS carries the whole chain (tst2019: MAE 13.8 m against 9.9 without
-# TDCP); loose, the pseudoranges place it, and the true phase then barely moves it (9.4 m).
-# x100 is not loose enough there (14.98 m), x900 and x1e4 are (docs/tdcp.md).
-TDCP_START_SCALE = 1e4
 
 
 def _gnc(
@@ -289,6 +311,7 @@ class OnlineEngine:
         self.cfg, self.n_clk, self.mode = cfg, n_clk, mode
         self.builder = DriveGraphBuilder(cfg, n_clk, predict_init=True, static_drive=static_drive)
         self.keys: list[int] = []  # iSAM2: every state key in time order (smoothed())
+        self.tdcp: list[TdcpLink] = []  # iSAM2: the displacement factors (index in iSAM2's)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(cfg.graph.relinearize_threshold)
         params.relinearizeSkip = cfg.graph.relinearize_skip
@@ -314,7 +337,10 @@ class OnlineEngine:
         k = self.builder.k
         if self.isam is not None:
             self.keys += up.keys
-            self.isam.update(up.graph, up.values)
+            res = self.isam.update(up.graph, up.values)
+            if up.tdcp is not None:
+                at = res.getNewFactorsIndices()[up.tdcp.index]
+                self.tdcp.append(replace(up.tdcp, index=at))
             for _ in range(self.cfg.graph.online_extra_updates):
                 self.isam.update()
             # only this epoch's states: the full estimate grows with the drive
@@ -347,15 +373,16 @@ class OnlineEngine:
     def smoothed(self) -> gtsam.Values:
         """The smoothed estimate of all states kept. iSAM2 relinearises only variables that
         moved more than `graph.relinearize_threshold`, which leaves robust-kernel weights
-        stale (tens of m on urban drives); so the end state is polished by Levenberg-Marquardt
-        on iSAM2's own factors, from iSAM2's estimate."""
+        stale (tens of m on urban drives); so the end state is polished as the batch solves
+        (`optimize`, `relinearise_tdcp`) on iSAM2's own factors, from iSAM2's estimate."""
         if self.isam is not None:
-            return optimize(
-                self.isam.getFactorsUnsafe(),
-                self.isam.calculateEstimate(),
-                self.cfg.graph.batch_rel_tol,
-                chrono_ordering(self.keys),
-            )
+            graph = gtsam.NonlinearFactorGraph()
+            graph.push_back(self.isam.getFactorsUnsafe())  # a copy: iSAM2's stay as they are
+            tol, order = self.cfg.graph.batch_rel_tol, chrono_ordering(self.keys)
+            est = optimize(graph, self.isam.calculateEstimate(), tol, order)
+            if relinearise_tdcp(graph, est, self.builder, self.tdcp):
+                est = optimize(graph, est, tol, order)
+            return est
         assert self.lag is not None
         return self.lag.calculateEstimate()
 
