@@ -225,6 +225,7 @@ class GraphConfig(_Model):
     stationary_detection: bool = True  # dynamic drives: zero velocity where the car stands
     stationary_speed_mps: NonNeg = 0.2  # Doppler speed below this (a stop ends above 2x) ...
     stationary_min_s: NonNeg = 3.0  # ... for at least this long is a stop
+    stop_pr_corr_s: NonNeg = 30.0  # stops: pseudorange error correlation time (0: white; graph.md)
 
 
 class ExtrinsicsConfig(_Model):

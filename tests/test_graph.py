@@ -612,6 +612,42 @@ def test_a_static_drive_and_a_stop_have_their_own_motion_psd(dataset) -> None:  
     assert cost[True] == pytest.approx(psd * cost[False], rel=1e-3)
 
 
+def test_a_stops_pseudoranges_weigh_as_correlated_errors(dataset) -> None:  # type: ignore[no-untyped-def]
+    """At a stop (not a static drive) each epoch after the first weighs dt /
+    `graph.stop_pr_corr_s` (a standing car's multipath and NLOS persist): geonet's 30 s
+    epochs at 120 s, Gaussian, cost a quarter at the second epoch and the same at the first."""
+    from fgnss.graph.builder import DriveGraphBuilder
+
+    cfg, b = _geonet(dataset, ["graph.stop_pr_corr_s=120", "graph.robust_kernel=none"])
+    opts = epoch_options(REFERENCE, cfg)
+    inputs = drive_inputs(b, cfg, opts, solve_epochs(b, cfg.gnss, cfg.solver, opts))
+    cost: dict[bool, list[float]] = {}
+    for static in (True, False):
+        builder = DriveGraphBuilder(cfg, len(b.clock_systems), static_drive=static)
+        ups = [builder.add(inp) for inp in inputs.epochs[:2]]
+        cost[static] = []
+        for up in ups:
+            assert up is not None and up.n_pr > 4
+            n = up.graph.size()
+            prs = [up.graph.at(i) for i in range(n - up.n_pr, n)]
+            cost[static].append(sum(f.error(up.values) for f in prs))
+    assert cost[False][0] == pytest.approx(cost[True][0], rel=1e-12)
+    assert cost[False][1] == pytest.approx(cost[True][1] / 4, rel=1e-12)
+
+
+@pytest.mark.slow
+def test_correlated_stop_errors_on_tst2019(dataset) -> None:  # type: ignore[no-untyped-def]
+    """tst2019's stops sit among NLOS (one at epochs 870-950: 5 of 7 GPS satellites): as
+    independent epochs a 40 s stop outweighs the drive around it. Weighed as errors that
+    persist 30 s (the default) FGO's MAE is <= 0.9x (measured 6.96 m against 8.25)."""
+    cfg, b, d = _tst(dataset)
+    truth = read_truth(d / "groundTruth_TST.csv")
+    m = evaluate_methods(b, solve_batch(b, cfg, ["fgo"]), truth, 1.5)["fgo"]
+    cfg0 = load_config(None, ["graph.stop_pr_corr_s=0"])
+    m0 = evaluate_methods(b, solve_batch(b, cfg0, ["fgo"]), truth, 1.5)["fgo"]
+    assert m["mae_3d_m"] <= 0.9 * m0["mae_3d_m"], (m, m0)
+
+
 @pytest.mark.slow
 def test_the_doppler_velocity_of_a_car_at_a_stop(dataset) -> None:  # type: ignore[no-untyped-def]
     """tst2019 (u-blox in Hong Kong's canyons): at the epochs the SPAN truth moves < 0.2 m/s

@@ -71,6 +71,8 @@ graph:
   stationary_detection: true # moving drives: stops = Doppler speed below stationary_speed_mps ...
   stationary_speed_mps: 0.2  # ... (m/s); a declared stop ends above twice this
   stationary_min_s: 3.0      # ... for at least this long
+  stop_pr_corr_s: 30.0       # a stop's pseudorange errors persist this long (s): after its first
+                             # epoch each weighs dt/this (0: independent epochs; docs/graph.md)
   doppler: true              # GTSAM DopplerFactors when the observations carry Doppler
   doppler_sigma_mps: 0.2     # range-rate sigma (m/s)
   heading_factor: true       # use the INS yaw: attitude prior on the body pose

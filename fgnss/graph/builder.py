@@ -18,7 +18,7 @@ with the LiDAR odometry's relative pose.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
@@ -202,6 +202,7 @@ class DriveGraphBuilder:
         self.g = cfg.graph
         g = cfg.graph  # the motion PSD between two stationary epochs
         self.still_psd = g.static_accel_psd_m2ps3 if static_drive else g.stop_accel_psd_m2ps3
+        self.stop_corr_s = 0.0 if static_drive else g.stop_pr_corr_s
         self.kernel = (
             None if cfg.graph.robust_kernel == "none" or not kernels else cfg.graph.robust_kernel
         )
@@ -318,7 +319,9 @@ class DriveGraphBuilder:
                 graph.add(self.displacement(tdcp))
         self.prev_values, self.prev_seen = values, seen
         self.prev_clk_s, self.prev_drift = self.clk_s.copy(), float(self.drift)
-        n_meas = self._pseudoranges(graph, inp, k, robust_mask)
+        still = linked and inp.stationary and self.prev_stationary
+        var_scale = max(1.0, self.stop_corr_s / dt) if still else 1.0
+        n_meas = self._pseudoranges(graph, inp, k, robust_mask, var_scale)
         if inp.meas is None or n_meas < self._min_sats(inp.meas):
             status = "bridged"
         keys = [key_pose(k), key_vel(k), key_drift(k)] + [key_clk(c, k) for c in range(self.n_clk)]
@@ -469,14 +472,18 @@ class DriveGraphBuilder:
         inp: EpochInput,
         k: int,
         robust_mask: BoolArray | None,
+        var_scale: float = 1.0,
     ) -> int:
         """The epoch's pseudorange factors on the body pose (the lever arm rotated by the
-        yaw); their number."""
+        yaw), their variances times `var_scale`; their number."""
         if inp.meas is None:
             return 0
         assert self.frame is not None
         lever = self.lever_m if inp.yaw_rad is not None else np.zeros(3)
+        meas = inp.meas
+        if var_scale != 1.0:
+            meas = replace(meas, sigma_m=meas.sigma_m * np.sqrt(var_scale))
         pseudorange_factors(
-            graph, inp.meas, k, self.kernel, robust_mask, (lever, self.frame.ecef_t_nav())
+            graph, meas, k, self.kernel, robust_mask, (lever, self.frame.ecef_t_nav())
         )
         return len(inp.meas.pr_m)
