@@ -210,7 +210,7 @@ class GraphConfig(_Model):
     relinearize_skip: PosInt = 10  # iSAM2: check for relinearisation every this many updates
     online_extra_updates: NonNegInt = 0  # iSAM2: relinearisation passes per epoch after its update
     covariance: bool = True  # batch: marginal covariances per epoch
-    batch_rel_tol: Pos = 1e-5  # LM stop: relative cost decrease (1e-10 for um agreement)
+    batch_rel_tol: Pos = 1e-4  # LM stop: relative cost decrease (1e-10 for um agreement)
     motion: Literal["auto", "static", "dynamic"] = "auto"  # static: the WLS fixes stay put
     static_spread_m: Pos = 30.0  # auto: 68 % of WLS fixes within this of their median (m)
     zero_velocity_mps: Pos = 0.01  # static: zero-velocity factor sigma

@@ -64,7 +64,7 @@ graph:
   relinearize_skip: 10       # iSAM2: relinearisation check every N updates
   online_extra_updates: 0    # iSAM2: extra relinearisation passes per epoch
   covariance: true           # batch: per-epoch marginal covariances
-  batch_rel_tol: 1.0e-5      # LM stop (relative cost decrease); 1e-10 for um-level agreement
+  batch_rel_tol: 1.0e-4      # optimiser stop (relative cost decrease); 1e-10 for um agreement
   motion: auto               # auto | static | dynamic (zero-velocity factors when static)
   static_spread_m: 30.0      # auto: static when 68 % of WLS fixes lie within this of their median
   zero_velocity_mps: 0.01    # zero-velocity factor sigma (static drives and detected stops)
