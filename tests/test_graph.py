@@ -126,10 +126,11 @@ def test_the_cauchy_default_on_tst2019(dataset) -> None:  # type: ignore[no-unty
 @pytest.mark.slow
 def test_carrier_phase_does_not_make_tst2019_worse(dataset) -> None:  # type: ignore[no-untyped-def]
     """Batch FGO with TDCP is no worse than FGO without it on any figure and meets issue 18's
-    RMS H <= 5 m and MAE <= 8 m (measured 7.723 / 4.011 / 7.564 m against 8.252 / 4.255 /
-    8.304). The displacement factor was a Pose3 between factor, the displacement in
-    p_{k-1}'s axes, which tied the yaw to the phase (1 mrad = 1 cm over 10 m): 8.246 m, and
-    Gauss-Newton raised the cost where the phase went in tight (docs/tdcp.md)."""
+    RMS H <= 5 m and MAE <= 8 m (measured 6.19 / 3.71 / 5.65 m against 6.92 / 4.09 / 6.63;
+    with a stop's epochs independent 7.72 against 8.25). The displacement factor was a Pose3
+    between factor, the displacement in p_{k-1}'s axes, which tied the yaw to the phase
+    (1 mrad = 1 cm over 10 m): 8.246 m, and Gauss-Newton raised the cost where the phase went
+    in tight (docs/tdcp.md)."""
     cfg, b, d = _tst(dataset)
     truth = read_truth(d / "groundTruth_TST.csv")
     m0 = evaluate_methods(b, solve_batch(b, cfg, ["fgo"]), truth, 1.5)["fgo"]
@@ -639,7 +640,7 @@ def test_a_stops_pseudoranges_weigh_as_correlated_errors(dataset) -> None:  # ty
 def test_correlated_stop_errors_on_tst2019(dataset) -> None:  # type: ignore[no-untyped-def]
     """tst2019's stops sit among NLOS (one at epochs 870-950: 5 of 7 GPS satellites): as
     independent epochs a 40 s stop outweighs the drive around it. Weighed as errors that
-    persist 30 s (the default) FGO's MAE is <= 0.9x (measured 6.96 m against 8.25)."""
+    persist 30 s (the default) FGO's MAE is <= 0.9x (measured 6.92 m against 8.21)."""
     cfg, b, d = _tst(dataset)
     truth = read_truth(d / "groundTruth_TST.csv")
     m = evaluate_methods(b, solve_batch(b, cfg, ["fgo"]), truth, 1.5)["fgo"]
