@@ -160,6 +160,21 @@ def relinearise_tdcp(
     return done
 
 
+def optimize_relinearised(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    builder: DriveGraphBuilder,
+    links: list[TdcpLink],
+    rel_tol: float,
+    ordering: gtsam.Ordering,
+) -> gtsam.Values:
+    """`optimize`, and once more where `relinearise_tdcp` rebuilt a displacement factor."""
+    result = optimize(graph, values, rel_tol, ordering)
+    if relinearise_tdcp(graph, result, builder, links):
+        result = optimize(graph, result, rel_tol, ordering)
+    return result
+
+
 def pose_cov_ecef(
     builder: DriveGraphBuilder, rot: npt.ArrayLike, cov6: npt.ArrayLike
 ) -> FloatArray:
@@ -223,10 +238,8 @@ def solve_batch_graph(
     if gnc:
         result = _gnc(graph, values, keys, inliers)
     else:
-        order = chrono_ordering(keys)
-        result = optimize(graph, values, cfg.graph.batch_rel_tol, order)
-        if relinearise_tdcp(graph, result, builder, tdcp):
-            result = optimize(graph, result, cfg.graph.batch_rel_tol, order)
+        result = optimize_relinearised(graph, values, builder, tdcp, cfg.graph.batch_rel_tol,
+                                       chrono_ordering(keys))  # fmt: skip
     for k, e in rows.items():
         _store(run, e, builder.fix(builder.read(result, k), k, 0.0, ""))
     run.ecef_r_nav = None if builder.frame is None else builder.frame.ecef_r_nav
@@ -374,15 +387,13 @@ class OnlineEngine:
         """The smoothed estimate of all states kept. iSAM2 relinearises only variables that
         moved more than `graph.relinearize_threshold`, which leaves robust-kernel weights
         stale (tens of m on urban drives); so the end state is polished as the batch solves
-        (`optimize`, `relinearise_tdcp`) on iSAM2's own factors, from iSAM2's estimate."""
+        (`optimize_relinearised`) on iSAM2's own factors, from iSAM2's estimate."""
         if self.isam is not None:
             graph = gtsam.NonlinearFactorGraph()
             graph.push_back(self.isam.getFactorsUnsafe())  # a copy: iSAM2's stay as they are
-            tol, order = self.cfg.graph.batch_rel_tol, chrono_ordering(self.keys)
-            est = optimize(graph, self.isam.calculateEstimate(), tol, order)
-            if relinearise_tdcp(graph, est, self.builder, self.tdcp):
-                est = optimize(graph, est, tol, order)
-            return est
+            return optimize_relinearised(graph, self.isam.calculateEstimate(), self.builder,
+                                         self.tdcp, self.cfg.graph.batch_rel_tol,
+                                         chrono_ordering(self.keys))  # fmt: skip
         assert self.lag is not None
         return self.lag.calculateEstimate()
 
