@@ -676,3 +676,21 @@ def test_the_doppler_velocity_of_a_car_at_a_stop(dataset) -> None:  # type: igno
     assert np.nanpercentile(speed[fast], 1) >= 1.0
     stops = stationary_epochs(b, ref, cfg, vel)
     assert (stops & slow).sum() >= 100 and (stops & has & (truth_mps > 1.0)).sum() == 0
+
+
+def test_the_keys_are_gtsams_symbols() -> None:
+    """The keys are computed without pybind11 calls: they must stay GTSAM's Symbols."""
+    import gtsam
+
+    from fgnss.graph.factors import key_clk, key_dim, key_drift, key_pos, key_pose, key_vel
+
+    for k in (0, 1, 1759, 2**40 + 3):
+        assert key_pos(k) == gtsam.symbol("x", k)
+        assert key_pose(k) == gtsam.symbol("p", k)
+        assert key_vel(k) == gtsam.symbol("v", k)
+        assert key_drift(k) == gtsam.symbol("d", k)
+        for c in range(5):
+            assert key_clk(c, k) == gtsam.symbol(chr(ord("A") + c), k)
+        assert gtsam.Symbol(key_pose(k)).index() == k
+        assert [key_dim(f(k)) for f in (key_pos, key_vel, key_pose, key_drift)] == [3, 3, 6, 1]
+        assert key_dim(key_clk(4, k)) == 1

@@ -13,25 +13,34 @@ import numpy.typing as npt
 FloatArray = npt.NDArray[np.float64]
 
 
+# gtsam.Symbol's layout: the character in the top 8 bits, the index in the low 56 (the same
+# keys as gtsam.symbol, without a pybind11 call: 100,000s of keys a drive)
+_CHR_SHIFT = 56
+
+
+def _symbol(c: str, k: int) -> int:
+    return (ord(c) << _CHR_SHIFT) | k
+
+
 def key_pos(k: int) -> int:
     """Point3 antenna position (ECEF m): the single-epoch graphs' PseudorangeFactor key."""
-    return int(gtsam.symbol("x", k))
+    return _symbol("x", k)
 
 
 def key_pose(k: int) -> int:
     """Pose3 of the body in the drive's local ENU frame (nav, anchored at the first fix):
     the drive graphs' PseudorangeFactorArm key."""
-    return int(gtsam.symbol("p", k))
+    return _symbol("p", k)
 
 
 def key_drift(k: int) -> int:
-    return int(gtsam.symbol("d", k))
+    return _symbol("d", k)
 
 
 def key_clk(sys_index: int, k: int) -> int:
     """Receiver clock (s) of clock system `sys_index` (0-4: A-E, apart from the other keys;
     with lower-case letters the fourth system's clock was the drift's key "d")."""
-    return int(gtsam.symbol(chr(ord("A") + sys_index), k))
+    return ((ord("A") + sys_index) << _CHR_SHIFT) | k
 
 
 ROBUST_KERNELS = ("huber", "cauchy", "dcs", "gm", "tukey")
@@ -108,12 +117,12 @@ def pseudorange_factors(
 
 def key_vel(k: int) -> int:
     """Vector3 velocity (ECEF m/s): the motion model's and GTSAM's DopplerFactor's key."""
-    return int(gtsam.symbol("v", k))
+    return _symbol("v", k)
 
 
 def key_dim(key: int) -> int:
     """Tangent dimension of one of our keys: x, v -> 3; p -> 6; clocks and drift -> 1."""
-    return {"x": 3, "v": 3, "p": 6}.get(chr(gtsam.Symbol(key).chr()), 1)
+    return {"x": 3, "v": 3, "p": 6}.get(chr(key >> _CHR_SHIFT), 1)
 
 
 def jacobian_factor(terms: list[tuple[int, FloatArray]], b: FloatArray) -> gtsam.JacobianFactor:
