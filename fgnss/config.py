@@ -229,8 +229,7 @@ class GraphConfig(_Model):
 
 
 class ExtrinsicsConfig(_Model):
-    """Sensor mounting in the body frame (REP-103: x forward, y left, z up; m, deg). The
-    graph modes estimate the body origin; with the defaults it is the antenna."""
+    """Sensor mounting in the body frame (REP-103: x forward, y left, z up; m, deg)."""
 
     lidar_xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # LiDAR origin in the body frame
     lidar_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # LiDAR to body roll, pitch, yaw
@@ -308,7 +307,8 @@ class TdcpConfig(_Model):
     doppler_slip_m: Pos = 3.0  # a phase change this far from the Doppler's is a slip (m)
     residual_k: Pos = 4.0  # normalised residual above which a difference is left out
     max_variance_factor: Pos = 25.0  # a pair with a larger a-posteriori variance factor: none
-    min_redundancy: PosInt = 2  # satellites beyond the unknowns (3 + one per clock) a pair needs
+    clock_change: Literal["common", "per_system"] = "common"  # receiver clock's, over a pair
+    min_redundancy: PosInt = 2  # satellites beyond the unknowns (3 + clock changes) a pair needs
     doppler_gate_m: Pos = 1.5  # a displacement this far from the Doppler's (same satellites): none
 
 

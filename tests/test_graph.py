@@ -126,8 +126,9 @@ def test_the_cauchy_default_on_tst2019(dataset) -> None:  # type: ignore[no-unty
 @pytest.mark.slow
 def test_carrier_phase_does_not_make_tst2019_worse(dataset) -> None:  # type: ignore[no-untyped-def]
     """Batch FGO with TDCP is no worse than FGO without it on any figure and meets issue 18's
-    RMS H <= 5 m and MAE <= 8 m (measured 6.19 / 3.71 / 5.65 m against 6.92 / 4.09 / 6.63;
-    with a stop's epochs independent 7.72 against 8.25). The displacement factor was a Pose3
+    RMS H <= 5 m and MAE <= 8 m (measured 5.96 / 3.62 / 5.41 m against 6.92 / 4.09 / 6.63;
+    with a clock change per system 6.19 / 3.71 / 5.65, and with that and a stop's epochs
+    independent 7.72 against 8.25). The displacement factor was a Pose3
     between factor, the displacement in p_{k-1}'s axes, which tied the yaw to the phase
     (1 mrad = 1 cm over 10 m): 8.246 m, and Gauss-Newton raised the cost where the phase went
     in tight (docs/tdcp.md)."""

@@ -144,6 +144,35 @@ def test_ubx_phases_carry_lock_time_and_give_displacements(data_dir: Path) -> No
     assert np.median([d.rms_m for d in good]) < 0.02
 
 
+def test_one_clock_change_for_all_systems_gives_a_few_satellites_pairs(data_dir: Path) -> None:
+    """The F9P log (a static antenna) with GPS and BeiDou: 6 satellites keep their phase from
+    epoch to epoch. One clock change per system needs 3 + 2 + 2 spare = 7 (no pair); one for
+    both (the systems' offsets do not move within a second) passes every pair, and the
+    displacements are the truth's zero within centimetres."""
+    from fgnss.inputs import read_inputs
+
+    p = data_dir / "ubx" / "f9p_rawx_sfrbx.ubx"
+    if not p.exists():
+        pytest.skip(f"{p} not found")
+    obs, nav, _ = read_inputs(p, [])
+    disp = {}
+    for how in ("common", "per_system"):
+        cfg = load_config(None, ["gnss.systems=[G,C]", f"tdcp.clock_change={how}"])
+        b = prepare_epochs(obs, nav, cfg.gnss)
+        ref = solve_epochs(b, cfg.gnss, cfg.solver, epoch_options("wls-ef", cfg))
+        ok = ref_fixes(ref)
+        t = drive_tdcp(b, np.where(ok[:, None], ref.x_ecef_m, np.nan), ok, cfg.gnss, cfg.tdcp)
+        disp[how] = np.array([q.disp.d_ecef_m for q in t.pairs if q.disp is not None])
+        if how == "per_system":
+            assert {q.status for q in t.pairs[1:]} == {"few_satellites"}
+    assert len(disp["per_system"]) == 0
+    d = disp["common"]
+    assert len(d) == b.n_epochs - 1
+    size = np.linalg.norm(d, axis=1)
+    assert np.median(size) < 0.05 and size.max() < 0.15, (np.median(size), size.max())
+    assert np.linalg.norm(d.sum(axis=0)) < 1.0  # the chain over 74 s
+
+
 @pytest.mark.slow
 def test_tdcp_in_the_graph_batch_and_live_alike(slipped_drive: Path, tmp_path: Path) -> None:
     """fgo with TDCP on the slipped drive: its epoch-to-epoch motion at least 2x closer to the

@@ -8,9 +8,12 @@ For a satellite tracked at epochs k-1 and k on the same signal, with Phi = lambd
 drho the change of the geometric range (Sagnac included) from the satellite's broadcast
 positions at both transmit times, c d(dt_sv) the change of its broadcast clock, dI and dT of
 the model's ionosphere and troposphere. Linearised about the previous reference position and
-a guess of the displacement, the pair gives d (3, ECEF m) and one clock change per receiver
-clock by weighted least squares (sigma per epoch: `tdcp.sigma_m` / sin(el), growing below
-`tdcp.cn0_ref_dbhz` as the C/N0's amplitude ratio), iterated twice.
+a guess of the displacement, the pair gives d (3, ECEF m) and the receiver clock's change by
+weighted least squares (sigma per epoch: `tdcp.sigma_m` / sin(el), growing below
+`tdcp.cn0_ref_dbhz` as the C/N0's amplitude ratio), iterated twice. `tdcp.clock_change`:
+one change for all systems (default: the systems' time offsets and receiver biases do not
+move within seconds, and each system's own change would cost a satellite: a GPS + BeiDou
+pair needs 6 satellites instead of 7) or one per system clock.
 
 Slips: a difference is left out when the receiver says so (RINEX LLI bit 0 at epoch k, a
 half-cycle ambiguity flag that changed, a u-blox half-cycle correction that changed, a lock
@@ -18,8 +21,8 @@ time that restarted; an unresolved half cycle is kept, as it stays constant whil
 not resolved), when it departs from the Doppler-predicted change by more than
 `tdcp.doppler_slip_m` (beyond the clock's common change), and, one by one, when its
 standardised residual (Baarda's w-test) exceeds `tdcp.residual_k` (a one-cycle slip is 19 cm
-against a few cm). The displacement is kept when enough satellites remain (3 + one per clock
-+ `tdcp.min_redundancy` spare), the a-posteriori variance factor passes, and the same
+against a few cm). The displacement is kept when enough satellites remain (3 + the clock
+changes + `tdcp.min_redundancy` spare), the a-posteriori variance factor passes, and the same
 satellites' Doppler give a displacement within `tdcp.doppler_gate_m` (a wrong phase that too
 few satellites cannot show); its covariance is scaled by the variance factor when above 1.
 """
@@ -169,7 +172,7 @@ def tdcp_pair(prev: PhaseEpoch | None, cur: PhaseEpoch | None, cfg: TdcpConfig) 
         return res
     ip_a = np.array([p for p, _ in keep])
     ic_a = np.array([c for _, c in keep])
-    clk = cur.clock_col[ic_a]
+    clk = cur.clock_col[ic_a] if cfg.clock_change == "per_system" else np.zeros_like(ic_a)
     # the Doppler test: the phase change against the mean range rate, common clock change off
     dphi = cur.phase_m[ic_a] - prev.phase_m[ip_a]
     pred = 0.5 * (cur.range_rate_mps[ic_a] + prev.range_rate_mps[ip_a]) * dt
