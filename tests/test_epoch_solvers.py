@@ -115,6 +115,43 @@ def test_tst2019_availability_and_rtklib_subset(dataset) -> None:  # type: ignor
     assert ms["wls-ef"]["mae_3d_m"] < 25.0
 
 
+def test_seeded_starts_give_the_centre_starts_fixes_for_less_work(
+    dataset, monkeypatch: pytest.MonkeyPatch
+) -> None:  # type: ignore[no-untyped-def]
+    """Without a first guess every 30th epoch starts from the Earth's centre and the others
+    from the nearest of them: the same fixes and statuses as all from the centre (an x0 of
+    zeros), at under 0.7x the epoch evaluations (tst2019: 0.64x; the coarse phase's 5-6
+    iterations from the centre become 1-2)."""
+    import fgnss.gnss.epoch_solvers as es
+
+    d = dataset("tst2019")
+    cfg = load_config(None, ["gnss.systems=[G,C]"])
+    batch = prepare_epochs(
+        read_obs(d / "COM3_190428_124409.obs"),
+        read_navs([d / "hksc1180.19n", d / "hksc1180.19b"]),
+        cfg.gnss,
+    )
+    rows = [0]
+    evaluate = es.evaluate
+
+    def counted(b, epochs, *args, **kw):  # type: ignore[no-untyped-def]
+        rows[0] += len(epochs)
+        return evaluate(b, epochs, *args, **kw)
+
+    monkeypatch.setattr(es, "evaluate", counted)
+    opts = EpochSolverOptions(cfg.gnss.elevation_mask_deg, "paper")
+    n_x = 3 + len(batch.clock_systems)
+    sols, work = [], []
+    for x0 in (None, np.zeros((batch.n_epochs, n_x))):
+        rows[0] = 0
+        sols.append(solve_epochs(batch, cfg.gnss, cfg.solver, opts, x0=x0))
+        work.append(rows[0])
+    seeded, centre = sols
+    assert np.array_equal(seeded.status, centre.status)
+    assert np.nanmax(np.linalg.norm(seeded.x_ecef_m - centre.x_ecef_m, axis=1)) < 1e-4
+    assert work[0] < 0.7 * work[1], work
+
+
 def test_lm_fallback_reaches_the_gauss_newton_solution() -> None:
     d = REPO / "datasets" / "geonet0759"
     cfg = load_config(None, ["gnss.systems=[G]", "gnss.elevation_mask_deg=15"])

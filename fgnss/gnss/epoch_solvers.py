@@ -26,6 +26,7 @@ import numpy.typing as npt
 
 from fgnss.config import GnssConfig, SolverConfig
 from fgnss.gnss import fde
+from fgnss.gnss.constants import RE_WGS84_M
 from fgnss.gnss.model import (
     EpochSolverOptions,
     Evaluation,
@@ -45,6 +46,9 @@ IdxArray = npt.NDArray[np.intp]
 
 _COARSE_STEP_M = 10.0
 _COARSE_MAX_ITER = 10
+# without a first guess the coarse phase starts every this many epochs from the Earth's
+# centre (5-6 iterations) and the others from the nearest of them (1-2 iterations)
+_SEED_EVERY = 30
 
 
 @dataclass
@@ -192,21 +196,16 @@ def _solve_all(
     no_obs = ~np.any(batch.valid, axis=1) & active
     status[no_obs] = "no_valid_obs"
     active &= ~no_obs
-    # Coarse phase: from the Earth's centre (or x0) without the elevation mask until the step
-    # is below COARSE_STEP_M, so that the mask is first applied near the solution (RTKLIB
-    # gets the same effect by starting from the previous epoch's fix).
-    coarse = active.copy()
-    coarse_opts = EpochSolverOptions(None, opts.weighting)
-    for _ in range(_COARSE_MAX_ITER):
-        idx = np.flatnonzero(coarse)
-        if idx.size == 0:
-            break
-        ev = evaluate(batch, idx, x[idx], gnss, coarse_opts, weights)
-        n_mat, b, _ = normal_equations(ev, n_clk)
-        dx, ok = solve_normal(n_mat, b)
-        x[idx[ok]] += dx[ok]
-        done = ~ok | (np.linalg.norm(np.where(ok[:, None], dx, 0.0), axis=1) < _COARSE_STEP_M)
-        coarse[idx[done]] = False
+    if x0 is None:  # every _SEED_EVERY-th epoch from the centre, the others from the nearest
+        sub = np.zeros(n_ep, dtype=bool)
+        sub[np.flatnonzero(active)[::_SEED_EVERY]] = True
+        reached = _coarse(batch, gnss, opts, weights, x, sub)
+        on_earth = np.abs(np.linalg.norm(x[:, :3], axis=1) - RE_WGS84_M) < 1e5
+        seeded = np.flatnonzero(reached & on_earth)
+        if seeded.size:
+            near = np.clip(np.searchsorted(seeded, np.arange(n_ep)), 0, seeded.size - 1)
+            x[active] = x[seeded[near[active]]]
+    _coarse(batch, gnss, opts, weights, x, active)
     for it in range(solver.max_iter):
         idx = np.flatnonzero(active)
         if idx.size == 0:
@@ -233,6 +232,35 @@ def _solve_all(
         n_iter[i] += nit
 
     return finalize(batch, x, status, n_iter, gnss, solver, opts, weights, keep_failed=keep_failed)
+
+
+def _coarse(
+    batch: EpochBatch,
+    gnss: GnssConfig,
+    opts: EpochSolverOptions,
+    weights: ObsWeights | None,
+    x: FloatArray,
+    epochs: BoolArray,
+) -> BoolArray:
+    """The coarse phase on `epochs`, in place: iterate without the elevation mask until the
+    step is below _COARSE_STEP_M (so that the mask is first applied near the solution:
+    RTKLIB gets the same effect by starting from the previous epoch's fix). Returns the
+    epochs that got there."""
+    n_clk = len(batch.clock_systems)
+    coarse_opts = EpochSolverOptions(None, opts.weighting)
+    todo, reached = epochs.copy(), np.zeros_like(epochs)
+    for _ in range(_COARSE_MAX_ITER):
+        idx = np.flatnonzero(todo)
+        if idx.size == 0:
+            break
+        ev = evaluate(batch, idx, x[idx], gnss, coarse_opts, weights)
+        n_mat, b, _ = normal_equations(ev, n_clk)
+        dx, ok = solve_normal(n_mat, b)
+        x[idx[ok]] += dx[ok]
+        small = ok & (np.linalg.norm(np.where(ok[:, None], dx, 0.0), axis=1) < _COARSE_STEP_M)
+        reached[idx[small]] = True
+        todo[idx[~ok | small]] = False
+    return reached
 
 
 def finalize(
