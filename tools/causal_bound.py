@@ -1,0 +1,110 @@
+#!/usr/bin/env python3
+r"""How close can a causal estimator get to the batch? The causal bound of a drive.
+
+    python tools/causal_bound.py --sim hk_drive_dynamic --method fgo-ne \
+        --set graph.lidar_odometry=true
+    python tools/causal_bound.py --obs OBS --nav NAV [--nav NAV] --truth CSV \
+        --set gnss.systems=[G,C] --set graph.tdcp=true --every 15
+
+For every `--every`-th epoch with truth, the batch graph of `--method` (fgo or fgo-ne) is
+solved over the epochs up to it and only that epoch's fix is kept: each fix uses the past
+alone, converged as the batch converges (the inputs are prepared as the batch prepares them,
+so the stop detector's backfill of a stop's first epochs is the only look-ahead). Prints the
+3D MAE at those epochs of the batch, of that causal bound, and of the online modes (isam2,
+fixed-lag; -ne with fgo-ne), with their ratios to the batch: an online mode at the bound has
+nothing left to gain from its solver, only from the model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--sim", help="an embedded simulated drive (fgnss.datasets)")
+    ap.add_argument("--obs")
+    ap.add_argument("--nav", action="append", default=[])
+    ap.add_argument("--truth")
+    ap.add_argument("--method", default="fgo", choices=["fgo", "fgo-ne"])
+    ap.add_argument("--every", type=int, default=1, help="every N-th epoch with truth")
+    ap.add_argument("--set", dest="sets", action="append", default=[])
+    args = ap.parse_args()
+
+    import fgnss.graph.solve as graph_solve
+    from fgnss.config import load_config
+    from fgnss.gnss.frames import geodetic_to_ecef
+    from fgnss.pipeline import run_solve
+    from fgnss.sources.drive import Drive
+
+    drive: Drive
+    if args.sim:
+        from fgnss.datasets import ensure_dataset
+        from fgnss.sources.drive import simulated
+
+        drive = simulated(ensure_dataset(args.sim))
+    elif args.obs and args.truth:
+        from fgnss.io.truth import read_truth
+        from fgnss.sources.drive import open_files
+
+        drive = open_files(args.obs, args.nav, truth=read_truth(Path(args.truth)))
+    else:
+        ap.error("--sim NAME, or --obs, --nav and --truth")
+    gated = args.method.endswith("-ne")
+    online = ["isam2-ne", "fixed-lag-ne"] if gated else ["isam2", "fixed-lag"]
+    cfg = load_config(None, ["output.report=false", "graph.covariance=false", *args.sets])
+    full = graph_solve.solve_batch_graph
+    picked: list[int] = []
+
+    def prefix_solves(inputs: Any, cfg_: Any, n_clk: int, *a: Any, **kw: Any) -> Any:
+        run = full(inputs, cfg_, n_clk, *a, **kw)
+        for k in picked:
+            sub = replace(
+                inputs,
+                epochs=inputs.epochs[: k + 1],
+                robust_masks=inputs.robust_masks[: k + 1],
+                tdcp=None if inputs.tdcp is None else inputs.tdcp[: k + 1],
+            )
+            run.x_m[k] = full(sub, cfg_, n_clk, *a, **kw).x_m[k]
+        return run
+
+    err: dict[str, np.ndarray] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        res = run_solve(drive, cfg, [args.method, *online], Path(tmp) / "all")
+        assert drive.truth is not None
+        x_true = geodetic_to_ecef(drive.truth.at(res.batch.t_ns))
+        has = np.flatnonzero(np.all(np.isfinite(x_true), axis=1))
+        picked += has[:: args.every].tolist()
+        for m in (args.method, *online):
+            err[m] = np.linalg.norm(res.methods[m].sol.x_ecef_m - x_true, axis=1)
+        graph_solve.solve_batch_graph = prefix_solves  # type: ignore[assignment]
+        try:
+            bound = run_solve(drive, cfg, [args.method], Path(tmp) / "bound")
+        finally:
+            graph_solve.solve_batch_graph = full
+        x_bound = bound.methods[args.method].sol.x_ecef_m
+        err["causal_bound"] = np.linalg.norm(x_bound - x_true, axis=1)
+    at = np.array(picked)
+    ok = np.all([np.isfinite(e[at]) for e in err.values()], axis=0)
+    mae = {m: float(np.mean(e[at][ok])) for m, e in err.items()}
+    out = {
+        "epochs": int(ok.sum()),
+        "mae_3d_m": {m: round(v, 3) for m, v in mae.items()},
+        "vs_batch": {m: round(v / mae[args.method], 3) for m, v in mae.items()},
+    }
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
