@@ -94,14 +94,16 @@ def test_geonet_wls_ef_accuracy(dataset) -> None:  # type: ignore[no-untyped-def
     assert m["n_solved"] == 115 and m["n_epochs"] == 120
 
 
+def _tst2019_gc(d: Path):  # type: ignore[no-untyped-def]
+    """tst2019's GPS + BeiDou epochs and their config."""
+    cfg = load_config(None, ["gnss.systems=[G,C]"])
+    obs, navs = read_obs(d / "COM3_190428_124409.obs"), [d / "hksc1180.19n", d / "hksc1180.19b"]
+    return cfg, prepare_epochs(obs, read_navs(navs), cfg.gnss)
+
+
 def test_tst2019_availability_and_rtklib_subset(dataset) -> None:  # type: ignore[no-untyped-def]
     d = dataset("tst2019")
-    cfg = load_config(None, ["gnss.systems=[G,C]"])
-    batch = prepare_epochs(
-        read_obs(d / "COM3_190428_124409.obs"),
-        read_navs([d / "hksc1180.19n", d / "hksc1180.19b"]),
-        cfg.gnss,
-    )
+    cfg, batch = _tst2019_gc(d)
     res = solve_batch(batch, cfg, ["ls", "ls-ef", "wls-ef"])
     truth = read_truth(d / "groundTruth_TST.csv")
     m = evaluate_methods(batch, res, truth, 1.5)
@@ -125,12 +127,7 @@ def test_seeded_starts_give_the_centre_starts_fixes_for_less_work(
     import fgnss.gnss.epoch_solvers as es
 
     d = dataset("tst2019")
-    cfg = load_config(None, ["gnss.systems=[G,C]"])
-    batch = prepare_epochs(
-        read_obs(d / "COM3_190428_124409.obs"),
-        read_navs([d / "hksc1180.19n", d / "hksc1180.19b"]),
-        cfg.gnss,
-    )
+    cfg, batch = _tst2019_gc(d)
     rows = [0]
     evaluate = es.evaluate
 
