@@ -121,8 +121,8 @@ def test_seeded_starts_give_the_centre_starts_fixes_for_less_work(
     dataset, monkeypatch: pytest.MonkeyPatch
 ) -> None:  # type: ignore[no-untyped-def]
     """Without a first guess every 30th epoch starts from the Earth's centre and the others
-    from the nearest of them: the same fixes and statuses as all from the centre (an x0 of
-    zeros), at under 0.7x the epoch evaluations (tst2019: 0.64x; the coarse phase's 5-6
+    from the nearest of them: the same fixes, clocks and statuses as all from the centre (an
+    x0 of zeros), at under 0.7x the epoch evaluations (tst2019: 0.64x; the coarse phase's 5-6
     iterations from the centre become 1-2)."""
     import fgnss.gnss.epoch_solvers as es
 
@@ -146,6 +146,8 @@ def test_seeded_starts_give_the_centre_starts_fixes_for_less_work(
     seeded, centre = sols
     assert np.array_equal(seeded.status, centre.status)
     assert np.nanmax(np.linalg.norm(seeded.x_ecef_m - centre.x_ecef_m, axis=1)) < 1e-4
+    # the clocks too, those of systems an epoch does not observe (zero) included
+    assert np.nanmax(np.abs(seeded.clock_m - centre.clock_m)) < 1e-4
     assert work[0] < 0.7 * work[1], work
 
 

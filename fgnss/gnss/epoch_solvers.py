@@ -205,6 +205,10 @@ def _solve_all(
         if seeded.size:
             near = np.clip(np.searchsorted(seeded, np.arange(n_ep)), 0, seeded.size - 1)
             x[active] = x[seeded[near[active]]]
+            # a system the epoch does not observe keeps its clock at zero (no estimate), as
+            # when starting from the centre, not the seed's
+            for c in range(n_clk):
+                x[~np.any(batch.valid & (batch.clock_col == c), axis=1), 3 + c] = 0.0
     _coarse(batch, gnss, opts, weights, x, active)
     for it in range(solver.max_iter):
         idx = np.flatnonzero(active)
