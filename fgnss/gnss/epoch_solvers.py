@@ -196,6 +196,7 @@ def _solve_all(
     no_obs = ~np.any(batch.valid, axis=1) & active
     status[no_obs] = "no_valid_obs"
     active &= ~no_obs
+    reached = np.zeros(n_ep, dtype=bool)
     if x0 is None:  # every _SEED_EVERY-th epoch from the centre, the others from the nearest
         sub = np.zeros(n_ep, dtype=bool)
         sub[np.flatnonzero(active)[::_SEED_EVERY]] = True
@@ -204,12 +205,13 @@ def _solve_all(
         seeded = np.flatnonzero(reached & on_earth)
         if seeded.size:
             near = np.clip(np.searchsorted(seeded, np.arange(n_ep)), 0, seeded.size - 1)
-            x[active] = x[seeded[near[active]]]
+            rest = active & ~reached
+            x[rest] = x[seeded[near[rest]]]
             # a system the epoch does not observe keeps its clock at zero (no estimate), as
             # when starting from the centre, not the seed's
             for c in range(n_clk):
-                x[~np.any(batch.valid & (batch.clock_col == c), axis=1), 3 + c] = 0.0
-    _coarse(batch, gnss, opts, weights, x, active)
+                x[rest & ~np.any(batch.valid & (batch.clock_col == c), axis=1), 3 + c] = 0.0
+    _coarse(batch, gnss, opts, weights, x, active & ~reached)  # the seeds are done
     for it in range(solver.max_iter):
         idx = np.flatnonzero(active)
         if idx.size == 0:
