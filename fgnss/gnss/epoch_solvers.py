@@ -209,8 +209,8 @@ def _solve_all(
             x[rest] = x[seeded[near[rest]]]
             # a system the epoch does not observe keeps its clock at zero (no estimate), as
             # when starting from the centre, not the seed's
-            for c in range(n_clk):
-                x[rest & ~np.any(batch.valid & (batch.clock_col == c), axis=1), 3 + c] = 0.0
+            unseen = ~fde.clocks_present(batch.valid, batch.clock_col, n_clk)
+            x[:, 3:][rest[:, None] & unseen] = 0.0
     _coarse(batch, gnss, opts, weights, x, active & ~reached)  # the seeds are done
     for it in range(solver.max_iter):
         idx = np.flatnonzero(active)

@@ -107,11 +107,17 @@ def chi2_limit(dof: IntArray, gnss: GnssConfig) -> FloatArray:
     return out
 
 
-def n_parameters(used: BoolArray, clock_col: npt.NDArray[np.intp], n_clk: int) -> IntArray:
-    """3 + the clocks that have at least one used pseudorange, per epoch."""
+def clocks_present(used: BoolArray, clock_col: npt.NDArray[np.intp], n_clk: int) -> BoolArray:
+    """(E, n_clk): whether each clock has at least one used pseudorange, per epoch."""
     present = np.zeros((used.shape[0], n_clk), dtype=bool)
     for c in range(n_clk):
         present[:, c] = np.any(used & (clock_col == c), axis=1)
+    return present
+
+
+def n_parameters(used: BoolArray, clock_col: npt.NDArray[np.intp], n_clk: int) -> IntArray:
+    """3 + the clocks that have at least one used pseudorange, per epoch."""
+    present = clocks_present(used, clock_col, n_clk)
     return np.asarray(3 + present.sum(axis=1), dtype=np.int64)
 
 
