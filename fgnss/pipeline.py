@@ -251,7 +251,7 @@ class _MethodWriter:
     ) -> None:
         self.out, self.batch, self.cfg = out, batch, cfg
         self.origin: Any = None  # geodetic (lat, lon, h) of the exports' local frame
-        self.tdcp_written = False
+        self.tdcp_written: set[str] = set()
         self.inputs = [str(p) for p in drive.paths]
         self.bar: Any = None
         if progress:  # tqdm costs 60 ms to import
@@ -270,10 +270,12 @@ class _MethodWriter:
         write_method(self.out, self.batch, r, self.inputs, list(cfg.output.exports), self.origin,
                      pos_header(cfg, r.name), cfg.output.tum_time)  # fmt: skip
         tdcp = None if r.graph is None else r.graph.tdcp
-        if tdcp is not None and not self.tdcp_written and self.origin is not None:
-            # every graph method has the same pairs (one reference): written once
-            write_tdcp(self.out / "tdcp.csv", self.batch, tdcp, self.origin)
-            self.tdcp_written = True
+        # the ungated graph methods have the same pairs (one reference), the gated ones theirs
+        # (the gate's weights hold for the phase too): each kind written once
+        name = "tdcp.csv" if r.gate is None else "tdcp-ne.csv"
+        if tdcp is not None and name not in self.tdcp_written and self.origin is not None:
+            write_tdcp(self.out / name, self.batch, tdcp, self.origin)
+            self.tdcp_written.add(name)
 
     def __enter__(self) -> _MethodWriter:
         return self

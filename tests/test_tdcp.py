@@ -18,6 +18,7 @@ from fgnss.gnss.observables import prepare_epochs
 from fgnss.gnss.rinex import read_obs
 from fgnss.gnss.rinex_nav import read_navs
 from fgnss.gnss.tdcp import PhaseEpoch, _slip_reason, drive_tdcp
+from fgnss.gnss.weighting import ObsWeights
 from fgnss.io.truth import read_truth
 from fgnss.methods import epoch_options
 
@@ -41,13 +42,13 @@ def slipped_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def _tdcp(d: Path, sets: list[str] | None = None):  # type: ignore[no-untyped-def]
-    cfg = load_config(None, sets or [])
+def _tdcp(d: Path, weights: ObsWeights | None = None):  # type: ignore[no-untyped-def]
+    cfg = load_config(None, [])
     b = prepare_epochs(read_obs(d / "rover.obs"), read_navs([d / "rover.nav"]), cfg.gnss)
     ref = solve_epochs(b, cfg.gnss, cfg.solver, epoch_options("wls-ef", cfg))
     ok = ref_fixes(ref)
     x = np.where(ok[:, None], ref.x_ecef_m, np.nan)
-    return b, drive_tdcp(b, x, ok, cfg.gnss, cfg.tdcp)
+    return b, drive_tdcp(b, x, ok, cfg.gnss, cfg.tdcp, weights=weights)
 
 
 def test_lli_digits_survive_the_rinex_round_trip(slipped_drive: Path) -> None:
@@ -96,11 +97,35 @@ def test_every_injected_slip_is_found_and_the_chain_stays_within_half_a_percent(
     assert drift < 0.005 * dist, (drift, dist)
 
 
+def test_the_gate_holds_for_the_phase_too(slipped_drive: Path) -> None:
+    """A satellite the gate drops is in no pair; one it inflates a millionfold barely counts:
+    the displacements are those without it (within 1 mm), the ungated ones differ."""
+    b, free = _tdcp(slipped_drive)
+    sat = b.sys.astype(object) + b.prn.astype(str).astype(object)
+    seen = sat[b.valid]
+    one = max(set(seen.tolist()), key=seen.tolist().count)  # the most tracked satellite
+    on = (sat == one) & b.valid
+    none = np.zeros(b.valid.shape, bool)
+    _, dropped = _tdcp(slipped_drive, ObsWeights(on, np.ones(on.shape)))
+    _, inflated = _tdcp(slipped_drive, ObsWeights(none, np.where(on, 1e6, 1.0)))
+    n_cmp = moved = 0
+    for e in range(b.n_epochs):
+        slot = set(np.flatnonzero(on[e]).tolist())
+        assert not slot & set(dropped.pairs[e].used)
+        a, c, f = dropped.pairs[e].disp, inflated.pairs[e].disp, free.pairs[e].disp
+        if a is None or c is None or f is None or not slot & set(free.pairs[e].used):
+            continue
+        n_cmp += 1
+        assert np.linalg.norm(a.d_ecef_m - c.d_ecef_m) < 1e-3
+        moved += np.linalg.norm(a.d_ecef_m - f.d_ecef_m) > 1e-4
+    assert n_cmp >= 0.8 * (b.n_epochs - 1) and moved >= 0.5 * n_cmp, (n_cmp, moved)
+
+
 def _phase(lli: int = 0, lock: float = np.nan) -> PhaseEpoch:
     z = np.zeros(1)
     return PhaseEpoch(0, np.zeros(1, np.int64), np.array(["C1C"]), np.ones(1, bool), z,
                       np.array([lli], np.int8), np.array([lock]), np.zeros((1, 3)), z, z, z, z,
-                      z, np.zeros(1, np.intp), np.zeros(3), True)  # fmt: skip
+                      z, np.zeros(1, np.intp), np.zeros(3), True, np.ones(1))  # fmt: skip
 
 
 @pytest.mark.parametrize(
@@ -207,6 +232,39 @@ def test_tdcp_in_the_graph_batch_and_live_alike(slipped_drive: Path, tmp_path: P
     x = np.stack([a["x_ecef_m"], a["y_ecef_m"], a["z_ecef_m"]], axis=1)
     dd = np.linalg.norm(x - res.methods["isam2"].sol.x_ecef_m, axis=1)
     assert np.nanmax(dd) < 1e-3
+
+
+@pytest.mark.slow
+def test_gated_methods_gain_from_the_phase_of_the_satellites_they_keep(tmp_path: Path) -> None:
+    """hk_drive_dynamic, default config: fgo-ne and isam2-ne with TDCP at most 0.75x their
+    error without (measured 0.959 vs 1.662, 0.843 vs 1.957 m); no gated pair uses a phase the
+    gate dropped, and the gated pairs (tdcp-ne.csv) use fewer phases than the ungated
+    (tdcp.csv)."""
+    from fgnss.datasets import ensure_dataset
+    from fgnss.pipeline import run_solve
+    from fgnss.sources.drive import simulated
+
+    drive = simulated(ensure_dataset("hk_drive_dynamic"))
+    mae = {}
+    for on in ("false", "true"):
+        cfg = load_config(None, ["output.report=false", f"graph.tdcp={on}"])
+        methods = ["fgo-ne", "isam2-ne"] + (["fgo"] if on == "true" else [])
+        res = run_solve(drive, cfg, methods, tmp_path / on)
+        mae[on] = {m: res.metrics[m]["mae_3d_m"] for m in ("fgo-ne", "isam2-ne")}
+    for m in ("fgo-ne", "isam2-ne"):
+        assert mae["true"][m] <= 0.75 * mae["false"][m], mae
+    r = res.methods["fgo-ne"]
+    assert r.gate is not None and r.graph is not None and r.graph.tdcp is not None
+    exclude = r.gate.weights.exclude
+    assert exclude.any()
+    for e, p in enumerate(r.graph.tdcp):
+        assert not exclude[e, p.used].any(), e
+
+    def n_used(name: str) -> int:
+        rows = csv.DictReader((tmp_path / "true" / name).open())
+        return sum(int(row["n_used"]) for row in rows)
+
+    assert n_used("tdcp-ne.csv") < n_used("tdcp.csv")
 
 
 def test_tdcp_that_finds_no_pair_says_so(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:

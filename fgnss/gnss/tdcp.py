@@ -13,7 +13,9 @@ weighted least squares (sigma per epoch: `tdcp.sigma_m` / sin(el), growing below
 `tdcp.cn0_ref_dbhz` as the C/N0's amplitude ratio), iterated twice. `tdcp.clock_change`:
 one change for all systems (default: the systems' time offsets and receiver biases do not
 move within seconds, and each system's own change would cost a satellite: a GPS + BeiDou
-pair needs 6 satellites instead of 7) or one per system clock.
+pair needs 6 satellites instead of 7) or one per system clock. The NLOS gate's weights hold
+for the phase as for the pseudorange: a satellite it drops is in no pair, one it inflates has
+its phase variance scaled by the same factor.
 
 Slips: a difference is left out when the receiver says so (RINEX LLI bit 0 at epoch k, a
 half-cycle ambiguity flag that changed, a u-blox half-cycle correction that changed, a lock
@@ -39,6 +41,7 @@ from fgnss.gnss.constants import CLIGHT_MPS
 from fgnss.gnss.corrections import sagnac_m
 from fgnss.gnss.model import EpochSolverOptions, evaluate
 from fgnss.gnss.observables import EpochBatch
+from fgnss.gnss.weighting import ObsWeights
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -66,6 +69,7 @@ class PhaseEpoch:
     clock_col: npt.NDArray[np.intp]
     x_ref_ecef_m: FloatArray  # (3,)
     from_fix: bool  # x_ref is this epoch's own fix (else the last one before it)
+    var_scale: FloatArray  # the gate's variance factor of each slot (1: not gated)
 
 
 @dataclass
@@ -89,10 +93,16 @@ class PairResult:
 
 
 def phase_epochs(
-    batch: EpochBatch, x_ref_ecef_m: FloatArray, from_fix: npt.NDArray[np.bool_], gnss: GnssConfig
+    batch: EpochBatch,
+    x_ref_ecef_m: FloatArray,
+    from_fix: npt.NDArray[np.bool_],
+    gnss: GnssConfig,
+    weights: ObsWeights | None = None,
 ) -> list[PhaseEpoch | None]:
     """Every epoch's PhaseEpoch at its reference position (None without one): elevation and
-    atmosphere from the measurement model there."""
+    atmosphere from the measurement model there. The gate's `weights` hold for the phase as
+    for the pseudorange: a dropped satellite's phase is not used, an inflated one's variance
+    is scaled by the same factor."""
     have = np.flatnonzero(np.all(np.isfinite(x_ref_ecef_m), axis=1))
     out: list[PhaseEpoch | None] = [None] * batch.n_epochs
     if not have.size:
@@ -111,6 +121,10 @@ def phase_epochs(
             & np.isfinite(lam[j])
             & (ev.el_deg[j] >= gnss.elevation_mask_deg)
         )
+        scale = np.ones(len(usable))
+        if weights is not None:
+            usable &= ~weights.exclude[e]
+            scale = weights.var_scale[e].astype(float)
         out[e] = PhaseEpoch(
             int(batch.t_ns[e]),
             sys_code[j].astype(np.int64) * 1000 + batch.prn[e].astype(np.int64),
@@ -128,6 +142,7 @@ def phase_epochs(
             batch.clock_col[e],
             x_ref_ecef_m[e].copy(),
             bool(from_fix[e]),
+            scale,
         )
     return out
 
@@ -238,11 +253,12 @@ def tdcp_pair(prev: PhaseEpoch | None, cur: PhaseEpoch | None, cfg: TdcpConfig) 
 
 def _sigma(ph: PhaseEpoch, i: npt.NDArray[np.intp], cfg: TdcpConfig) -> FloatArray:
     """A phase's sigma (m): `tdcp.sigma_m` at zenith and `tdcp.cn0_ref_dbhz` or more, growing
-    as 1/sin(el) and by 10^((C/N0_ref - C/N0) / 20) below it (weak, often reflected signals)."""
+    as 1/sin(el) and by 10^((C/N0_ref - C/N0) / 20) below it (weak, often reflected signals),
+    times the square root of the gate's variance factor."""
     sin_el = np.sin(np.radians(np.maximum(ph.el_deg[i], 5.0)))
     cn0 = np.nan_to_num(ph.cn0_dbhz[i], nan=cfg.cn0_ref_dbhz)
     weak = 10.0 ** (np.maximum(cfg.cn0_ref_dbhz - cn0, 0.0) / 20.0)
-    return np.asarray(cfg.sigma_m * weak / sin_el, dtype=np.float64)
+    return np.asarray(cfg.sigma_m * weak * np.sqrt(ph.var_scale[i]) / sin_el, dtype=np.float64)
 
 
 def _solve(
@@ -297,9 +313,11 @@ def drive_tdcp(
     gnss: GnssConfig,
     cfg: TdcpConfig,
     prev: PhaseEpoch | None = None,
+    weights: ObsWeights | None = None,
 ) -> DriveTdcp:
-    """Every epoch's displacement from the one before (`prev`: the epoch before the batch)."""
-    phases = phase_epochs(batch, x_ref_ecef_m, from_fix, gnss)
+    """Every epoch's displacement from the one before (`prev`: the epoch before the batch),
+    under the gate's `weights` (`phase_epochs`)."""
+    phases = phase_epochs(batch, x_ref_ecef_m, from_fix, gnss, weights)
     pairs = []
     for ph in phases:
         pairs.append(tdcp_pair(prev, ph, cfg))

@@ -121,7 +121,7 @@ def drive_inputs(
     if cfg.graph.tdcp:
         x_ref = np.full((batch.n_epochs, 3), np.nan)
         x_ref[idx] = x_eval[:, :3]
-        tdcp = drive_tdcp(batch, x_ref, ok, cfg.gnss, cfg.tdcp, prev_phase)
+        tdcp = drive_tdcp(batch, x_ref, ok, cfg.gnss, cfg.tdcp, prev_phase, weights)
     out: list[EpochInput] = []
     masks: list[BoolArray | None] = []
     for e in range(batch.n_epochs):
