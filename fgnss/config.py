@@ -46,8 +46,7 @@ class PaperWeightConfig(_Model):
 
     T_dbhz is the C/N0 at and above which only the elevation term remains. It is not in the
     paper's Table I; 50 dB-Hz is the value of the authors' own implementation (GraphGNSSLib)
-    and the top of a u-blox receiver's C/N0 range, so weights vary over all observed values.
-    """
+    and the top of a u-blox receiver's C/N0 range, so weights vary over all observed values."""
 
     T_dbhz: NonNeg = 50.0  # C/N0 (dB-Hz) from which only the elevation term remains
     a: Pos = 30.0  # eq. (8) a
@@ -211,6 +210,7 @@ class GraphConfig(_Model):
     online_extra_updates: NonNegInt = 0  # iSAM2: relinearisation passes per epoch after its update
     covariance: bool = True  # batch: marginal covariances per epoch
     batch_rel_tol: Pos = 1e-4  # LM stop: relative cost decrease (1e-10 for um agreement)
+    gnc_step: Annotated[float, Field(gt=1)] = 3.0  # fgo-gnc: TLS continuation step (lambdaStep)
     motion: Literal["auto", "static", "dynamic"] = "auto"  # static: the WLS fixes stay put
     static_spread_m: Pos = 30.0  # auto: 68 % of WLS fixes within this of their median (m)
     zero_velocity_mps: Pos = 0.01  # static: zero-velocity factor sigma

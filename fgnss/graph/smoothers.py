@@ -236,7 +236,7 @@ def solve_batch_graph(
         how = "graduated non-convexity (TLS)" if gnc else "Gauss-Newton / Levenberg-Marquardt"
         tqdm.write(f"{name}: optimising {len(rows)} epochs, {graph.size()} factors ({how})")
     if gnc:
-        result = _gnc(graph, values, keys, inliers)
+        result = _gnc(graph, values, keys, inliers, cfg.graph.gnc_step)
     else:
         result = optimize_relinearised(graph, values, builder, tdcp, cfg.graph.batch_rel_tol,
                                        chrono_ordering(keys))  # fmt: skip
@@ -252,14 +252,19 @@ GNC_INNER_ITERATIONS = 1
 
 
 def _gnc(
-    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list[int], inliers: list[int]
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    keys: list[int],
+    inliers: list[int],
+    step: float,
 ) -> gtsam.Values:
     """GTSAM's graduated non-convexity with the truncated-least-squares loss, the non-pseudo-
     range factors known inliers. Each step of the continuation re-weights and then takes
     GNC_INNER_ITERATIONS Gauss-Newton step(s) (QR, in time order) instead of solving to
     convergence with Levenberg-Marquardt, and the continuation grows super-linearly: on
     tst2019 that is 15.5 s instead of 50 s, at a lower error (3D MAE 15.5 m vs 19.2 m; two
-    inner steps give the same fixes within 2e-5 m)."""
+    inner steps give the same fixes within 2e-5 m). The continuation steps by `step`
+    (`graph.gnc_step`; GTSAM's default 1.4: tst2019 23 steps, 12.45 m; 3.0: 9 steps, 11.69 m)."""
     gn = gtsam.GaussNewtonParams()
     gn.setLinearSolverType(LINEAR_SOLVER)
     gn.setOrdering(chrono_ordering(keys))
@@ -267,6 +272,7 @@ def _gnc(
     params = gtsam.GncGaussNewtonParams(gn)
     params.setLossType(gtsam.GncLossType.TLS)
     params.setScheduler(gtsam.GncScheduler.SuperLinear)
+    params.setLambdaStep(step)
     params.setAllowNonNoiseModelFactors(True)
     params.setKnownInliers(inliers)
     opt = gtsam.GncGaussNewtonOptimizer(graph, values, params)
