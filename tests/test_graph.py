@@ -143,6 +143,22 @@ def test_carrier_phase_does_not_make_tst2019_worse(dataset) -> None:  # type: ig
 
 
 @pytest.mark.slow
+def test_gnc_on_tst2019_takes_big_continuation_steps(dataset) -> None:  # type: ignore[no-untyped-def]
+    """fgo-gnc with `graph.gnc_step` 3.0: 3D MAE <= 12 m on tst2019's 484 epochs with truth
+    (measured 11.69 m in 9 steps; GTSAM's default step 1.4: 12.45 m in 23), and the step is
+    the one used: 1.4 gives other fixes."""
+    cfg, b, d = _tst(dataset)
+    assert cfg.graph.gnc_step == 3.0
+    truth = read_truth(d / "groundTruth_TST.csv")
+    res = solve_batch(b, cfg, ["fgo-gnc"])
+    m = evaluate_methods(b, res, truth, 1.5)["fgo-gnc"]
+    assert m["mae_3d_m"] <= 12.0, m
+    slow = solve_batch(b, load_config(None, ["graph.gnc_step=1.4"]), ["fgo-gnc"])
+    dd = np.linalg.norm(slow["fgo-gnc"].sol.x_ecef_m - res["fgo-gnc"].sol.x_ecef_m, axis=1)
+    assert np.nanmax(dd) > 0.1
+
+
+@pytest.mark.slow
 def test_the_fixed_lag_window_solved_again_is_causal_and_close_to_the_batch(dataset) -> None:  # type: ignore[no-untyped-def]
     """tst2019: the fixed-lag smoother solves its 10 s window again at every epoch, so every
     kernel weight follows the current estimate; its causal fixes (measured 11.1 m MAE) are
