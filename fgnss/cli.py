@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -454,6 +455,8 @@ def main() -> None:
         sys.argv.remove("--debug")
     try:
         app()  # click handles usage errors and exits itself
+    except SystemExit as done:
+        _exit(done.code)
     except KeyboardInterrupt:
         _console(True).print("interrupted: files already written are complete")
         sys.exit(130)
@@ -467,6 +470,22 @@ def main() -> None:
             err=True,
         )
         sys.exit(2)
+
+
+def _exit(code: object) -> None:
+    """A command's end without the interpreter's teardown (freeing every module's objects:
+    ~0.07 s, 6 % of a `fgnss solve` with wls-ef): every output file is closed and every
+    worker joined by then; the streams and the log are flushed here."""
+    if code is not None and not isinstance(code, int):  # sys.exit("message")
+        print(code, file=sys.stderr)
+        code = 1
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (BrokenPipeError, ValueError):  # `fgnss ... | head`, or a closed stream
+        pass
+    logging.shutdown()
+    os._exit(code or 0)
 
 
 if __name__ == "__main__":

@@ -194,6 +194,27 @@ def test_an_unexpected_error_is_one_line(tmp_path: Path, monkeypatch: pytest.Mon
     assert r.returncode != 0 and "Traceback" in r.stderr
 
 
+def test_the_entry_point_ends_without_teardown_but_loses_no_output(tmp_path: Path) -> None:
+    """`fgnss` exits with os._exit once the command is done (fgnss.cli._exit): its exit
+    code, every line it printed to a pipe and every file it wrote are all there."""
+    import subprocess
+    import sys
+
+    exe = [sys.executable, "-m", "fgnss.cli"]
+    out = tmp_path / "o"
+    args = ["solve", "--obs", str(G / "07590920.05o"), "--nav", str(G / "07590920.05n"),
+            "--out", str(out), "--methods", "ls,wls-ef", "--set", "output.report=false"]  # fmt: skip
+    r = subprocess.run([*exe, *args], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.rstrip().endswith(f"results in {out}")
+    assert "ls: 120/120 epochs solved" in r.stdout
+    rows = (out / "wls-ef.csv").read_text().splitlines()
+    assert len(rows) == 121 and rows[-1].count(",") == len(SOLUTION_COLUMNS) - 1
+    r = subprocess.run([*exe, *args, "--methods", "nope"], capture_output=True, text=True,
+                       timeout=120)  # fmt: skip
+    assert r.returncode == 2 and "unknown method 'nope'" in r.stdout + r.stderr
+
+
 def test_missing_file_names_it(tmp_path: Path) -> None:
     res = runner.invoke(
         app,

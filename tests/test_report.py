@@ -4,6 +4,7 @@ user-mistake tour (one-line errors, non-zero exit, nothing half-written)."""
 from __future__ import annotations
 
 import json
+import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -346,3 +347,40 @@ def test_figures_are_drawn_in_the_background_and_their_errors_surface(tmp_path: 
     with pytest.raises(RuntimeError, match="stop"), background_figures():
         draw(_pid_figure, tmp_path / "e.txt")
         raise RuntimeError("stop")  # an error in the run: the worker is stopped, no wait
+
+
+def test_the_figure_worker_does_not_import_the_callers_main(tmp_path: Path) -> None:
+    """multiprocessing's spawn re-imports the caller's `__main__` in the worker (for
+    `fgnss solve`: the whole CLI); the figures worker skips it, and the caller's `__main__`
+    is the same after."""
+    import subprocess
+    import sys
+
+    (tmp_path / "figmod.py").write_text(
+        "import os\n"
+        "def pid_figure(path):\n"
+        "    path.write_text(str(os.getpid()))\n"
+    )
+    script = tmp_path / "caller.py"
+    script.write_text(
+        "import os, sys\n"
+        "from pathlib import Path\n"
+        "out = Path(sys.argv[1])\n"
+        "if __name__ != '__main__':  # imported again, in the worker\n"
+        "    (out / 'main_imported.txt').write_text(str(os.getpid()))\n"
+        "else:\n"
+        "    from fgnss.io.figures import background_figures, draw\n"
+        "    from figmod import pid_figure\n"
+        "    spec, file = __spec__, __file__\n"
+        "    with background_figures():\n"
+        "        draw(pid_figure, out / 'fig.txt')\n"
+        "    assert (__spec__, __file__) == (spec, file)\n"
+        "    assert (out / 'fig.txt').read_text() != str(os.getpid())\n"
+    )
+    repo = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(repo), str(tmp_path)])}
+    r = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True,
+                       text=True, timeout=120, env=env)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "fig.txt").exists()
+    assert not (tmp_path / "main_imported.txt").exists()

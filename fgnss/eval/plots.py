@@ -24,6 +24,23 @@ def _plt() -> Any:
     return plt
 
 
+def fixed_margins(
+    fig: Any,
+    left_in: float = 0.8,
+    right_in: float = 0.25,
+    bottom_in: float = 0.55,
+    top_in: float = 0.4,
+    hspace: float = 0.12,
+    wspace: float = 0.2,
+) -> None:
+    """Margins in inches around the axes, room for the labels these figures carry: what
+    `fig.tight_layout()` would find, without the extra draw it costs (~0.1 s a figure,
+    half of drawing one; the report's figures are on the run's critical path)."""
+    w_in, h_in = fig.get_size_inches()
+    fig.subplots_adjust(left=left_in / w_in, right=1 - right_in / w_in, bottom=bottom_in / h_in,
+                        top=1 - top_in / h_in, hspace=hspace, wspace=wspace)  # fmt: skip
+
+
 def _colour(i: int) -> Any:
     return _plt().get_cmap("tab10")(i % 10)
 
@@ -63,7 +80,7 @@ def plot_error_time(
     axes[k].set_ylabel("satellites\nused")
     axes[k].set_xlabel("time since start (s)")
     axes[k].grid(alpha=0.3)
-    fig.tight_layout()
+    fixed_margins(fig, left_in=0.9, hspace=0.08)
     save_figure(fig, path)
     plt.close(fig)
 
@@ -86,7 +103,7 @@ def plot_error_cdf(path: Path, err_3d_m: dict[str, FloatArray], title: str) -> N
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8)
     ax.set_title(title, fontsize=10)
-    fig.tight_layout()
+    fixed_margins(fig, left_in=0.75)
     save_figure(fig, path)
     plt.close(fig)
 
@@ -106,9 +123,8 @@ def plot_trajectory(
     rows = int(np.ceil(n / cols))
     from matplotlib.colors import LogNorm
 
-    fig, axes = plt.subplots(
-        rows, cols, figsize=(4.2 * cols, 4.0 * rows), dpi=100, squeeze=False, layout="constrained"
-    )
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.0 * rows), dpi=100, squeeze=False)
+    fixed_margins(fig, left_in=0.85, right_in=0.1, top_in=0.55, hspace=0.35, wspace=0.45)
     norm = LogNorm(vmin=0.3, vmax=100.0)  # errors from decimetres to 100 m on one scale
     sc = None
     for ax, (m, p) in zip(axes.ravel(), enu_m.items(), strict=False):
@@ -149,7 +165,7 @@ def plot_dop(path: Path, t_s: FloatArray, dops: dict[str, FloatArray], title: st
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     axes[0].set_title(title, fontsize=10)
-    fig.tight_layout()
+    fixed_margins(fig, hspace=0.08)
     save_figure(fig, path)
     plt.close(fig)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import sys
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
 from contextlib import contextmanager
@@ -30,6 +31,23 @@ def _warm_up() -> None:
     import matplotlib.pyplot
 
 
+@contextmanager
+def _main_hidden() -> Iterator[None]:
+    """Within: a spawned process does not import the caller's `__main__` (multiprocessing
+    re-imports it by name or path so that its functions unpickle; the figures are module-level
+    functions elsewhere). For `fgnss solve` that import is the whole CLI, ~0.45 s of the
+    worker's start, spent while it should be importing matplotlib."""
+    main = sys.modules.get("__main__")
+    saved = {k: main.__dict__[k] for k in ("__spec__", "__file__") if main and k in main.__dict__}
+    try:
+        for k in saved:
+            setattr(main, k, None) if k == "__spec__" else delattr(main, k)
+        yield
+    finally:
+        for k, v in saved.items():
+            setattr(main, k, v)
+
+
 def _ready() -> None:
     """A first job: makes the pool start its process now (it starts them on submit)."""
 
@@ -44,7 +62,8 @@ def background_figures(enabled: bool = True) -> Iterator[None]:
         return
     try:
         pool = ProcessPoolExecutor(1, multiprocessing.get_context("spawn"), _warm_up)
-        pool.submit(_ready)
+        with _main_hidden():
+            pool.submit(_ready)  # starts the process
     except (OSError, RuntimeError) as err:  # no processes here (sandbox, limits)
         log.debug("figures drawn in this process: %s", err)
         yield
@@ -62,10 +81,11 @@ def background_figures(enabled: bool = True) -> Iterator[None]:
         finally:
             _PENDING.clear()
             procs = list((getattr(pool, "_processes", None) or {}).values())
+            # every figure is written, or (an error, an interrupt) none is wanted any more:
+            # the worker's own exit (~0.1 s, matplotlib's teardown) is not awaited
+            for proc in procs:
+                proc.terminate()
             pool.shutdown(wait=done, cancel_futures=True)
-            if not done:  # an error or an interrupt: no figure of this run is wanted any more
-                for proc in procs:
-                    proc.terminate()
 
 
 def draw(plot: Callable[..., None], path: Path, *args: Any, **kwargs: Any) -> None:
