@@ -373,6 +373,48 @@ def test_epochs_without_scan_or_yaw_are_flagged(dataset) -> None:  # type: ignor
     assert np.sum(sol.status == "ok") >= 100
 
 
+def test_tree_marginals_equal_the_dense_inverse_on_a_forest() -> None:
+    """fgnss.graph.smoothers.tree_marginals on a random linear system of two unconnected
+    chains (two roots, separators of several keys, 6-, 3- and 1-dimensional keys): every
+    key's marginal equals the block of the dense inverse."""
+    import gtsam
+
+    from fgnss.graph.factors import jacobian_factor, key_clk, key_dim, key_pose, key_vel
+    from fgnss.graph.smoothers import chrono_ordering, tree_marginals
+
+    rng = np.random.default_rng(3)
+    gfg = gtsam.GaussianFactorGraph()
+    keys: list[int] = []
+    for first in (0, 10):  # two chains: epochs 0-4 and 10-14
+        for k in range(first, first + 5):
+            ek = [key_pose(k), key_vel(k), key_clk(0, k)]
+            keys += ek
+            for key in ek:  # a prior on each key
+                d = key_dim(key)
+                gfg.add(jacobian_factor([(key, rng.normal(size=(d, d)) + 3 * np.eye(d))],
+                                        rng.normal(size=d)))  # fmt: skip
+            if k > first:  # links to the last epoch, three keys each
+                prev = [key_pose(k - 1), key_vel(k - 1), key_clk(0, k - 1)]
+                for a, b in ((prev[0], ek[0]), (prev[1], ek[1]), (prev[2], ek[2])):
+                    terms = [(a, rng.normal(size=(4, key_dim(a)))),
+                             (prev[1], rng.normal(size=(4, 3))),
+                             (b, rng.normal(size=(4, key_dim(b))))]  # fmt: skip
+                    if a == prev[1]:
+                        terms = [terms[0], terms[2]]
+                    gfg.add(jacobian_factor(terms, rng.normal(size=4)))
+    order = chrono_ordering(keys)
+    tree = gfg.eliminateMultifrontal(order, gtsam.EliminateQR)
+    assert len(tree.roots()) == 2
+    got = tree_marginals(tree, set(keys))
+    a, _ = gfg.jacobian(order)
+    cov = np.linalg.inv(a.T @ a)
+    offs = np.cumsum([0, *[key_dim(k) for k in keys]])
+    assert set(got) == set(keys)
+    for i, key in enumerate(keys):
+        dense = cov[offs[i] : offs[i + 1], offs[i] : offs[i + 1]]
+        assert np.allclose(got[key], dense, rtol=1e-9, atol=1e-12 * np.abs(dense).max())
+
+
 def test_marginal_covariances_equal_the_dense_inverse(dataset) -> None:  # type: ignore[no-untyped-def]
     """Every geonet0759 epoch's position covariance from the QR Bayes tree equals the block
     of the dense inverse of the linearised system (clock columns in metres) to 1e-6."""

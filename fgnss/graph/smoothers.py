@@ -17,7 +17,7 @@ import numpy.typing as npt
 from fgnss.config import Config
 from fgnss.gnss.tdcp import PairResult
 from fgnss.graph.builder import DriveGraphBuilder, EpochInput, Fix, TdcpLink
-from fgnss.graph.factors import key_pose
+from fgnss.graph.factors import key_dim, key_pose
 from fgnss.graph.inputs import DriveInputs
 
 FloatArray = npt.NDArray[np.float64]
@@ -289,27 +289,73 @@ def _marginal_covariances(
     rows: dict[int, int],
 ) -> None:
     """Each epoch's position covariance (ECEF m^2) into `run`. QR throughout: elimination in
-    time order, then each epoch's marginal factor (the Bayes tree's marginalCovariance uses
-    Cholesky, which loses the positions next to clocks in seconds); equal to the dense
-    inverse within 1e-9 (tests/test_graph.py)."""
-    failed = 0
+    time order (the Bayes tree's marginalCovariance uses Cholesky, which loses the positions
+    next to clocks in seconds), then `tree_marginals`; equal to the dense inverse within 1e-9
+    (tests/test_graph.py)."""
     try:
         tree = graph.linearize(result).eliminateMultifrontal(
             chrono_ordering(keys), gtsam.EliminateQR
         )
-    except RuntimeError:
-        failed = len(rows)
-    else:
-        for k, e in rows.items():
-            try:
-                marg = tree.marginalFactor(key_pose(k), gtsam.EliminateQR)
-                cov6 = np.linalg.inv(marg.information())
-                rot = result.atPose3(key_pose(k)).rotation().matrix()
-                run.cov_ecef_m2[e] = pose_cov_ecef(builder, rot, cov6)
-            except RuntimeError:
-                failed += 1
+        cov6 = tree_marginals(tree, {key_pose(k) for k in rows})
+    except (RuntimeError, np.linalg.LinAlgError):
+        cov6 = {}
+    for k, e in rows.items():
+        c = cov6.get(key_pose(k))
+        if c is not None and np.all(np.isfinite(c)):
+            rot = result.atPose3(key_pose(k)).rotation().matrix()
+            run.cov_ecef_m2[e] = pose_cov_ecef(builder, rot, c)
+    failed = sum(1 for k in rows if not np.isfinite(run.cov_ecef_m2[rows[k], 0, 0]))
     if failed:
         log.warning("batch graph: no marginal covariance at %d of %d epochs", failed, len(rows))
+
+
+def tree_marginals(tree: gtsam.GaussianBayesTree, wanted: set[int]) -> dict[int, FloatArray]:
+    """The marginal covariance of each `wanted` key (tangent units) from a Bayes tree, from
+    the roots down: a clique's conditional R x_F + S x_S = d (whitened: QR's conditionals
+    carry unit noise) gives, with G = R^-1 S, cov(F) = R^-1 R^-T + G cov(S) G^T and
+    cov(F, S) = -G cov(S); every separator is within its parent clique's keys. The R^-1 of
+    one shape are inverted in one call. tst2019 (3,519 cliques): 0.33 s against 0.7 s for
+    GTSAM's marginalFactor per epoch."""
+    cliques: list[tuple[Any, int]] = []  # (clique, its parent's index), parents first
+    todo: list[tuple[Any, int]] = [(r, -1) for r in tree.roots()]
+    while todo:
+        clique, parent = todo.pop()
+        cliques.append((clique.conditional(), parent))
+        todo += [(clique[i], len(cliques) - 1) for i in range(clique.nrChildren())]
+    r_mats = [c.R() for c, _ in cliques]
+    r_inv: list[FloatArray] = [np.empty(0)] * len(cliques)
+    for n in {r.shape[0] for r in r_mats}:
+        at = [i for i, r in enumerate(r_mats) if r.shape[0] == n]
+        for i, inv in zip(at, np.linalg.inv(np.stack([r_mats[i] for i in at])), strict=True):
+            r_inv[i] = inv
+    out: dict[int, FloatArray] = {}
+    dims: dict[int, int] = {}
+    joint: list[tuple[dict[int, int], FloatArray]] = []  # per clique: its keys' offsets, cov
+    for (cond, parent), ri in zip(cliques, r_inv, strict=True):
+        ks = list(cond.keys())
+        n_f = ri.shape[0]
+        offs: dict[int, int] = {}
+        o = 0
+        for k in ks:
+            offs[k], dims[k] = o, key_dim(k)
+            o += dims[k]
+        cov = np.empty((o, o))
+        cov[:n_f, :n_f] = ri @ ri.T
+        if o > n_f:  # a separator: its covariance is in the parent's
+            p_offs, p_cov = joint[parent]
+            idx = [i for k in ks if offs[k] >= n_f for i in range(p_offs[k], p_offs[k] + dims[k])]
+            c_ss = p_cov[idx][:, idx]
+            g = ri @ cond.S()
+            c_fs = -g @ c_ss
+            cov[:n_f, :n_f] -= c_fs @ g.T
+            cov[:n_f, n_f:] = c_fs
+            cov[n_f:, :n_f] = c_fs.T
+            cov[n_f:, n_f:] = c_ss
+        joint.append((offs, cov))
+        for k in ks:
+            if k in wanted and offs[k] < n_f:
+                out[k] = cov[offs[k] : offs[k] + dims[k], offs[k] : offs[k] + dims[k]]
+    return out
 
 
 class OnlineEngine:
