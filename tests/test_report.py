@@ -349,6 +349,16 @@ def test_figures_are_drawn_in_the_background_and_their_errors_surface(tmp_path: 
         raise RuntimeError("stop")  # an error in the run: the worker is stopped, no wait
 
 
+def _figure_module(tmp_path: Path) -> dict[str, str]:
+    """figmod.pid_figure (a stand-in figure: the drawing process's pid) in `tmp_path`, and an
+    environment where a script there imports it and fgnss."""
+    (tmp_path / "figmod.py").write_text(
+        "import os\ndef pid_figure(path):\n    path.write_text(str(os.getpid()))\n"
+    )
+    repo = Path(__file__).resolve().parent.parent
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(repo), str(tmp_path)])}
+
+
 def test_the_figure_worker_does_not_import_the_callers_main(tmp_path: Path) -> None:
     """multiprocessing's spawn re-imports the caller's `__main__` in the worker (for
     `fgnss solve`: the whole CLI); the figures worker skips it, and the caller's `__main__`
@@ -356,11 +366,7 @@ def test_the_figure_worker_does_not_import_the_callers_main(tmp_path: Path) -> N
     import subprocess
     import sys
 
-    (tmp_path / "figmod.py").write_text(
-        "import os\n"
-        "def pid_figure(path):\n"
-        "    path.write_text(str(os.getpid()))\n"
-    )
+    env = _figure_module(tmp_path)
     script = tmp_path / "caller.py"
     script.write_text(
         "import os, sys\n"
@@ -377,10 +383,47 @@ def test_the_figure_worker_does_not_import_the_callers_main(tmp_path: Path) -> N
         "    assert (__spec__, __file__) == (spec, file)\n"
         "    assert (out / 'fig.txt').read_text() != str(os.getpid())\n"
     )
-    repo = Path(__file__).resolve().parent.parent
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(repo), str(tmp_path)])}
     r = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True,
                        text=True, timeout=120, env=env)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "fig.txt").exists()
     assert not (tmp_path / "main_imported.txt").exists()
+
+
+def _gone(pid: int) -> bool:
+    """No such process, or only its zombie (exited, not yet reaped)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+    return state in ("Z", "X")
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_the_figure_worker_ends_when_its_caller_is_killed(tmp_path: Path) -> None:
+    """A `fgnss solve` killed outright (SIGKILL, the OOM killer) runs no cleanup; its figure
+    worker notices its parent is gone and ends within seconds instead of waiting forever."""
+    import subprocess
+    import sys
+    import time
+
+    env = _figure_module(tmp_path)
+    script = tmp_path / "caller.py"
+    script.write_text(
+        "import os, signal, sys\n"
+        "from pathlib import Path\n"
+        "from fgnss.io.figures import background_figures, draw, wait_figures\n"
+        "from figmod import pid_figure\n"
+        "if __name__ == '__main__':\n"
+        "    with background_figures():\n"
+        "        draw(pid_figure, Path(sys.argv[1]) / 'worker.txt')\n"
+        "        wait_figures()\n"
+        "        os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    r = subprocess.run([sys.executable, str(script), str(tmp_path)], timeout=120, env=env)
+    assert r.returncode == -9
+    worker = int((tmp_path / "worker.txt").read_text())
+    deadline = time.monotonic() + 10
+    while not _gone(worker) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _gone(worker), f"figure worker {worker} outlived its killed caller"

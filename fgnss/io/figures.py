@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import sys
+import threading
+import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
 from contextlib import contextmanager
@@ -23,12 +26,22 @@ _POOL: list[ProcessPoolExecutor] = []  # the active worker (at most one)
 _PENDING: list[Future[None]] = []
 
 
-def _warm_up() -> None:
-    """The worker's start: matplotlib (Agg) and the figure modules, before any figure."""
+def _warm_up(parent_pid: int) -> None:
+    """The worker's start: a watch on the caller (`parent_pid`), then matplotlib (Agg)
+    before any figure."""
+    threading.Thread(target=_exit_with, args=(parent_pid,), daemon=True).start()
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot
+
+
+def _exit_with(parent_pid: int, every_s: float = 0.5) -> None:
+    """Ends this process once its parent is gone: a caller killed outright (SIGKILL, the OOM
+    killer) cannot stop its worker, which would otherwise wait for figures forever."""
+    while os.getppid() == parent_pid:
+        time.sleep(every_s)
+    os._exit(0)
 
 
 @contextmanager
@@ -61,7 +74,8 @@ def background_figures(enabled: bool = True) -> Iterator[None]:
         yield
         return
     try:
-        pool = ProcessPoolExecutor(1, multiprocessing.get_context("spawn"), _warm_up)
+        ctx = multiprocessing.get_context("spawn")
+        pool = ProcessPoolExecutor(1, ctx, _warm_up, (os.getpid(),))
         with _main_hidden():
             pool.submit(_ready)  # starts the process
     except (OSError, RuntimeError) as err:  # no processes here (sandbox, limits)
