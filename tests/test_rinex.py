@@ -116,6 +116,45 @@ def test_rinex2_wrong_satellite_count(tmp_path: Path) -> None:
     assert obs.n_epochs == 120 and sum(1 for s in obs.epoch_status if s) == 1
 
 
+def test_the_time_system_is_read_where_a_writer_shifted_it(tmp_path: Path) -> None:
+    """TIME OF FIRST OBS is (5I6, F13.7, 5X, A3); a writer that widens the seconds by a
+    column puts "GPS" at columns 50-52 (column 49-51 then read "GP" and the file was refused
+    as an unknown time system). Another system is still refused, by its name."""
+    first = "  2019     4    28    12    44   33.9970000     GPS         TIME OF FIRST OBS"
+    shifted = "  2019     4    28    12    44    33.9970000     GPS        TIME OF FIRST OBS"
+    assert first in RNX3 and len(shifted) == len(first)
+    obs = read_obs(write(tmp_path, RNX3.replace(first, shifted)))
+    assert obs.header.time_system == "GPS" and obs.n_epochs == 2
+    glo = first.replace("GPS", "GLO")
+    with pytest.raises(RinexError, match="time system GLO is not supported"):
+        read_obs(write(tmp_path, RNX3.replace(first, glo), "glo.obs"))
+
+
+def test_a_header_whose_type_count_and_list_disagree(tmp_path: Path) -> None:
+    """The names listed name the fields, warned. RINEX 2, where the count sets a record's
+    lines (five fields a line): a count and a list that lay the records out differently
+    are refused, naming the header record."""
+    lines = (GEONET / "07590920.05o").read_text().splitlines()
+    i = next(k for k, ln in enumerate(lines) if ln[60:].strip() == "# / TYPES OF OBSERV")
+    assert lines[i][:6] == "     4" and lines[i][6:36].split() == ["L1", "C1", "L2", "P2"]
+
+    def with_types(line: str, name: str) -> Path:
+        return write(tmp_path, "\n".join([*lines[:i], line, *lines[i + 1 :]]) + "\n", name)
+
+    obs = read_obs(with_types(lines[i][:36] + "    S1" + lines[i][42:], "a.05o"))  # 4, 5 listed
+    assert obs.types == ["L1", "C1", "L2", "P2", "S1"] and obs.column("C1")[0] == 24767686.375
+    assert np.all(np.isnan(obs.column("S1")))  # a name with no field: no value
+    assert any("counts 4 observation types but lists 5; read as the 5" in w for w in obs.warnings)
+    obs = read_obs(with_types("     3" + lines[i][6:], "b.05o"))  # 3 counted, 4 listed
+    assert obs.column("P2")[0] == read_obs(GEONET / "07590920.05o").column("P2")[0]
+    with pytest.raises(RinexError, match=r"counts 6 observation types but lists 4: the rec"):
+        read_obs(with_types("     6" + lines[i][6:], "c.05o"))  # two lines a record, or one?
+    obs = read_obs(write(tmp_path, RNX3.replace("G    2 C1C S1C", "G    3 C1C S1C"), "d.obs"))
+    assert obs.column("C1C")[0] == 21600712.022
+    assert any("SYS / # / OBS TYPES G counts 3 observation types but lists 2" in w
+               for w in obs.warnings)  # fmt: skip
+
+
 def test_corrupt_nav_field(tmp_path: Path) -> None:
     text = (
         (GEONET / "07590920.05n").read_text().replace("5.153636478420D+03", "5.15363x478420D+03", 1)

@@ -26,6 +26,7 @@ class ObsHeader:
     marker_name: str = ""
     receiver: str = ""
     glonass_slots: dict[int, int] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)  # what the header got wrong
 
 
 @dataclass

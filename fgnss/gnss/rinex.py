@@ -37,6 +37,22 @@ _RNX2_EPOCH = re.compile(r"^ [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d\.\d
 # ---------------------------------------------------------------------------------------------
 
 
+def _check_type_count(
+    path: Path, sys_letter: str, n: int, names: list[str], line: int
+) -> str | None:
+    """A header whose observation-type count and list disagree: the names listed name the
+    fields, with a warning (returned). In RINEX 2, where the count sets how many lines a
+    satellite's record takes (five fields a line), a count and a list that would lay the
+    records out differently is an error: which one the records follow is unknown."""
+    if len(names) == n:
+        return None
+    what = f"SYS / # / OBS TYPES {sys_letter}" if sys_letter else "# / TYPES OF OBSERV"
+    msg = f"header {what} counts {n} observation types but lists {len(names)}"
+    if not sys_letter and -(-n // 5) != -(-len(names) // 5):
+        raise RinexError(path, f"{msg}: the records' layout is unknown", line)
+    return f"{path}: {msg}; read as the {len(names)} listed: {' '.join(names)}"
+
+
 def _parse_obs_header(path: Path, lines: list[str]) -> tuple[ObsHeader, int]:
     version, ftype, system = rinex_version(path, lines)
     if ftype != "O":
@@ -46,32 +62,36 @@ def _parse_obs_header(path: Path, lines: list[str]) -> tuple[ObsHeader, int]:
     rnx2_types: list[str] = []
     n_rnx2 = 0
     pending_sys = ""
-    pending_n = 0
+    counts: dict[str, int] = {}  # RINEX 3: per system, the types counted
     for i, line in enumerate(lines[1:], start=2):
         label = line[60:].strip()
         if label == "END OF HEADER":
             if version < 3:
+                warn = _check_type_count(path, "", n_rnx2, rnx2_types, i)
+                hdr.warnings += [warn] if warn else []
                 if not rnx2_types:
                     raise RinexError(path, "header has no '# / TYPES OF OBSERV' record", i)
                 for s in ("G", "R", "E", "C", "J", "S"):
                     hdr.obs_types[s] = list(rnx2_types)
             elif not hdr.obs_types:
                 raise RinexError(path, "header has no 'SYS / # / OBS TYPES' record", i)
+            for sys_letter, n in counts.items():
+                warn = _check_type_count(path, sys_letter, n, hdr.obs_types[sys_letter], i)
+                hdr.warnings += [warn] if warn else []
             return hdr, i
         try:
             if label == "# / TYPES OF OBSERV":
                 if line[:6].strip():
                     n_rnx2 = int(line[:6])
                 rnx2_types += [line[10 + 6 * k : 12 + 6 * k].strip() for k in range(9)]
-                rnx2_types = [t for t in rnx2_types if t][:n_rnx2]
+                rnx2_types = [t for t in rnx2_types if t]
             elif label == "SYS / # / OBS TYPES":
                 if line[0] != " ":
                     pending_sys = line[0]
-                    pending_n = int(line[3:6])
+                    counts[pending_sys] = int(line[3:6])
                     hdr.obs_types[pending_sys] = []
                 types = [line[7 + 4 * k : 10 + 4 * k].strip() for k in range(13)]
                 hdr.obs_types[pending_sys] += [t for t in types if t]
-                hdr.obs_types[pending_sys] = hdr.obs_types[pending_sys][:pending_n]
             elif label == "APPROX POSITION XYZ":
                 hdr.approx_xyz_m = np.array([float(line[14 * k : 14 * k + 14]) for k in range(3)])
             elif label == "ANTENNA: DELTA H/E/N":
@@ -81,7 +101,11 @@ def _parse_obs_header(path: Path, lines: list[str]) -> tuple[ObsHeader, int]:
             elif label == "INTERVAL":
                 hdr.interval_s = float(line[:10])
             elif label == "TIME OF FIRST OBS":
-                hdr.time_system = line[48:51].strip() or ("GPS" if system in "GM" else system)
+                # (5I6, F13.7, 5X, A3); writers that widen the seconds by a column still
+                # name the system after them, before the label
+                rest = line[30:60].split()
+                default = "GPS" if system in "GM" else system
+                hdr.time_system = rest[1] if len(rest) > 1 else default
             elif label == "LEAP SECONDS":
                 hdr.leap_seconds = int(line[:6])
             elif label == "MARKER NAME":
@@ -453,6 +477,7 @@ def read_obs(path: str | Path) -> ObsData:
     if hdr.time_system not in ("GPS", "GAL", ""):
         raise RinexError(p, f"time system {hdr.time_system} is not supported (GPS time only)")
     b = _ObsBuilder(p, hdr)
+    b.warnings += hdr.warnings
     if hdr.version >= 3:
         _parse_obs3(p, lines, end, hdr, b)
     else:
