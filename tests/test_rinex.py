@@ -130,6 +130,21 @@ def test_the_time_system_is_read_where_a_writer_shifted_it(tmp_path: Path) -> No
         read_obs(write(tmp_path, RNX3.replace(first, glo), "glo.obs"))
 
 
+def test_beidou_time_tags_are_read_as_gpst(tmp_path: Path) -> None:
+    """Epochs tagged in BDT (named, or a BeiDou-only file's default) are GPST + 14 s; a
+    GLONASS-only file's default (GLO: UTC) is refused by name."""
+    first = "  2019     4    28    12    44   33.9970000     GPS         TIME OF FIRST OBS"
+    gps = read_obs(write(tmp_path, RNX3)).epoch_time_ns
+    bdt = read_obs(write(tmp_path, RNX3.replace(first, first.replace("GPS", "BDT")), "b.obs"))
+    assert np.array_equal(bdt.epoch_time_ns - gps, [14 * 10**9] * 2)
+    c_only = RNX3.replace("M                   RINEX", "C                   RINEX")
+    c_only = c_only.replace(first, first.replace("GPS", "   "))
+    assert read_obs(write(tmp_path, c_only, "c.obs")).header.time_system == "BDT"
+    r_only = c_only.replace("C                   RINEX", "R                   RINEX")
+    with pytest.raises(RinexError, match="time system GLO is not supported"):
+        read_obs(write(tmp_path, r_only, "r.obs"))
+
+
 def test_a_header_whose_type_count_and_list_disagree(tmp_path: Path) -> None:
     """The names listed name the fields, warned. RINEX 2, where the count sets a record's
     lines (five fields a line): a count and a list that lay the records out differently

@@ -23,9 +23,7 @@ from fgnss.errors import RinexError
 from fgnss.gnss.files import rinex_lines, rinex_version
 from fgnss.gnss.obsdata import ObsData, ObsHeader
 from fgnss.gnss.rinex_fields import parse_fields
-from fgnss.gnss.time import (
-    calendar_to_gpst_ns,
-)
+from fgnss.gnss.time import bdt_to_gpst_ns, calendar_to_gpst_ns
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +33,13 @@ _RNX2_EPOCH = re.compile(r"^ [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d\.\d
 # ---------------------------------------------------------------------------------------------
 # observation files
 # ---------------------------------------------------------------------------------------------
+
+
+# the epochs' time system when TIME OF FIRST OBS names none: per the file's system letter
+_DEFAULT_TIME = {"G": "GPS", "M": "GPS", "R": "GLO", "E": "GAL", "C": "BDT",
+                 "J": "QZS", "I": "IRN", "S": "GPS"}  # fmt: skip
+# read: GPS, and Galileo's and QZSS's time (aligned with it) as GPST; BDT tags moved to GPST
+_READ_TIME = ("GPS", "GAL", "QZS", "BDT")
 
 
 def _check_type_count(
@@ -104,8 +109,7 @@ def _parse_obs_header(path: Path, lines: list[str]) -> tuple[ObsHeader, int]:
                 # (5I6, F13.7, 5X, A3); writers that widen the seconds by a column still
                 # name the system after them, before the label
                 rest = line[30:60].split()
-                default = "GPS" if system in "GM" else system
-                hdr.time_system = rest[1] if len(rest) > 1 else default
+                hdr.time_system = rest[1] if len(rest) > 1 else _DEFAULT_TIME.get(system, system)
             elif label == "LEAP SECONDS":
                 hdr.leap_seconds = int(line[:6])
             elif label == "MARKER NAME":
@@ -474,8 +478,10 @@ def read_obs(path: str | Path) -> ObsData:
     p = Path(path)
     lines = rinex_lines(p)
     hdr, end = _parse_obs_header(p, lines)
-    if hdr.time_system not in ("GPS", "GAL", ""):
-        raise RinexError(p, f"time system {hdr.time_system} is not supported (GPS time only)")
+    if hdr.time_system not in _READ_TIME:
+        raise RinexError(
+            p, f"time system {hdr.time_system} is not supported (GPS, GAL, QZS or BDT time tags)"
+        )
     b = _ObsBuilder(p, hdr)
     b.warnings += hdr.warnings
     if hdr.version >= 3:
@@ -485,6 +491,8 @@ def read_obs(path: str | Path) -> ObsData:
     for w in b.warnings:
         log.warning(w)
     obs = b.build(hdr)
+    if hdr.time_system == "BDT":  # the tags to GPST, as every other time fgnss keeps
+        obs.epoch_time_ns = bdt_to_gpst_ns(obs.epoch_time_ns)
     if obs.n_epochs == 0:
         raise RinexError(p, "no observation epochs after the header", end + 1)
     return obs
