@@ -199,3 +199,20 @@ def test_galileo_parity_with_rtklib(dataset) -> None:  # type: ignore[no-untyped
     assert {"G", "R", "E", "C"} <= set(batch.sys[sol.used].tolist())
     diff = _parity(batch, sol, d / "f9p_rawx_sfrbx.rtklib_spp_GREJC_gal_logiono.pos")
     assert np.median(diff) <= 0.001 and diff.max() <= 0.01
+
+
+def test_one_epochs_minimum_satellites_is_the_drives_rule() -> None:
+    """min_satellites' one-epoch path (the graph builder calls it per epoch) gives what the
+    vectorised rule gives for that row: random use, clock columns (QZSS on GPS's), none used."""
+    from fgnss.gnss.model import min_satellites
+
+    rng = np.random.default_rng(5)
+    for n_clk in (1, 2, 4):
+        used = rng.random((200, 12)) < 0.5
+        used[0] = False  # nothing used: still 3 + 1
+        col = rng.integers(0, n_clk, size=(200, 12))
+        full = min_satellites(used, col, n_clk)
+        one = [int(min_satellites(used[i : i + 1], col[i : i + 1], n_clk)[0]) for i in range(200)]
+        assert one == full.tolist() and full[0] == 4
+        row = [int(min_satellites(used[i : i + 1], col[i], n_clk)[0]) for i in range(200)]
+        assert row == one  # a clock column per satellite, broadcast

@@ -206,6 +206,10 @@ def min_satellites(
     """The fewest satellites that fix each epoch (n,) with the observations `used` (n, S):
     three for the position and one per receiver clock they need (one per system present,
     QZSS on GPS's clock: `clock_col`), at least one. Every solver and gate uses this."""
+    if used.shape[0] == 1:  # one epoch (the graph builder's, per epoch): 10x less overhead
+        cols = np.broadcast_to(clock_col, used.shape)[0][used[0]]
+        n_present = len({c for c in cols.tolist() if 0 <= c < n_clk})
+        return np.array([3 + max(n_present, 1)], dtype=np.int64)
     present = np.zeros((used.shape[0], max(n_clk, 1)), bool)
     for c in range(n_clk):
         present[:, c] = np.any(used & (clock_col == c), axis=1)
