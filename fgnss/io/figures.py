@@ -53,8 +53,10 @@ def _main_hidden() -> Iterator[None]:
     main = sys.modules.get("__main__")
     saved = {k: main.__dict__[k] for k in ("__spec__", "__file__") if main and k in main.__dict__}
     try:
-        for k in saved:
-            setattr(main, k, None) if k == "__spec__" else delattr(main, k)
+        if "__spec__" in saved:
+            main.__spec__ = None  # type: ignore[union-attr]
+        if "__file__" in saved:
+            del main.__file__  # type: ignore[union-attr]
         yield
     finally:
         for k, v in saved.items():
