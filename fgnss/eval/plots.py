@@ -124,7 +124,7 @@ def plot_trajectory(
     from matplotlib.colors import LogNorm
 
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.0 * rows), dpi=100, squeeze=False)
-    fixed_margins(fig, left_in=0.85, right_in=0.1, top_in=0.55, hspace=0.35, wspace=0.45)
+    fixed_margins(fig, left_in=0.85, right_in=0.1, top_in=0.7, hspace=0.35, wspace=0.45)
     norm = LogNorm(vmin=0.3, vmax=100.0)  # errors from decimetres to 100 m on one scale
     sc = None
     for ax, (m, p) in zip(axes.ravel(), enu_m.items(), strict=False):
