@@ -43,19 +43,19 @@ _READ_TIME = ("GPS", "GAL", "QZS", "BDT")
 
 
 def _check_type_count(
-    path: Path, sys_letter: str, n: int, names: list[str], line: int
-) -> str | None:
+    path: Path, hdr: ObsHeader, sys_letter: str, n: int, names: list[str], line: int
+) -> None:
     """A header whose observation-type count and list disagree: the names listed name the
-    fields, with a warning (returned). In RINEX 2, where the count sets how many lines a
+    fields, with a warning (into `hdr.warnings`). In RINEX 2, where the count sets how many lines a
     satellite's record takes (five fields a line), a count and a list that would lay the
     records out differently is an error: which one the records follow is unknown."""
     if len(names) == n:
-        return None
+        return
     what = f"SYS / # / OBS TYPES {sys_letter}" if sys_letter else "# / TYPES OF OBSERV"
     msg = f"header {what} counts {n} observation types but lists {len(names)}"
     if not sys_letter and -(-n // 5) != -(-len(names) // 5):
         raise RinexError(path, f"{msg}: the records' layout is unknown", line)
-    return f"{path}: {msg}; read as the {len(names)} listed: {' '.join(names)}"
+    hdr.warnings.append(f"{path}: {msg}; read as the {len(names)} listed: {' '.join(names)}")
 
 
 def _parse_obs_header(path: Path, lines: list[str]) -> tuple[ObsHeader, int]:
@@ -72,8 +72,7 @@ def _parse_obs_header(path: Path, lines: list[str]) -> tuple[ObsHeader, int]:
         label = line[60:].strip()
         if label == "END OF HEADER":
             if version < 3:
-                warn = _check_type_count(path, "", n_rnx2, rnx2_types, i)
-                hdr.warnings += [warn] if warn else []
+                _check_type_count(path, hdr, "", n_rnx2, rnx2_types, i)
                 if not rnx2_types:
                     raise RinexError(path, "header has no '# / TYPES OF OBSERV' record", i)
                 for s in ("G", "R", "E", "C", "J", "S"):
@@ -81,8 +80,7 @@ def _parse_obs_header(path: Path, lines: list[str]) -> tuple[ObsHeader, int]:
             elif not hdr.obs_types:
                 raise RinexError(path, "header has no 'SYS / # / OBS TYPES' record", i)
             for sys_letter, n in counts.items():
-                warn = _check_type_count(path, sys_letter, n, hdr.obs_types[sys_letter], i)
-                hdr.warnings += [warn] if warn else []
+                _check_type_count(path, hdr, sys_letter, n, hdr.obs_types[sys_letter], i)
             return hdr, i
         try:
             if label == "# / TYPES OF OBSERV":

@@ -299,12 +299,14 @@ def _marginal_covariances(
         cov6 = tree_marginals(tree, {key_pose(k) for k in rows})
     except (RuntimeError, np.linalg.LinAlgError):
         cov6 = {}
+    failed = 0
     for k, e in rows.items():
         c = cov6.get(key_pose(k))
-        if c is not None and np.all(np.isfinite(c)):
-            rot = result.atPose3(key_pose(k)).rotation().matrix()
-            run.cov_ecef_m2[e] = pose_cov_ecef(builder, rot, c)
-    failed = sum(1 for k in rows if not np.isfinite(run.cov_ecef_m2[rows[k], 0, 0]))
+        if c is None or not np.all(np.isfinite(c)):
+            failed += 1
+            continue
+        rot = result.atPose3(key_pose(k)).rotation().matrix()
+        run.cov_ecef_m2[e] = pose_cov_ecef(builder, rot, c)
     if failed:
         log.warning("batch graph: no marginal covariance at %d of %d epochs", failed, len(rows))
 
