@@ -203,7 +203,8 @@ def test_the_entry_point_ends_without_teardown_but_loses_no_output(tmp_path: Pat
     exe = [sys.executable, "-m", "fgnss.cli"]
     out = tmp_path / "o"
     args = ["solve", "--obs", str(G / "07590920.05o"), "--nav", str(G / "07590920.05n"),
-            "--out", str(out), "--methods", "ls,wls-ef", "--set", "output.report=false"]  # fmt: skip
+            "--out", str(out), "--methods", "ls,wls-ef",
+            "--set", "output.report=false"]  # fmt: skip
     r = subprocess.run([*exe, *args], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.rstrip().endswith(f"results in {out}")

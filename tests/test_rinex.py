@@ -176,11 +176,11 @@ def test_corrupt_nav_field(tmp_path: Path) -> None:
     )
     p = write(tmp_path, text, "bad.05n")
     with pytest.raises(
-        RinexError, match=r"bad\.05n:13: G01 2005-04-02 02:00: field 10 .* not a number"
+        RinexError, match=r"bad\.05n:15: G01 2005-04-02 02:00: field 10 .* not a number"
     ):
         read_nav(p, strict=True)
     nav = read_nav(p)
-    assert len(nav.kepler) == 161 and "bad.05n:13" in nav.warnings[0]
+    assert len(nav.kepler) == 161 and "bad.05n:15" in nav.warnings[0]  # the damaged line
 
 
 def test_no_nav_for_a_system(tmp_path: Path) -> None:

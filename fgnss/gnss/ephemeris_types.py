@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -101,7 +102,11 @@ class KeplerEphemerides:
             toc_ns=np.concatenate([p.toc_ns for p in parts]),
             toe_ns=np.concatenate([p.toe_ns for p in parts]),
             line=np.concatenate([p.line for p in parts]),
-            values={k: np.concatenate([p.values[k] for p in parts]) for k in KEPLER_FIELDS},
+            values={
+                k: np.concatenate([p.values[k] for p in parts])
+                for k in parts[0].values
+                if all(k in p.values for p in parts)  # the CNAV family's adot/dndot too
+            },
             src=np.concatenate([p.src for p in parts]),
         )
 
@@ -170,8 +175,16 @@ class NavData:
     """Merged broadcast navigation data of one or more files.
 
     `iono` maps a model name to its 8 Klobuchar coefficients: "GPS" (alpha0..3, beta0..3),
-    "BDS", "QZS"; "GAL" holds the 3 NeQuick ai coefficients. `iono_source` says where each
-    came from (file and header record, or the log's message).
+    "BDS", "QZS"; "GAL" holds the 3 NeQuick ai coefficients, "BDGIM" BeiDou-3's 9 (neither
+    is modelled). `iono_source` says where each came from (file and header record, or the
+    log's message). RINEX 4 gives them as time-tagged `> ION` records: `iono_records` holds
+    each (model, GPST ns of transmission, coefficients, file:line) and `at(t_ns)` the set in
+    effect at a time.
+
+    `modern` holds the records of messages read but not used for positioning, by "SYS MSG"
+    (RINEX 4's GPS/QZSS CNAV and CNV2, BeiDou CNV1 and CNV2: their orbits are computable,
+    with `adot`/`dndot`); `counts` the records read per "EPH SYS MSG" (or record kind) and
+    `skipped` those passed over, by the same names (SBAS, NavIC, STO, EOP, ...).
     """
 
     kepler: KeplerEphemerides
@@ -181,10 +194,29 @@ class NavData:
     sources: list[Path] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     iono_source: dict[str, str] = field(default_factory=dict)
+    iono_records: list[tuple[str, int, npt.NDArray[np.float64], str]] = field(default_factory=list)
+    modern: dict[str, KeplerEphemerides] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
+    skipped: dict[str, int] = field(default_factory=dict)
 
     @classmethod
     def empty(cls) -> NavData:
         return cls(KeplerEphemerides.empty(), GlonassEphemerides.empty())
+
+    def at(self, t_ns: int) -> NavData:
+        """This data with `iono` from the time-tagged records in effect at GPST `t_ns`: per
+        model the latest transmitted at or before it, else the earliest (a drive that starts
+        before the file's first broadcast). Without such records, `self`."""
+        if not self.iono_records:
+            return self
+        iono, source = dict(self.iono), dict(self.iono_source)
+        rank: dict[str, tuple[int, int]] = {}  # (in effect, its time or minus it) -> highest
+        for model, t_rec, coeffs, where in self.iono_records:
+            r = (1, t_rec) if t_rec <= t_ns else (0, -t_rec)
+            if model not in rank or r >= rank[model]:
+                rank[model] = r
+                iono[model], source[model] = coeffs, where
+        return dataclasses.replace(self, iono=iono, iono_source=source)
 
     def where(self, sys: str, idx: int) -> str:
         """`file:line` of record `idx` of the Kepler (or, `sys` "R", GLONASS) table."""
@@ -250,4 +282,26 @@ class NavData:
             sources=[s for p in parts for s in p.sources],
             warnings=[w for p in parts for w in p.warnings],
             iono_source=source,
+            iono_records=[r for p in parts for r in p.iono_records],
+            modern=_merge_modern(parts, [int(o) for o in offset]),
+            counts=_sum_counts([p.counts for p in parts]),
+            skipped=_sum_counts([p.skipped for p in parts]),
         )
+
+
+def _merge_modern(parts: list[NavData], offsets: list[int]) -> dict[str, KeplerEphemerides]:
+    out: dict[str, KeplerEphemerides] = {}
+    for k in dict.fromkeys(k for p in parts for k in p.modern):
+        have = [(p.modern[k], o) for p, o in zip(parts, offsets, strict=True) if k in p.modern]
+        table = KeplerEphemerides.concat([t for t, _ in have])
+        table.src = np.concatenate([t.src + o for t, o in have]).astype(np.int16)
+        out[k] = table
+    return out
+
+
+def _sum_counts(parts: list[dict[str, int]]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for d in parts:
+        for k, n in d.items():
+            out[k] = out.get(k, 0) + n
+    return out

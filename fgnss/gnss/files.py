@@ -147,6 +147,8 @@ def rinex_version(path: Path, lines: list[str]) -> tuple[float, str, str]:
         version = float(first[:9])
     except ValueError as err:
         raise RinexError(path, f"bad RINEX version {first[:9].strip()!r}", 1) from err
-    if not (2.0 <= version < 4.0):
-        raise RinexError(path, f"RINEX version {version} is not supported (2.10-3.05)", 1)
+    if not (2.0 <= version < 4.03):
+        raise RinexError(
+            path, f"RINEX version {version} is not supported (2.10-3.05, 4.00-4.02)", 1
+        )
     return version, first[20:21], first[40:41]

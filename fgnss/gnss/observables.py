@@ -338,6 +338,15 @@ def ionosphere_in_use(
     return out
 
 
+def unmodelled_iono_note(nav: NavData) -> str:
+    """Names the broadcast ionosphere models in `nav` that fgnss does not use ('' if none)."""
+    names = {"GAL": "NeQuick-G (Galileo)", "BDGIM": "BDGIM (BeiDou-3)"}
+    have = [names[k] for k in names if k in nav.iono]
+    if not have:
+        return ""
+    return f" (the inputs' {' and '.join(have)} coefficients are not modelled by fgnss)"
+
+
 def clock_system(sys: str) -> str:
     """Receiver clock a system's observations share: QZSS uses GPS time (as RTKLIB)."""
     return "G" if sys == "J" else sys
@@ -347,6 +356,8 @@ def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
     """Signals, satellite states and corrections' inputs for every epoch of `obs` (epochs
     sorted and de-duplicated first, see `order_epochs`)."""
     obs = order_epochs(obs)
+    if obs.n_epochs:  # RINEX 4's time-tagged ionosphere: the broadcast in effect at the start
+        nav = nav.at(int(obs.epoch_time_ns[0]))
     systems = list(dict.fromkeys(cfg.systems))
     have = nav.systems()
     in_obs = set(np.unique(obs.sat_sys).tolist())
@@ -433,7 +444,12 @@ def prepare_epochs(obs: ObsData, nav: NavData, cfg: GnssConfig) -> EpochBatch:
         warnings.append(
             "no GPS ionosphere coefficients in "
             f"{', '.join(str(p) for p in nav.sources) or 'the inputs'}: the built-in Klobuchar "
-            "defaults (RTKLIB's) are used; they can be metres off"
+            "defaults (RTKLIB's) are used; they can be metres off" + unmodelled_iono_note(nav)
+        )
+    elif cfg.iono == "klobuchar" and "C" in systems and not bds_model and "BDGIM" in nav.iono:
+        warnings.append(
+            "BeiDou: the navigation data's ionosphere is BDGIM only (no D1/D2 Klobuchar), which "
+            "fgnss does not model: BeiDou is corrected with the GPS Klobuchar coefficients"
         )
 
     # padded layout

@@ -66,13 +66,23 @@ def is_bds_geo(sys: npt.NDArray[np.str_], prn: npt.ArrayLike) -> npt.NDArray[np.
 def kepler_orbit(
     kep: KeplerEphemerides, idx: IntArray, tk_s: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
-    """ECEF positions (n, 3) in m at `tk_s` seconds from toe, and sin(E) (for relativity)."""
+    """ECEF positions (n, 3) in m at `tk_s` seconds from toe, and sin(E) (for relativity).
+
+    Records of the CNAV family (GPS/QZSS CNAV, CNAV-2; BeiDou B-CNAV1/2) carry `adot`
+    (m/s) and `dndot` (rad/s^2): A_k = A_0 + Adot t_k, n_A = n_0 + dn_0 + dndot t_k / 2
+    (IS-GPS-200 30.3.3.1.3, BDS-SIS-ICD-B1C 7.8.2); the legacy records have neither.
+    """
     v = kep.values
     sys = kep.sys[idx]
     mu, omge = _system_constants(sys)
     a = v["sqrta"][idx] ** 2
     e = v["e"][idx]
-    m = v["m0"][idx] + (np.sqrt(mu / a**3) + v["deln"][idx]) * tk_s
+    dn = v["deln"][idx]
+    n0 = np.sqrt(mu / a**3)
+    if "adot" in v:
+        dn = dn + 0.5 * v["dndot"][idx] * tk_s
+        a = a + v["adot"][idx] * tk_s
+    m = v["m0"][idx] + (n0 + dn) * tk_s
     ecc = m.copy()
     for _ in range(_KEPLER_MAX_ITER):
         d = (ecc - e * np.sin(ecc) - m) / (1.0 - e * np.cos(ecc))

@@ -1,4 +1,4 @@
-"""RINEX 2.10/2.11 and 3.02-3.05 navigation reader.
+"""RINEX 2.10/2.11, 3.02-3.05 and (through `rinex_nav4`) 4.00-4.02 navigation reader.
 
 Written for speed (one pass over the lines, fixed-column slicing) and for clear errors:
 every problem names the file and the 1-based line. A damaged record is skipped with a warning
@@ -18,27 +18,21 @@ import numpy.typing as npt
 
 from fgnss.errors import RinexError
 from fgnss.gnss.ephemeris import check_ephemerides
-from fgnss.gnss.ephemeris_types import (
-    KEPLER_FIELDS,
-    KEPLER_REQUIRED,
-    GlonassEphemerides,
-    KeplerEphemerides,
-    NavData,
-)
+from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.files import rinex_float, rinex_lines, rinex_version
-from fgnss.gnss.time import (
-    NS_PER_S,
-    SECONDS_PER_WEEK,
-    bdt_to_gpst_ns,
-    calendar_to_gpst_ns,
-    from_week_tow,
-    leap_seconds_at_utc,
-    ns_to_datetime,
+from fgnss.gnss.rinex_nav4 import read_nav4_body
+from fgnss.gnss.rinex_nav_records import (
+    GloRow,
+    KepRow,
+    NavRecordError,
+    build_glonass,
+    build_kepler,
+    legacy_row,
+    parse_record,
 )
 
 log = logging.getLogger(__name__)
 
-_NAN = float("nan")
 _RNX2_EPOCH = re.compile(r"^ [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d [ \d]\d\.\d{7}  [0-6][ \d]{3}")
 
 
@@ -116,40 +110,36 @@ def _parse_nav_header(path: Path, lines: list[str]) -> _NavHeader:
     raise RinexError(path, "no 'END OF HEADER' record", len(lines))
 
 
-def _record_values(line: str, first: bool, rnx3: bool) -> list[str]:
-    """The 19-column numeric fields of a navigation record line."""
-    start = (23 if rnx3 else 22) if first else (4 if rnx3 else 3)
-    n = 3 if first else 4
-    return [line[start + 19 * k : start + 19 * k + 19] for k in range(n)]
-
-
-class _NavCorrupt(Exception):
-    pass
-
-
-def _nav_numbers(fields: list[str], what: str) -> list[float]:
-    out = []
-    for k, s in enumerate(fields):
-        try:
-            out.append(rinex_float(s))
-        except ValueError as err:
-            raise _NavCorrupt(f"{what}: field {k} {s.strip()!r} is not a number") from err
-    return out
-
-
 def read_nav(path: str | Path, strict: bool = False) -> NavData:
-    """Read a RINEX 2.1x (GPS or GLONASS) or 3.0x (any system, mixed) navigation file.
+    """Read a RINEX 2.1x (GPS or GLONASS), 3.0x or 4.0x (any system, mixed) navigation file.
 
     A record with a corrupt field is skipped with a warning naming the file and line (it is an
-    error with `strict=True`). Records of SBAS and IRNSS are read past.
+    error with `strict=True`). Records of SBAS and IRNSS are read past (counted in
+    `NavData.skipped`); RINEX 4 files are read by `fgnss.gnss.rinex_nav4`.
     """
     p = Path(path)
     lines = rinex_lines(p)
     hdr = _parse_nav_header(p, lines)
+    if hdr.version >= 4:
+        body = read_nav4_body(p, lines, hdr.end, strict)
+        nav = NavData(
+            kepler=build_kepler(body.kepler),
+            glonass=build_glonass(body.glonass),
+            iono={},
+            leap_seconds=hdr.leap_seconds,
+            sources=[p],
+            warnings=body.warnings,
+            iono_records=body.iono_records,
+            modern=body.modern,
+            counts=body.counts,
+            skipped=body.skipped,
+        )
+        return _checked(p, nav, strict, len(body.warnings), hdr.end)
     rnx3 = hdr.version >= 3
-    kep_rows: list[tuple[str, int, int, int, int, list[float]]] = []
-    glo_rows: list[tuple[int, int, int, list[float]]] = []
+    kep_rows: list[KepRow] = []
+    glo_rows: list[GloRow] = []
     warnings: list[str] = []
+    skipped: dict[str, int] = {}
     n = len(lines)
     i = hdr.end
     while i < n:
@@ -168,141 +158,45 @@ def read_nav(path: str | Path, strict: bool = False) -> NavData:
             j = i + (4 if sys in ("R", "S") else 8)
         rec = lines[i:j]
         i = j
-        if sys in ("S", "I"):
+        if sys not in ("G", "E", "C", "J", "R"):
+            skipped[f"EPH {sys}"] = skipped.get(f"EPH {sys}", 0) + 1
             continue
         try:
-            if rnx3:
-                prn = int(line[1:3])
-                ep = (
-                    int(line[4:8]),
-                    int(line[9:11]),
-                    int(line[12:14]),
-                    int(line[15:17]),
-                    int(line[18:20]),
-                    float(line[21:23]),
-                )
-            else:
-                prn = int(line[0:2])
-                yy = int(line[3:5])
-                ep = (
-                    yy + (1900 if yy >= 80 else 2000),
-                    int(line[6:8]),
-                    int(line[9:11]),
-                    int(line[12:14]),
-                    int(line[15:17]),
-                    float(line[17:22]),
-                )
-        except ValueError as err:
-            msg = f"unreadable record start {line[:23].rstrip()!r}"
+            _s, prn, ep, vals = parse_record(rec, sys, rnx3)
+            kind, row = legacy_row(sys, prn, ep, vals, start + 1)
+        except NavRecordError as err:
+            at = start + 1 + err.line_offset
             if strict:
-                raise RinexError(p, msg, start + 1) from err
-            warnings.append(f"{p}:{start + 1}: {msg}; record skipped")
+                raise RinexError(p, str(err), at) from err
+            warnings.append(f"{p}:{at}: {err}; record skipped")
             continue
-        name = f"{sys}{prn:02d} {ep[0]:04d}-{ep[1]:02d}-{ep[2]:02d} {ep[3]:02d}:{ep[4]:02d}"
-        fields_ = _record_values(rec[0], True, rnx3)
-        for extra in rec[1:]:
-            fields_ += _record_values(extra, False, rnx3)
-        try:
-            vals = _nav_numbers(fields_, name)
-            if sys == "R":
-                need = 15
-                if len(vals) < need or any(np.isnan(vals[k]) for k in (0, 1, 3, 4, 7, 8, 11, 12)):
-                    raise _NavCorrupt(f"{name}: incomplete GLONASS record")
-            elif sys in ("G", "E", "C", "J"):
-                vals += [_NAN] * (len(KEPLER_FIELDS) - len(vals))
-                missing = [
-                    f
-                    for k, f in enumerate(KEPLER_FIELDS)
-                    if f in KEPLER_REQUIRED and np.isnan(vals[k])
-                ]
-                if missing:
-                    raise _NavCorrupt(f"{name}: missing field(s) {', '.join(missing)}")
-                if vals[10] <= 0 or not (0 <= vals[8] < 1):
-                    raise _NavCorrupt(f"{name}: sqrtA={vals[10]} or e={vals[8]} out of range")
-            else:
-                continue
-        except _NavCorrupt as err:
-            if strict:
-                raise RinexError(p, str(err), start + 1) from err
-            warnings.append(f"{p}:{start + 1}: {err}; record skipped")
-            continue
-        try:
-            toc = calendar_to_gpst_ns(*ep)
-        except ValueError as err:
-            msg = f"{name}: impossible record date ({err})"
-            if strict:
-                raise RinexError(p, msg, start + 1) from err
-            warnings.append(f"{p}:{start + 1}: {msg}; record skipped")
-            continue
-        if sys == "R":
-            glo_rows.append((prn, toc, start + 1, vals))
+        if kind == "R":
+            glo_rows.append(row)  # type: ignore[arg-type]
         else:
-            kep_rows.append((sys, prn, toc, start + 1, 0, vals))
-    nav = check_ephemerides(
-        NavData(
-            kepler=_build_kepler(kep_rows),
-            glonass=_build_glonass(glo_rows),
-            iono=hdr.iono,
-            leap_seconds=hdr.leap_seconds,
-            sources=[p],
-            warnings=warnings,
-            iono_source=hdr.iono_source,
-        )
+            kep_rows.append(row)  # type: ignore[arg-type]
+    nav = NavData(
+        kepler=build_kepler(kep_rows),
+        glonass=build_glonass(glo_rows),
+        iono=hdr.iono,
+        leap_seconds=hdr.leap_seconds,
+        sources=[p],
+        warnings=warnings,
+        iono_source=hdr.iono_source,
+        skipped=skipped,
     )
-    if strict and len(nav.warnings) > len(warnings):
-        raise RinexError(p, nav.warnings[len(warnings)].split(": ", 1)[-1])
+    return _checked(p, nav, strict, len(warnings), hdr.end)
+
+
+def _checked(p: Path, nav: NavData, strict: bool, n_read_warnings: int, end: int) -> NavData:
+    """`nav` after `check_ephemerides`, its warnings logged; no usable record is an error."""
+    nav = check_ephemerides(nav)
+    if strict and len(nav.warnings) > n_read_warnings:
+        raise RinexError(p, nav.warnings[n_read_warnings].split(": ", 1)[-1])
     for w in nav.warnings:
         log.warning(w)
     if len(nav.kepler) == 0 and len(nav.glonass) == 0:
-        raise RinexError(p, "no usable ephemeris records", hdr.end + 1)
+        raise RinexError(p, "no usable ephemeris records", end + 1)
     return nav
-
-
-def _build_kepler(rows: list[tuple[str, int, int, int, int, list[float]]]) -> KeplerEphemerides:
-    if not rows:
-        return KeplerEphemerides.empty()
-    sys = np.array([r[0] for r in rows], dtype="<U1")
-    prn = np.array([r[1] for r in rows], dtype=np.int16)
-    toc = np.array([r[2] for r in rows], dtype=np.int64)
-    line = np.array([r[3] for r in rows], dtype=np.int32)
-    mat = np.array([r[5][: len(KEPLER_FIELDS)] for r in rows], dtype=np.float64)
-    values = {k: mat[:, c] for c, k in enumerate(KEPLER_FIELDS)}
-    for k in ("af2", "l2p", "codes", "sva_m", "svh", "tgd1_s", "tgd2_s", "ttr_s", "fit"):
-        values[k] = np.nan_to_num(values[k], nan=0.0)
-    is_bds = sys == "C"
-    toc = np.where(is_bds, bdt_to_gpst_ns(toc), toc)  # BeiDou epochs are in BDT
-    week = values["week"].astype(np.int64)
-    toe = from_week_tow(week, values["toes"])
-    toe = np.where(is_bds, bdt_to_gpst_ns(from_week_tow(week + 1356, values["toes"])), toe)
-    # Galileo weeks are aligned with GPS weeks in RINEX; adjust every toe to lie within half a
-    # week of toc (as receivers and RTKLIB do) to undo week-number ambiguities.
-    half = SECONDS_PER_WEEK * NS_PER_S // 2
-    week_ns = SECONDS_PER_WEEK * NS_PER_S
-    toe = np.where(toe - toc > half, toe - week_ns, toe)
-    toe = np.where(toc - toe > half, toe + week_ns, toe)
-    return KeplerEphemerides(sys=sys, prn=prn, toc_ns=toc, toe_ns=toe, line=line, values=values)
-
-
-def _build_glonass(rows: list[tuple[int, int, int, list[float]]]) -> GlonassEphemerides:
-    if not rows:
-        return GlonassEphemerides.empty()
-    mat = np.array([r[3][:15] for r in rows], dtype=np.float64)
-    toc_utc = np.array([r[1] for r in rows], dtype=np.int64)
-    # GLONASS epochs are UTC(SU) + 3 h in the message, UTC in RINEX: GPST = UTC + leap seconds
-    leaps = np.array([leap_seconds_at_utc(ns_to_datetime(int(t))) for t in toc_utc])
-    return GlonassEphemerides(
-        prn=np.array([r[0] for r in rows], dtype=np.int16),
-        toe_ns=toc_utc + leaps.astype(np.int64) * NS_PER_S,
-        line=np.array([r[2] for r in rows], dtype=np.int32),
-        taun_s=-mat[:, 0],
-        gamn=mat[:, 1],
-        pos_m=mat[:, [3, 7, 11]] * 1e3,
-        vel_mps=mat[:, [4, 8, 12]] * 1e3,
-        acc_mps2=mat[:, [5, 9, 13]] * 1e3,
-        svh=np.nan_to_num(mat[:, 6]),
-        freq_num=np.nan_to_num(mat[:, 10]).astype(np.int16),
-        age_d=np.nan_to_num(mat[:, 14]),
-    )
 
 
 def read_navs(paths: list[str | Path], strict: bool = False) -> NavData:
