@@ -12,16 +12,24 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from fgnss.gnss.ephemeris import select_kepler
 from fgnss.gnss.ephemeris_types import KeplerEphemerides
 from fgnss.gnss.frames import ecef_to_geodetic
 from fgnss.gnss.rinex_nav import read_navs
-from fgnss.gnss.time import datetime_to_ns, gpst_to_unix_ns, leap_seconds_at_gpst_ns, week_tow
+from fgnss.gnss.time import (
+    NS_PER_S,
+    datetime_to_ns,
+    gpst_to_unix_ns,
+    leap_seconds_at_gpst_ns,
+    week_tow,
+)
 from fgnss.io.results import atomic_write, note_written
 from fgnss.io.rinex_write import ObsRecord, write_nav, write_obs
 from fgnss.io.rosbag import BagWriter, imu_msg, pointcloud2_msg, rpy_to_quat
@@ -52,6 +60,21 @@ def _start_ns(sc: Scenario) -> int:
     return datetime_to_ns(dt.datetime.fromisoformat(sc.gnss.start_gpst))
 
 
+def one_record_per_satellite(
+    kep: KeplerEphemerides, systems: Sequence[str], t_ns: int
+) -> KeplerEphemerides:
+    """Of a real navigation file's records (a day holds a dozen per satellite), each satellite
+    of `systems` once: the record the receiver would select at GPST `t_ns` (none: left out)."""
+    on = np.isin(kep.sys, systems)
+    pairs = sorted({(str(s), int(p)) for s, p in zip(kep.sys[on], kep.prn[on], strict=True)})
+    if not pairs:
+        return kep.take(np.zeros(0, dtype=np.intp))
+    sys = np.array([s for s, _ in pairs], dtype="<U1")
+    prn = np.array([p for _, p in pairs], dtype=np.int16)
+    idx = select_kepler(kep, sys, prn, np.full(len(pairs), t_ns, dtype=np.int64))
+    return kep.take(idx[idx >= 0])
+
+
 def simulate(
     sc: Scenario, seed: int, out: Path, nav: list[Path] | None = None, progress: bool = True
 ) -> SimSummary:
@@ -60,9 +83,10 @@ def simulate(
     scene = build_scene(sc, seed)
     start = _start_ns(sc)
     if nav:
-        real = read_navs(list(nav))
-        keep = np.flatnonzero(np.isin(real.kepler.sys, sc.gnss.systems))
-        kep: KeplerEphemerides = real.kepler.take(keep)
+        real = read_navs(list(nav)).at(start)
+        kep: KeplerEphemerides = one_record_per_satellite(
+            real.kepler, sc.gnss.systems, start + int(sc.duration_s * NS_PER_S) // 2
+        )
         iono = {k: v for k, v in real.iono.items() if k in ("GPS", "BDS")} or {"GPS": IONO_GPS}
     else:
         kep = synthetic_constellation(start, seed, list(sc.gnss.systems))
