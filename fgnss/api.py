@@ -162,7 +162,12 @@ def solve(
         with tempfile.TemporaryDirectory(prefix="fgnss-") as tmp:
             res = run_solve(drive, cfg, meths, Path(tmp) / "run")
     else:
-        res = run_solve(drive, cfg, meths, out, force=force)
+        from fgnss.config import resolve_config_path
+
+        read = [] if config is None or isinstance(config, Config) else [config]
+        res = run_solve(
+            drive, cfg, meths, out, force=force, inputs=[resolve_config_path(c) for c in read]
+        )
     b = res.batch
     sols = {
         m: MethodSolution(

@@ -191,7 +191,7 @@ def solve(
     ] = False,
 ) -> None:
     """Position every epoch of a drive with the chosen methods and write the results."""
-    from fgnss.config import load_config
+    from fgnss.config import load_config, resolve_config_path
     from fgnss.pipeline import run_solve
 
     try:
@@ -208,7 +208,10 @@ def solve(
             lidar_topic=lidar_topic, imu_topic=imu_topic, pcd_dir=pcd_dir, yaw_csv=yaw_csv,
             obstacles=obstacles, rtklib_pos=rtklib_pos,
         )  # fmt: skip
-        res = run_solve(drive, cfg, meths, out, force=force, progress=sys.stderr.isatty())
+        res = run_solve(
+            drive, cfg, meths, out, force=force, progress=sys.stderr.isatty(),
+            inputs=[resolve_config_path(config)] if config else [],
+        )  # fmt: skip
     except FgnssError as err:
         _fail(err)
     n = res.batch.n_epochs
@@ -333,7 +336,8 @@ def simulate(
 
     try:
         sc = load_scenario(scenario, duration)
-        with prepare_out_dir(out, force):  # never over a user's rover.obs
+        inputs = [*(nav or []), *([Path(scenario)] if Path(scenario).is_file() else [])]
+        with prepare_out_dir(out, force, inputs, kind="drive"):  # a folder of inputs
             res = run_sim(sc, seed, out, list(nav) if nav else None, progress=sys.stderr.isatty())
     except FgnssError as err:
         _fail(err)
@@ -400,6 +404,7 @@ def live(
             max_epochs or 0,
             None if quiet else _print,
             name=mode + ("-ne" if drive is not None else ""),
+            inputs=[*(nav or []), *([] if "://" in obs else [Path(obs)]), *([bag] if bag else [])],
         )
     except FgnssError as err:
         _fail(err)

@@ -93,6 +93,7 @@ def dataset_key(spec: DatasetSpec) -> str:
 
 def ensure_dataset(name: str, progress: bool = False) -> Path:
     """The folder of an embedded dataset, generating it on first use."""
+    from fgnss.io.results import prepare_out_dir
     from fgnss.sim.run import simulate
 
     if name not in DATASETS:
@@ -110,6 +111,7 @@ def ensure_dataset(name: str, progress: bool = False) -> Path:
         tmp = path.with_name(path.name + ".part")
         if tmp.exists():
             shutil.rmtree(tmp)
-        simulate(spec.scenario(), spec.seed, tmp, progress=progress)
+        with prepare_out_dir(tmp, kind="drive"):  # a folder of inputs, marked as one
+            simulate(spec.scenario(), spec.seed, tmp, progress=progress)
         tmp.replace(path)
     return path

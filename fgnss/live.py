@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -222,11 +222,13 @@ def run_live(
     max_epochs: int = 0,
     echo: Callable[[str], Any] | None = None,
     name: str | None = None,
+    inputs: Sequence[Path] = (),
 ) -> dict[str, Any]:
     """Drive `pos` with epochs as they come (with their LiDAR frame when the source has
     one: detection, tracking and the gate then run per epoch too). Each fix is written (and
     flushed) to `out/live-<name>.csv` at once, so an interrupted run keeps every fix so far;
-    the latency summary goes to `out/live-<name>.json` at the end (also on Ctrl-C)."""
+    the latency summary goes to `out/live-<name>.json` at the end (also on Ctrl-C). `out`
+    may not hold or be among the `inputs` (files the epochs are read from)."""
     from fgnss.sources.obstacles import FrameObstacles
     from fgnss.sources.odometry import OnlineOdometry, nav_r_body_rpy
 
@@ -238,7 +240,7 @@ def run_live(
     odo: OnlineOdometry | None = None
     from fgnss.io.results import RunFolder, note_written, write_json
 
-    folder = None if out is None else RunFolder(out)
+    folder = None if out is None else RunFolder(out, inputs=inputs)
     if folder is not None:
         folder.check()  # refuse a folder of someone else's (or a running) files before any input
     ok = False

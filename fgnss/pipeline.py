@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -158,26 +158,29 @@ def run_solve(
     progress: bool = False,
     report_title: str | None = None,
     paper_mae_m: dict[str, float] | None = None,
+    inputs: Sequence[Path] = (),
 ) -> SolveResult:
     """Read the drive, solve every method, write all outputs to `out_dir` (each method's files
-    as soon as it is done); the figures in a process of their own (fgnss.io.figures)."""
+    as soon as it is done); the figures in a process of their own (fgnss.io.figures).
+    `inputs`: files read besides the drive's (a config file), never to be written over."""
     lidar = drive.lidar is not None
     check_methods(methods, cfg, lidar or drive.obstacles is not None, lidar)
     drive.validate()
     with background_figures(cfg.output.report):
         return _run(drive, cfg, methods, Path(out_dir), force, progress, report_title,
-                    paper_mae_m)  # fmt: skip
+                    paper_mae_m, [*drive.inputs, *inputs])  # fmt: skip
 
 
 def _run(drive: Drive, cfg: Config, methods: list[str], out: Path, force: bool, progress: bool,
-         title: str | None, paper_mae_m: dict[str, float] | None) -> SolveResult:  # fmt: skip
+         title: str | None, paper_mae_m: dict[str, float] | None,
+         inputs: list[Path]) -> SolveResult:  # fmt: skip
     opts_ref = epoch_options(REFERENCE, cfg)
     batch, nav, ubx, timings = read_drive(drive.obs, drive.navs, cfg)
     obstacles: list[EpochObstacles | None] | None = None
     if drive.obstacles is not None:
         obstacles = read_obstacles_file(drive.obstacles, batch.n_epochs)
     rtk_subset = None if drive.rtklib_pos is None else rtklib_epochs(drive.rtklib_pos, batch.t_ns)
-    with prepare_out_dir(out, force):  # only once every input has been read
+    with prepare_out_dir(out, force, inputs):  # only once every input has been read
         for w in batch.warnings:
             log.warning(w)
         write_text(out / "config.yaml", dump_config(cfg))

@@ -296,6 +296,40 @@ def test_yaw_csv_conventions_and_circular_interpolation(tmp_path: Path) -> None:
     assert int(u.t_ns[0]) == unix_to_gpst_ns(T0)
 
 
+def test_yaw_csv_units_from_header_or_values(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    p = tmp_path / "yaw.csv"
+    tow = np.arange(0.0, 60.0, 0.5)
+    yaw_deg = np.degrees(np.angle(np.exp(1j * np.radians(40.0 + 6.0 * tow))))  # turns, wraps
+
+    def write(head: str, values: np.ndarray) -> None:
+        body = [f"2051,{t:.1f},{v:.9f}\n" for t, v in zip(tow, values, strict=True)]
+        p.write_text(head + "".join(body))
+
+    write("gps_week,tow_s,yaw_deg\n", yaw_deg)
+    truth = read_yaw_csv(p).yaw_rad
+    for head in ("gps_week,tow_s,yaw\n", "gps_week,tow_s,yaw_rad\n", "gps_week,tow_s,yaw [rad]\n"):
+        write(head, np.radians(yaw_deg))
+        caplog.clear()
+        with caplog.at_level("WARNING"):
+            got = read_yaw_csv(p).yaw_rad
+        np.testing.assert_allclose(got, truth, atol=1e-9)  # not 1/57 of the attitude
+        assert ("read as radians" in caplog.text) == ("rad" not in head), head
+    # radians in [0, 2π) on a drive that turns less than a wrap: still radians
+    write("gps_week,tow_s,yaw\n", np.radians(np.linspace(10.0, 120.0, tow.size)))
+    assert np.degrees(read_yaw_csv(p).yaw_rad).max() == pytest.approx(120.0)
+    # a straight drive within ±π: degrees or radians cannot be told apart
+    write("gps_week,tow_s,yaw\n", np.full(tow.size, 1.2))
+    with pytest.raises(InputError, match="yaw_deg or yaw_rad"):
+        read_yaw_csv(p)
+    write("gps_week,tow_s,yaw_deg\n", np.full(tow.size, 1.2))  # the header says: degrees
+    assert np.degrees(read_yaw_csv(p).yaw_rad[0]) == pytest.approx(1.2)
+    write("gps_week,tow_s,yaw_deg\n", np.radians(yaw_deg))  # a header the values contradict
+    with pytest.raises(InputError, match="wrap at ±π like radians"):
+        read_yaw_csv(p)
+
+
 def test_span_truth_with_dms(tmp_path: Path) -> None:
     assert abs(dms_to_deg("22 18 4.15937") - (22 + 18 / 60 + 4.15937 / 3600)) < 1e-12
     assert abs(dms_to_deg("-114 10 44.4") + (114 + 10 / 60 + 44.4 / 3600)) < 1e-12

@@ -195,6 +195,66 @@ def test_simulate_never_overwrites_a_users_files(tmp_path: Path) -> None:
     assert (tmp_path / "rover.obs").read_text() == "my own recording\n"
 
 
+def _contents(d: Path) -> dict[str, bytes]:
+    return {p.relative_to(d).as_posix(): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def test_a_simulated_drive_is_an_input_folder_never_written_over(tmp_path: Path) -> None:
+    d = tmp_path / "drive"
+    r = runner.invoke(app, ["simulate", "--scenario", "static_busstop", "--duration", "2",
+                            "--out", str(d)])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    before = _contents(d)
+    assert {"rover.obs", "rover.nav", "truth.csv", ".fgnss-drive"} <= set(before)
+    for out, force in ((d, []), (d, ["--force"]), (tmp_path, ["--force"])):
+        code, msg = solve(out, *force, obs=d / "rover.obs", nav=d / "rover.nav")
+        assert code == 2, msg
+        assert "input" in msg and str(out.name) in msg, msg
+    # a solve's folder is not a drive's either way round
+    code, msg = solve(tmp_path / "run", obs=d / "rover.obs", nav=d / "rover.nav")
+    assert code == 0, msg
+    r = runner.invoke(app, ["simulate", "--scenario", "static_busstop", "--duration", "2",
+                            "--out", str(tmp_path / "run"), "--force"])  # fmt: skip
+    assert r.exit_code == 2 and "a fgnss run's outputs" in r.output, r.output
+    assert _contents(d) == before  # not a byte of the drive changed
+    # beside the inputs is fine: a new folder below the drive's
+    code, msg = solve(d / "results", obs=d / "rover.obs", nav=d / "rover.nav")
+    assert code == 0, msg
+    assert {k: v for k, v in _contents(d).items() if not k.startswith("results/")} == before
+
+
+def test_no_output_folder_holds_or_is_an_input(tmp_path: Path) -> None:
+    from fgnss.errors import OutputError
+    from fgnss.io.results import check_apart
+
+    (tmp_path / "in" / "scans").mkdir(parents=True)
+    obs = tmp_path / "in" / "a.obs"
+    obs.write_text("x")
+    for out, why in (
+        (tmp_path / "in", "holds an input"),
+        (tmp_path, "holds an input"),
+        (tmp_path / "in" / "scans", "is an input"),
+        (tmp_path / "in" / "scans" / "out", "inside the input folder"),
+    ):
+        with pytest.raises(OutputError, match=why):
+            check_apart(out, [obs, tmp_path / "in" / "scans"])
+    check_apart(tmp_path / "in" / "out", [obs, tmp_path / "in" / "scans"])  # beside: fine
+    # a user's file among the inputs is refused even with --force
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "config.yaml").write_text("solver: {}\n")
+    code, msg = solve(mine, "--force", "--config", str(mine / "config.yaml"))
+    assert code == 2 and "holds an input" in msg, msg
+    assert (mine / "config.yaml").read_text() == "solver: {}\n"
+
+
+def test_a_run_may_read_its_own_previous_outputs(tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    assert solve(out)[0] == 0
+    code, msg = solve(out, "--config", str(out / "config.yaml"))  # the re-run users do
+    assert code == 0, msg
+
+
 # ------------------------------------------------------------------------- failed writes
 def test_unwritable_or_overlong_out_is_one_line(tmp_path: Path) -> None:
     f = tmp_path / "file"

@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -234,35 +234,60 @@ def write_pos(
 
 
 RUN_MARKER = ".fgnss-run"  # "fgnss <version> <state> <time>", then one line per file written
+DRIVE_MARKER = ".fgnss-drive"  # the same, in a folder of inputs `fgnss simulate` wrote
 RUN_LOCK = ".fgnss-lock"  # the pid of the run writing into the folder
 RUN_INCOMPLETE = "RUN_INCOMPLETE.txt"  # present until the run has finished
 _ACTIVE: list[RunFolder] = []  # the run folders being written, innermost last
+FolderKind = Literal["run", "drive"]
+_KINDS: dict[FolderKind, str] = {"run": RUN_MARKER, "drive": DRIVE_MARKER}
 
 
 class RunFolder:
     """An output folder holding exactly one run.
 
-    `start()` refuses a folder of someone else's files (unless `force`) and a folder another
-    live run holds (lock), removes every file the previous run into it wrote (its manifest,
-    kept line by line, so also after a kill -9), and marks the run incomplete; every file
-    written through `atomic_write`/`save_figure` below it is noted in the manifest;
-    `finish()` marks it complete (or failed) and releases the lock.
+    `start()` refuses a folder of someone else's files (unless `force`), a folder another
+    live run holds (lock), a folder of the other kind (a solve's outputs never go among a
+    simulated drive's files, nor a drive among a solve's), and a folder that is, holds or lies
+    in a folder given as one of the run's `inputs`; it removes every file the previous run into
+    it wrote (its manifest, kept line by line, so also after a kill -9), and marks the run
+    incomplete; every file written through `atomic_write`/`save_figure` below it is noted in
+    the manifest; `finish()` marks it complete (or failed) and releases the lock. `kind` is
+    "run" (fgnss outputs) or "drive" (`fgnss simulate`'s files: inputs of later runs).
     """
 
-    def __init__(self, out: Path, force: bool = False) -> None:
+    def __init__(
+        self, out: Path, force: bool = False, inputs: Sequence[Path] = (), kind: FolderKind = "run"
+    ) -> None:
         self.out = out
         self.force = force
+        self.inputs = list(inputs)
+        self.marker = _KINDS[kind]
+        self.kind = kind
         self.started = False
 
     def check(self) -> None:
         """Whether the folder may be used (no side effect)."""
         out = self.out
         try:
+            # a solve reads every input before it starts: a previous run's output (its
+            # config.yaml) may be one; a drive's --nav is read after the folder is emptied
+            mine = self._previous() if self.kind == "run" else set()
+            check_apart(out, [p for p in self.inputs if p.resolve() not in mine])
             if out.exists() and not out.is_dir():
                 raise OutputError(out, "output path exists and is not a folder")
             if out.is_dir():
                 self._check_lock()
-                own = (out / RUN_MARKER).exists()
+                if self.kind == "run" and ((out / DRIVE_MARKER).exists() or (
+                    (out / "scene.json").exists())):  # fmt: skip  # (drives before the marker)
+                    raise OutputError(
+                        out, "output folder holds a drive fgnss simulate wrote (the inputs of "
+                        "runs); choose another --out (--force does not write among inputs)",
+                    )  # fmt: skip
+                if self.kind == "drive" and (out / RUN_MARKER).exists():
+                    raise OutputError(
+                        out, "output folder holds a fgnss run's outputs; choose another --out",
+                    )  # fmt: skip
+                own = (out / self.marker).exists()
                 if not self.force and not own and any(out.iterdir()):
                     raise OutputError(
                         out,
@@ -271,6 +296,14 @@ class RunFolder:
                     )
         except OSError as err:
             raise OutputError(out, f"cannot use as output folder: {err.strerror or err}") from err
+
+    def _previous(self) -> set[Path]:
+        """The files the previous run of this kind into the folder wrote (its manifest)."""
+        marker = self.out / self.marker
+        if not marker.is_file():
+            return set()
+        names = marker.read_text(errors="replace").splitlines()[1:]
+        return {(self.out / n).resolve() for n in names if n}
 
     def _check_lock(self) -> None:
         lock = self.out / RUN_LOCK
@@ -293,7 +326,7 @@ class RunFolder:
             (out / RUN_INCOMPLETE).write_text(
                 "This fgnss run has not finished (or was cut short): the files here are partial.\n"
             )
-            (out / RUN_MARKER).write_text(f"fgnss {__version__} running {_now()}\n")
+            (out / self.marker).write_text(f"fgnss {__version__} running {_now()}\n")
         except OSError as err:
             why = err.strerror or str(err)
             raise OutputError(out, f"cannot create the output folder: {why}") from err
@@ -302,17 +335,13 @@ class RunFolder:
         return self
 
     def _remove_previous(self) -> None:
-        marker = self.out / RUN_MARKER
-        if not marker.exists():
-            return
-        names = marker.read_text(errors="replace").splitlines()[1:]
         root = self.out.resolve()
-        for name in names:
-            p = (self.out / name).resolve()
+        previous = self._previous()
+        for p in previous:
             if root in p.parents and p.is_file():  # never outside the folder
                 p.unlink()
-        for d in sorted({(self.out / n).parent for n in names}, key=lambda x: -len(x.parts)):
-            if d != self.out and d.is_dir() and not any(d.iterdir()):
+        for d in sorted({p.parent for p in previous}, key=lambda x: -len(x.parts)):
+            if d != root and root in d.parents and d.is_dir() and not any(d.iterdir()):
                 d.rmdir()
 
     def note(self, path: Path) -> None:
@@ -320,7 +349,7 @@ class RunFolder:
             rel = path.resolve().relative_to(self.out.resolve())
         except ValueError:
             return
-        with (self.out / RUN_MARKER).open("a") as f:
+        with (self.out / self.marker).open("a") as f:
             f.write(f"{rel.as_posix()}\n")
             f.flush()
 
@@ -342,7 +371,7 @@ class RunFolder:
         if self in _ACTIVE:
             _ACTIVE.remove(self)
         try:
-            marker = self.out / RUN_MARKER
+            marker = self.out / self.marker
             lines = marker.read_text().splitlines() if marker.exists() else [""]
             state = "complete" if ok else f"failed: {why}"[:200]
             lines[0] = f"fgnss {__version__} {state} {_now()}"
@@ -378,9 +407,30 @@ def _now() -> str:
     return dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
-def prepare_out_dir(out: Path, force: bool = False) -> RunFolder:
+def prepare_out_dir(
+    out: Path, force: bool = False, inputs: Sequence[Path] = (), kind: FolderKind = "run"
+) -> RunFolder:
     """Start a run in `out` (see RunFolder); call `.finish()` when the run ends."""
-    return RunFolder(out, force).start()
+    return RunFolder(out, force, inputs, kind).start()
+
+
+def check_apart(out: Path, inputs: Sequence[Path]) -> None:
+    """Raise OutputError if the output folder `out` is one of `inputs`, holds one (at any
+    depth: a run there could write over it or remove it), or lies inside an input folder
+    (a PCD folder is read by listing). A subfolder of an input file's folder is fine."""
+    o = out.resolve()
+    for p in inputs:
+        r = p.resolve()
+        if r == o:
+            raise OutputError(out, f"output folder is an input of this run ({p})")
+        if o in r.parents:
+            raise OutputError(
+                out,
+                f"output folder holds an input of this run ({p}); fgnss never writes among "
+                "its inputs: choose another --out (a new folder, or one beside the inputs)",
+            )
+        if r.is_dir() and r in o.parents:
+            raise OutputError(out, f"output folder lies inside the input folder {p}")
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, is_dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any, Protocol
@@ -268,6 +268,15 @@ class Drive:
         """The GNSS input files (run.json's `inputs`)."""
         return [self.obs, *self.navs]
 
+    @property
+    def inputs(self) -> list[Path]:
+        """Every file and folder the run reads (none may be written: RunFolder's check)."""
+        found = [*self.paths, *source_paths(self.lidar)]
+        found += [p for p in (self.obstacles, self.rtklib_pos) if p is not None]
+        if self.truth is not None and Path(self.truth.source).exists():
+            found.append(Path(self.truth.source))
+        return found
+
     def validate(self) -> None:
         """Raise InputError now (before any output is written) if an input is unusable."""
         for p in (self.obstacles, self.rtklib_pos):
@@ -275,6 +284,19 @@ class Drive:
                 raise InputError(p, "not found")
         if self.lidar is not None:
             self.lidar.validate()
+
+
+def source_paths(source: object) -> list[Path]:
+    """The Path fields (and lists of paths) of a dataclass such as a DriveSource."""
+    if source is None or not is_dataclass(source):
+        return []
+    found: list[Path] = []
+    for f in fields(source):
+        v = getattr(source, f.name)
+        for p in v if isinstance(v, list | tuple) else [v]:
+            if isinstance(p, Path):
+                found.append(p)
+    return found
 
 
 def open_files(
