@@ -34,3 +34,8 @@ def __getattr__(name: str) -> Any:
     if name in _LAZY:
         return getattr(import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'fgnss' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    """The module's own names and the lazy public ones (tab completion in IPython/Jupyter)."""
+    return sorted({*globals(), *_LAZY})

@@ -161,8 +161,7 @@ def run_solve(
     inputs: Sequence[Path] = (),
 ) -> SolveResult:
     """Read the drive, solve every method, write all outputs to `out_dir` (each method's files
-    as soon as it is done); the figures in a process of their own (fgnss.io.figures).
-    `inputs`: files read besides the drive's (a config file), never to be written over."""
+    when done, never over `inputs`: a config); figures in a process of their own."""
     lidar = drive.lidar is not None
     check_methods(methods, cfg, lidar or drive.obstacles is not None, lidar)
     drive.validate()

@@ -115,3 +115,15 @@ def test_every_public_name_resolves() -> None:
 
     for name in fgnss.__all__:
         assert getattr(fgnss, name) is not None, name
+
+
+def test_tab_completion_lists_the_public_names() -> None:
+    """`dir(fgnss)` (what IPython/Jupyter complete from) holds every lazy public name."""
+    import rlcompleter
+
+    import fgnss
+
+    assert set(fgnss.__all__) <= set(dir(fgnss))
+    done = rlcompleter.Completer({"fgnss": fgnss})
+    assert done.complete("fgnss.Pos", 0) == "fgnss.Positioner("
+    assert done.complete("fgnss.sol", 0) == "fgnss.solve("

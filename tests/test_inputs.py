@@ -196,7 +196,8 @@ def test_simulate_never_overwrites_a_users_files(tmp_path: Path) -> None:
 
 
 def _contents(d: Path) -> dict[str, bytes]:
-    return {p.relative_to(d).as_posix(): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+    files = (p for p in sorted(d.rglob("*")) if p.is_file())
+    return {p.relative_to(d).as_posix(): p.read_bytes() for p in files}
 
 
 def test_a_simulated_drive_is_an_input_folder_never_written_over(tmp_path: Path) -> None:
