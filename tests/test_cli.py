@@ -172,6 +172,24 @@ def test_truth_covering_no_epoch_fails_the_run_after_writing(tmp_path: Path) -> 
     assert len((out / "wls-ef.csv").read_text().splitlines()) == 121  # the results are kept
 
 
+def test_an_error_exit_ends_with_its_message(tmp_path: Path) -> None:
+    """Nothing after the error line: the figure worker's queues are released before the
+    entry point's os._exit (else multiprocessing's resource tracker warns of leaked
+    semaphores)."""
+    import subprocess
+    import sys
+
+    t = tmp_path / "truth.csv"
+    t.write_text("".join(f"1316,{100 + k},36.1,139.2,50.0\n" for k in range(10)))
+    args = ["solve", "--obs", str(G / "07590920.05o"), "--nav", str(G / "07590920.05n"),
+            "--truth", str(t), "--methods", "wls-ef", "--out", str(tmp_path / "o")]  # fmt: skip
+    r = subprocess.run([sys.executable, "-m", "fgnss.cli", *args], capture_output=True,
+                       text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 2
+    assert r.stderr.rstrip().splitlines()[-1].startswith("error: nothing was scored"), r.stderr
+    assert "resource_tracker" not in r.stderr and "leaked" not in r.stderr
+
+
 def test_an_unexpected_error_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import subprocess
     import sys

@@ -98,10 +98,13 @@ def background_figures(enabled: bool = True) -> Iterator[None]:
             _PENDING.clear()
             procs = list((getattr(pool, "_processes", None) or {}).values())
             # every figure is written, or (an error, an interrupt) none is wanted any more:
-            # the worker's own exit (~0.1 s, matplotlib's teardown) is not awaited
+            # the worker's own exit (~0.1 s, matplotlib's teardown) is not awaited; its
+            # end is (a terminated process is gone at once), so the pool's queues and their
+            # semaphores are released before the CLI's os._exit (else the resource tracker
+            # warns of "leaked semaphore objects" after the error message)
             for proc in procs:
                 proc.terminate()
-            pool.shutdown(wait=done, cancel_futures=True)
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def draw(plot: Callable[..., None], path: Path, *args: Any, **kwargs: Any) -> None:
