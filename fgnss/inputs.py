@@ -14,7 +14,7 @@ import numpy.typing as npt
 from fgnss.config import Config
 from fgnss.errors import FgnssError, InputError
 from fgnss.gnss.ephemeris_types import NavData
-from fgnss.gnss.files import DESCRIPTION, require_text, sniff
+from fgnss.gnss.files import DESCRIPTION, content_kind, require_text
 from fgnss.gnss.obsdata import ObsData
 from fgnss.gnss.observables import EpochBatch, prepare_epochs
 from fgnss.gnss.rinex import read_obs
@@ -43,13 +43,13 @@ def read_drive(
 def read_inputs(obs_path: Path, nav_paths: list[Path]) -> tuple[ObsData, NavData, UbxLog | None]:
     """Observations from RINEX or a u-blox log (by content), ephemerides from the nav files
     and/or the log's RXM-SFRBX."""
-    kind = sniff(obs_path)
+    kind = content_kind(obs_path)  # a gzip'd u-blox log is a u-blox log
     if kind in ("missing", "folder", "empty", "zeros", "nmea", "rinex_nav", "binary"):
         what = "observation file not found" if kind == "missing" else DESCRIPTION[kind]
         hint = "" if kind == "missing" else "; --obs takes RINEX observations or a u-blox log"
         raise InputError(obs_path, what + hint)
     for p in nav_paths:
-        k = sniff(p)
+        k = content_kind(p)
         if k in ("missing", "folder", "empty", "zeros", "nmea", "rinex_obs", "ubx", "binary"):
             what = "navigation file not found" if k == "missing" else DESCRIPTION[k]
             raise InputError(p, what + ("" if k == "missing" else "; --nav takes RINEX nav files"))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -343,3 +345,66 @@ def test_reading_in_blocks_equals_reading_whole(dataset, monkeypatch, name: str)
         assert small.obs is not None
         assert np.array_equal(np.nan_to_num(small.obs.values), np.nan_to_num(whole.obs.values))
     assert len(small.nav.kepler) == len(whole.nav.kepler)
+
+
+def _packed(kind: str, data: bytes, tmp_path: Path) -> Path:
+    import bz2
+    import gzip
+    import zipfile
+
+    import ncompress
+
+    p = tmp_path / f"log.{kind}"
+    if kind == "zip":
+        with zipfile.ZipFile(p, "w", zipfile.ZIP_DEFLATED) as zf:
+            zf.writestr("log.ubx", data)
+    else:
+        pack = {"gz": gzip.compress, "bz2": bz2.compress, "Z": ncompress.compress}[kind]
+        p.write_bytes(pack(data))
+    return p
+
+
+@pytest.mark.parametrize("kind", ["gz", "bz2", "zip", "Z"])
+def test_a_compressed_log_reads_as_the_log(dataset, tmp_path: Path, kind: str) -> None:  # type: ignore[no-untyped-def]
+    """A gzip'd (bzip2, zip, .Z) u-blox log is a u-blox log: its RAWX and SFRBX whole, and
+    `--obs` takes it without a --nav (its own ephemerides)."""
+    from fgnss.inputs import read_inputs
+
+    plain = dataset("ubx") / "f9p_rawx_sfrbx.ubx"
+    p = _packed(kind, plain.read_bytes(), tmp_path)
+    whole, packed = read_ubx(plain), read_ubx(p)
+    assert packed.stats.by_type == whole.stats.by_type and not packed.stats.cut_short
+    assert whole.obs is not None and packed.obs is not None
+    assert np.array_equal(np.nan_to_num(packed.obs.values), np.nan_to_num(whole.obs.values))
+    obs, nav, log = read_inputs(p, [])
+    assert log is not None and obs.n_epochs == whole.obs.n_epochs
+    assert len(nav.kepler) == len(whole.nav.kepler) > 0
+
+
+def test_a_compressed_log_cut_short_keeps_what_it_holds(dataset, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    plain = dataset("ubx") / "f9p_rawx_sfrbx.ubx"
+    whole = read_ubx(plain)
+    p = _packed("gz", plain.read_bytes(), tmp_path)
+    p.write_bytes(p.read_bytes()[: p.stat().st_size * 2 // 3])  # a copy interrupted
+    cut = read_ubx(p)
+    assert cut.obs is not None and whole.obs is not None
+    assert 0.4 * whole.obs.n_epochs < cut.obs.n_epochs < whole.obs.n_epochs
+    assert any("the log ends early" in w for w in cut.obs.warnings), cut.obs.warnings
+
+
+def test_the_gzipd_galway_rover_solves_from_its_own_sfrbx(dataset, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """`../shared/data/rtk_m8p_galway/rover-….ubx.gz` as given: the same fixes as the log
+    uncompressed (2034 of 2072 epochs by wls-ef when measured)."""
+    import gzip
+
+    import fgnss
+
+    gz = dataset("rtk_m8p_galway") / "rover-20181009-1221.ubx.gz"
+    plain = tmp_path / "rover.ubx"
+    plain.write_bytes(gzip.decompress(gz.read_bytes()))
+    a = fgnss.solve(gz, methods=["wls-ef"])["wls-ef"]
+    b = fgnss.solve(plain, methods=["wls-ef"])["wls-ef"]
+    ok = np.all(np.isfinite(a.x_ecef_m), axis=1)  # solved (chi2_fail included)
+    assert ok.sum() >= 2000 and len(ok) == 2072
+    np.testing.assert_array_equal(a.status, b.status)
+    np.testing.assert_allclose(a.x_ecef_m[ok], b.x_ecef_m[ok], atol=1e-6)

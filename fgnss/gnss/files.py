@@ -4,7 +4,12 @@ the last two through the `hatanaka` package."""
 
 from __future__ import annotations
 
+import bz2
+import io
+import zipfile
+import zlib
 from pathlib import Path
+from typing import Any
 
 from fgnss.errors import InputError, RinexError
 
@@ -72,6 +77,103 @@ def sniff_bytes(head: bytes) -> str:
         return "nmea"
     bad = sum(1 for b in head if b < 9 or 13 < b < 32)
     return "binary" if bad > len(head) // 100 else "text"
+
+
+def open_decompressed(path: Path) -> io.BufferedIOBase:
+    """The file's bytes with its compression (gzip, bzip2, zip of one file, .Z) undone, as a
+    binary stream: gzip and bzip2 are streamed, .Z and zip members are read whole. A file
+    that is none of these is opened as it is."""
+    kind = sniff(path)
+    try:
+        if kind in ("gzip", "bzip2"):
+            return io.BufferedReader(Inflated(path, kind), 1 << 16)
+        if kind == "compress":
+            import ncompress  # hatanaka's own dependency
+
+            return io.BytesIO(ncompress.decompress(path.read_bytes()))
+        if kind == "zip":
+            with zipfile.ZipFile(path) as zf:
+                names = [n for n in zf.namelist() if not n.endswith("/")]
+                if len(names) != 1:
+                    raise InputError(path, f"a zip archive of {len(names)} files; give one file")
+                return io.BytesIO(zf.read(names[0]))
+        return path.open("rb")
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
+        raise InputError(path, f"{DESCRIPTION[kind]}, but it does not decompress: {err}") from err
+
+
+class Inflated(io.RawIOBase):
+    """A gzip (one member or several) or bzip2 file's content as a raw stream. A file cut
+    short (a copy interrupted) or damaged ends where its good data does: every byte before
+    the damage is delivered, and `cut_short` says why it ended early."""
+
+    def __init__(self, path: Path, kind: str) -> None:
+        self._f = path.open("rb")
+        self._gzip = kind == "gzip"
+        self._d = self._decoder()
+        self._out = memoryview(b"")
+        self._in = 0  # compressed bytes read
+        self.cut_short = ""
+
+    def _decoder(self) -> Any:
+        return zlib.decompressobj(wbits=31) if self._gzip else bz2.BZ2Decompressor()
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b: Any) -> int:
+        while not self._out:
+            if self.cut_short:
+                return 0
+            raw = self._f.read(1 << 16)
+            if not raw:
+                if not self._d.eof:
+                    self.cut_short = f"the compressed data stops after {self._in} bytes"
+                return 0
+            self._in += len(raw)
+            self._out = memoryview(self._inflate(raw))
+        n = min(len(b), len(self._out))
+        b[:n] = self._out[:n]
+        self._out = self._out[n:]
+        return n
+
+    def _inflate(self, raw: bytes) -> bytes:
+        out: list[bytes] = []
+        while raw:
+            if self._d.eof:  # the next member of a multi-member gzip (or trailing bytes)
+                if not raw.strip(b"\x00"):
+                    return b"".join(out)  # zero padding after the last member
+                self._d = self._decoder()
+            try:
+                out.append(self._d.decompress(raw))
+            except (zlib.error, OSError, EOFError) as err:
+                self.cut_short = f"damaged compressed data near byte {self._in}: {err}"
+                break
+            raw = self._d.unused_data if self._d.eof else b""
+        return b"".join(out)
+
+    def close(self) -> None:
+        self._f.close()
+        super().close()
+
+
+def cut_short(f: io.BufferedIOBase) -> str:
+    """Why a stream of `open_decompressed` ended before its file's data did ("" if not)."""
+    return str(getattr(getattr(f, "raw", None), "cut_short", ""))
+
+
+def content_kind(path: Path) -> str:
+    """`sniff` of what a compressed file holds (a gzip'd UBX log: `ubx`; a gzip'd CRX:
+    `hatanaka`); the kind of any other file, or of one whose head does not decompress."""
+    kind = sniff(path)
+    if kind not in COMPRESSED.values():
+        return kind
+    try:
+        with open_decompressed(path) as f:
+            head = f.read(HEAD_BYTES)
+    except (InputError, OSError, EOFError, ValueError):
+        return kind  # read again by the reader, which names the damage
+    return sniff_bytes(head) if head else kind
 
 
 def describe(path: Path) -> str:

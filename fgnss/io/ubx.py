@@ -22,6 +22,7 @@ import numpy.typing as npt
 from fgnss.errors import InputError
 from fgnss.gnss.ephemeris import check_ephemerides
 from fgnss.gnss.ephemeris_types import KEPLER_FIELDS, GlonassEphemerides, KeplerEphemerides, NavData
+from fgnss.gnss.files import cut_short, open_decompressed
 from fgnss.gnss.navmsg import NavDecoder, crc24q
 from fgnss.gnss.obsdata import ObsData, ObsHeader
 from fgnss.gnss.time import NS_PER_S, SECONDS_PER_WEEK
@@ -91,6 +92,7 @@ class UbxStats:
     rtcm3: int = 0
     other_bytes: int = 0
     parse_errors: int = 0
+    cut_short: str = ""  # why the (compressed) file's bytes ended early, if they did
 
     def as_dict(self) -> dict[str, Any]:
         d = dict(self.__dict__)
@@ -185,7 +187,7 @@ def file_frames(path: Path, stats: UbxStats) -> Iterator[tuple[int, int, bytes, 
     time: memory does not grow with the file (a frame that crosses a block's end is read
     with the next block)."""
     try:
-        f = path.open("rb")
+        f = open_decompressed(path)  # a gzip'd log as it is
     except OSError as err:
         raise InputError(path, f"cannot read: {err.strerror}") from err
     with f:
@@ -195,6 +197,8 @@ def file_frames(path: Path, stats: UbxStats) -> Iterator[tuple[int, int, bytes, 
                 chunk = f.read(BLOCK_BYTES)
             except OSError as err:
                 raise InputError(path, f"cannot read: {err.strerror}") from err
+            if not chunk:  # a compressed log cut short: every frame before the damage is read
+                stats.cut_short = cut_short(f)
             data = buf + chunk
             last = not chunk
             stop = None if last else max(len(data) - (MAX_PAYLOAD + 8), 0)
@@ -236,9 +240,13 @@ def _parse_with_pyubx2(frame: bytes, stats: UbxStats) -> Any:
 
 
 def is_ubx(path: Path) -> bool:
-    """True when the file contains UBX frames (decided by content, not by name)."""
-    with path.open("rb") as f:
-        head = f.read(65536)
+    """True when the file (or what its compression holds) contains UBX frames (decided by
+    content, not by name)."""
+    try:
+        with open_decompressed(path) as f:
+            head = f.read(65536)
+    except (InputError, OSError, EOFError, ValueError):
+        return False
     return (
         SYNC in head
         and not head.lstrip().startswith(b"     ")
@@ -343,6 +351,9 @@ def read_ubx(path: str | Path) -> UbxLog:
         stats.by_type["NAV-SAT-svs"] = len(sat_rows)
     if dec.rejected:
         nav.warnings.append(f"{p}: SFRBX words rejected: {dict(dec.rejected)}")
+    if stats.cut_short:
+        said = f"{p}: the log ends early ({stats.cut_short}); read up to there"
+        (nav.warnings if obs is None else obs.warnings).append(said)
     return UbxLog(p, obs, nav, stats, nav_sat, pvt, receiver, resets)
 
 

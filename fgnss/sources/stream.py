@@ -12,6 +12,7 @@ from pathlib import Path
 
 from fgnss.errors import FgnssError, InputError
 from fgnss.gnss.ephemeris_types import NavData
+from fgnss.gnss.files import open_decompressed
 from fgnss.gnss.obsdata import ObsData, order_epochs
 from fgnss.gnss.rinex import read_obs
 from fgnss.gnss.rinex_nav import read_navs
@@ -111,7 +112,8 @@ def iter_epochs(
     if is_ubx(path):
         stream = UbxStream(str(path))
         merge = _NavMerge(files)
-        data = path.read_bytes()
+        with open_decompressed(path) as f:
+            data = f.read()
         for i in range(0, len(data), CHUNK):
             for obs, nav in stream.feed(data[i : i + CHUNK]):
                 _pace(int(obs.epoch_time_ns[0]), state, pace)
