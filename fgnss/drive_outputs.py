@@ -217,6 +217,7 @@ def plot_gated_skyplots(
             gated.gate.gated[e][m],
             ob.boxes,
             ob.skyline,
+            [str(r) for r in gated.gate.reason[e][m]],
         )
 
 

@@ -65,6 +65,78 @@ def test_ray_criterion_blocked_above_and_margin() -> None:
     assert ray_criterion(*past_end, [bus])[0][0] in ("los", "nlos_bus")
 
 
+def _inside_a_drawn_region(fig, xy_px: np.ndarray) -> bool:  # type: ignore[no-untyped-def]
+    from matplotlib.path import Path as MplPath
+
+    for art in fig.axes[0].get_children():
+        if art.get_gid() != "blocked":
+            continue
+        for p in art.get_paths():
+            verts = art.get_transform().transform(p.vertices)
+            if MplPath(verts).contains_point(xy_px):
+                return True
+    return False
+
+
+def test_the_skyplot_draws_the_sky_the_ray_test_hid() -> None:
+    """Every satellite the ray test gates lies inside a drawn region (the box's top and its
+    sides down to the horizon, not only its top outline: the demo's G04, C04, C15, C17 sat
+    outside); one it gates for another reason has that reason beside its name."""
+    from fgnss.gating.plots import skyplot_figure
+
+    bus = _bus_east(3.0)
+    far = BoxENU(np.array([-10.3, 0.0, 0.35]), np.pi / 2, 12.0, 2.55, -1.9, 2.6,
+                 np.array([[-9.0, -6.0, 2.6], [-9.0, 6.0, 2.6]]))  # fmt: skip  # 9 m west
+    az, el = (a.ravel() for a in np.meshgrid(np.arange(5.0, 360.0, 13.0), np.arange(3.0, 70, 7.0)))
+    lab, why = ray_criterion(az, el, [bus, far])
+    gated = lab == "nlos_bus"
+    assert 10 < gated.sum() < az.size / 2
+    names = [f"G{k:02d}" for k in range(az.size)]
+    reasons = [f"{w}:dropped" if g else "" for w, g in zip(why, gated, strict=True)]
+    odd = np.flatnonzero(~gated & (el > 60))[:2]  # gated by the map, say: not in any box
+    gated[odd] = True
+    for k in odd:
+        reasons[k] = "map_skyline:dropped"
+    fig = skyplot_figure("t", names, az, el, gated, [bus, far], None, reasons)
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    labels = {t.get_gid()[6:]: t.get_text() for t in ax.texts}
+    for k in np.flatnonzero(gated):
+        xy = ax.transData.transform((np.radians(az[k]), el[k]))
+        inside = _inside_a_drawn_region(fig, xy)
+        assert inside or reasons[k] in labels[names[k]], (names[k], az[k], el[k])
+        assert inside == (k not in odd), (names[k], az[k], el[k])
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+
+
+def test_skyplot_labels_never_cover_each_other() -> None:
+    """Close satellites (C07 beside C31, C21 on C24 in the demo) get labels that neither
+    overlap nor cover another satellite's marker."""
+    from fgnss.gating.plots import skyplot_figure
+
+    az = np.array([44.1, 44.4, 176.3, 176.7, 176.5, 90.0, 90.6, 91.2, 89.4, 200.0])
+    el = np.array([25.4, 24.3, 47.3, 47.7, 47.5, 30.0, 30.3, 29.7, 30.1, 60.0])
+    names = [f"C{k:02d}" for k in range(az.size)]
+    fig = skyplot_figure("t", names, az, el, np.zeros(az.size, bool), [], None)
+    r = fig.canvas.get_renderer()
+    ax = fig.axes[0]
+    boxes = [t.get_window_extent(r) for t in ax.texts]
+    assert len(boxes) == az.size
+    for i in range(len(boxes)):
+        for j in range(i + 1, len(boxes)):
+            assert not boxes[i].overlaps(boxes[j]), (ax.texts[i].get_text(), ax.texts[j].get_text())
+    marks = ax.transData.transform(np.column_stack([np.radians(az), el]))
+    for i, b in enumerate(boxes):
+        for j, (x, y) in enumerate(marks):
+            if i != j:
+                assert not (b.x0 - 3 < x < b.x1 + 3 and b.y0 - 3 < y < b.y1 + 3), (i, j)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+
+
 def test_panorama_wall_hides_the_sky_below_its_top() -> None:
     ys, zs = np.meshgrid(np.linspace(-10, 10, 200), np.linspace(-1.9, 3.0, 60))
     wall = np.column_stack([np.full(ys.size, 5.0), ys.ravel(), zs.ravel()])  # 5 m east
