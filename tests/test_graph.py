@@ -455,14 +455,15 @@ def test_marginal_covariances_equal_the_dense_inverse(dataset) -> None:  # type:
         o = offs[keys.index(key_pose(k))] + 3  # the pose tangent's translation (no yaw: R = I)
         dense = r @ cov[o : o + 3, o : o + 3] @ r.T
         assert np.max(np.abs(dense - sol.cov_ecef_m2[k])) <= 1e-6 * np.max(np.abs(dense))
-    # the reported covariance: the marginal times the epoch's a-posteriori variance factor >= 1
+    # the reported covariance: the marginal times the drive's a-posteriori variance factor >= 1
     f = res.sol.cov_ecef_m2[:, 0, 0] / sol.cov_ecef_m2[:, 0, 0]
     assert np.all(f >= 1.0 - 1e-12)
     assert np.allclose(res.sol.cov_ecef_m2, sol.cov_ecef_m2 * f[:, None, None])
 
 
-def _coverage_3sigma(batch: EpochBatch, sol, truth) -> np.ndarray:  # type: ignore[no-untyped-def]
-    """Per ENU axis, the share of epochs with truth whose error lies within 3 sigma."""
+def _coverage_3sigma(batch: EpochBatch, sol, truth) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]
+    """Per ENU axis, the share of epochs with truth whose error lies within 3 sigma, and the
+    median 3 sigma over the median |error|."""
     from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation, geodetic_to_ecef
 
     ref = truth.resolve_week(batch.t_ns).at(batch.t_ns, 1.5)
@@ -470,23 +471,46 @@ def _coverage_3sigma(batch: EpochBatch, sol, truth) -> np.ndarray:  # type: igno
     ok = np.isfinite(ref[:, 0]) & np.isfinite(x[:, 0]) & np.isfinite(cov[:, 0, 0])
     llh = ecef_to_geodetic(x[ok])
     r = enu_rotation(llh[:, 0], llh[:, 1])
-    e = np.einsum("nij,nj->ni", r, x[ok] - geodetic_to_ecef(ref[ok]))
+    e = np.abs(np.einsum("nij,nj->ni", r, x[ok] - geodetic_to_ecef(ref[ok])))
     sd = np.sqrt(np.diagonal(np.einsum("nij,njk,nlk->nil", r, cov[ok], r), axis1=1, axis2=2))
     assert np.all(sd > 0)
-    return np.mean(np.abs(e) <= 3 * sd, axis=0)
+    return np.mean(e <= 3 * sd, axis=0), np.median(3 * sd, axis=0) / np.median(e, axis=0)
 
 
 @pytest.mark.slow
 def test_sigmas_mean_what_they_say_on_tst2019(dataset) -> None:  # type: ignore[no-untyped-def]
-    """The reported covariances, scaled by each epoch's a-posteriori variance factor, cover
-    the errors against the SPAN truth: WLS-EF like RTKLIB (93-97 %), the graphs' (batch and
-    causal iSAM2, which now reports its marginals) at least 70 % per axis."""
+    """The reported covariances cover the errors against the SPAN truth: WLS-EF (each
+    epoch's variance factor) like RTKLIB (93-97 %); the graphs' marginals, scaled by the
+    drive's residual level over two minutes (batch; causal for iSAM2), within 3σ on 95 % per
+    axis with 3σ at most 5× the median error (measured 98.8/100/100 %, 4.9/3.9/3.9×; by each
+    epoch's own factor it was 85/87/82 % at 5.4/4.5/4.4×)."""
     cfg, b, d = _tst(dataset, ["gnss.systems=[G,C]"])
     truth = read_truth(d / "groundTruth_TST.csv")
     res = solve_batch(b, cfg, ["wls-ef", "fgo", "isam2"])
-    cov = {m: _coverage_3sigma(b, r.sol, truth) for m, r in res.items()}
-    assert np.all(cov["wls-ef"] >= 0.93), cov
-    assert np.all(cov["fgo"] >= 0.70) and np.all(cov["isam2"] >= 0.70), cov
+    got = {m: _coverage_3sigma(b, r.sol, truth) for m, r in res.items()}
+    assert np.all(got["wls-ef"][0] >= 0.93), got
+    assert np.all(got["fgo"][0] >= 0.95) and np.all(got["isam2"][0] >= 0.95), got
+    assert np.all(got["fgo"][1] <= 5.0), got  # the σ follow the errors, not far above them
+
+
+def test_the_drive_variance_factor_is_the_residuals_level_around_an_epoch() -> None:
+    """Five minutes of quiet residuals (unit variance 0.5), three of NLOS (16): an epoch's
+    factor is the median of those within the window (batch) or of those before it (causal),
+    never below 1 nor below the drive's median; an epoch without redundancy (NaN) takes its
+    neighbours'."""
+    from fgnss.gnss.epoch_solvers import drive_variance_factor
+
+    t_ns = (np.arange(480) * 1e9).astype(np.int64)
+    f = np.r_[np.full(300, 0.5), np.full(180, 16.0)]
+    f[100] = f[400] = np.nan
+    k = drive_variance_factor(t_ns, f, 60.0)
+    assert k[0] == k[100] == k[290] == 1.0  # quiet around: the floor
+    assert k[330] == k[400] == k[479] == 16.0
+    c = drive_variance_factor(t_ns, f, 60.0, causal=True)
+    assert c[290] == 1.0 and c[310] == 1.0  # the coming NLOS is not seen before it comes
+    assert c[330] == 16.0 and c[479] == 16.0
+    f[:] = 30.0  # a drive noisy throughout: its median everywhere
+    assert np.all(drive_variance_factor(t_ns, f, 60.0) == 30.0)
 
 
 def test_one_stop_detector_causal_and_backfilled() -> None:

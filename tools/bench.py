@@ -1046,16 +1046,16 @@ def bench_mapgate(data: Path, repeat: int) -> dict[str, Any]:
     gate_ms, stage_ms, n_vox, n_sat = [], [], [], []
     for fr in iter_frames(batch.t_ns, drive.lidar.scans(), drive.lidar.attitude(), 0.05):
         t0 = time.perf_counter()
-        res = stage.step(fr, v[fr.epoch - 1] if fr.epoch else None)
+        step = stage.step(fr, v[fr.epoch - 1] if fr.epoch else None)
         stage_ms.append(1e3 * (time.perf_counter() - t0))
-        if res.map_view is None or not np.isfinite(fr.yaw_rad):
+        if step.map_view is None or not np.isfinite(fr.yaw_rad):
             continue
         r, t = stage.extr.lidar_to_antenna_enu(fr.roll_rad, fr.pitch_rad, fr.yaw_rad)
-        p_enu = to_enu(res.map_view.points_lidar, r, t)
+        p_enu = to_enu(step.map_view.points_lidar, r, t)
         m = batch.valid[fr.epoch] & np.isfinite(ref.el_deg[fr.epoch])
         az, el, cn0 = ref.az_deg[fr.epoch, m], ref.el_deg[fr.epoch, m], batch.cn0_dbhz[fr.epoch, m]
         t1 = time.perf_counter()
-        sky = skyline(p_enu, res.map_view.cut, g.map_cell_m, g.facade_extension_m,
+        sky = skyline(p_enu, step.map_view.cut, g.map_cell_m, g.facade_extension_m,
                       g.map_az_bin_deg, g.map_range_m)  # fmt: skip
         skyline_criterion(az, el, cn0, sky, g.yaw_sigma_deg, g.map_pos_sigma_m, g.map_margin_deg,
                           g.cn0_slope_db, g.cn0_drop_db)  # fmt: skip

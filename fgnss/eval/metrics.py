@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from fgnss.gnss.frames import ecef_to_enu, ecef_to_geodetic
+from fgnss.gnss.frames import ecef_to_enu, ecef_to_geodetic, enu_rotation
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -97,3 +97,26 @@ def compute_metrics(
         "horizontal_only": horizontal_only,
     }
     return out
+
+
+def sigma_calibration(
+    err_enu_m: FloatArray, cov_ecef_m2: FloatArray, truth_llh: FloatArray
+) -> dict[str, Any]:
+    """How well the reported σ describe the errors, per axis (E, N, U), over the epochs with
+    an error and a covariance: the share within 3σ (%; RTKLIB users expect 93-97) and the
+    median 3σ over the median |error| (a Gaussian with the right σ: 4.45; far above: σ too
+    pessimistic to be of use)."""
+    r = enu_rotation(truth_llh[:, 0], truth_llh[:, 1])
+    cov = np.einsum("eij,ejk,elk->eil", r, cov_ecef_m2, r)
+    s = np.sqrt(np.stack([cov[:, i, i] for i in range(3)], axis=1))
+    ok = np.all(np.isfinite(err_enu_m), axis=1) & np.all(np.isfinite(s) & (s > 0), axis=1)
+    e, s = np.abs(err_enu_m[ok]), s[ok]
+    if not ok.any():
+        return {"n": 0}
+    return {
+        "n": int(ok.sum()),
+        "within_3sigma_pct": [round(float(v), 1) for v in 100.0 * (e <= 3.0 * s).mean(axis=0)],
+        "median_3sigma_over_median_err": [
+            round(float(v), 2) for v in np.median(3.0 * s, axis=0) / np.median(e, axis=0)
+        ],
+    }

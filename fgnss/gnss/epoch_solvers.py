@@ -17,6 +17,7 @@ failing epochs.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 from dataclasses import dataclass
 from typing import Any
@@ -282,10 +283,14 @@ def finalize(
     gdop_gate: bool = True,
     validate: bool = True,
     keep_failed: bool | None = None,
+    factor_window_s: float | None = None,
+    causal: bool = False,
 ) -> EpochSolutions:
     """Residuals, DOPs, the GDOP gate, the chi-square test (`validate`) and covariances at
     the states `x` (E, 3 + K) in m; epochs whose `status` is not `ok` (or `bridged`, kept as
-    is, or `chi2_fail` when `keep_failed`, by default outside compat) get NaN states."""
+    is, or `chi2_fail` when `keep_failed`, by default outside compat) get NaN states. The
+    covariances are scaled by each epoch's a-posteriori variance factor, or with
+    `factor_window_s` by the drive's (`drive_variance_factor`: a graph's marginals)."""
     n_ep = batch.n_epochs
     n_clk = len(batch.clock_systems)
     status = status.copy()
@@ -332,10 +337,12 @@ def finalize(
     else:
         cov = cov_ecef_m2.copy()
     if gnss.compat != "rtklib":  # RTKLIB reports the a-priori covariance; we scale it
-        cov = (
-            cov
-            * variance_factor(ev.residual_m, ev.var_m2, used, batch.clock_col, n_clk)[:, None, None]
-        )
+        f_e = unit_variance(ev.residual_m, ev.var_m2, used, batch.clock_col, n_clk)
+        if factor_window_s is None:
+            k = np.maximum(np.nan_to_num(f_e, nan=1.0), 1.0)
+        else:
+            k = drive_variance_factor(batch.t_ns, f_e, factor_window_s, causal)
+        cov = cov * k[:, None, None]
     # a graph epoch the motion model bridges still holds its (too few) pseudoranges: they
     # are reported used, with their residuals
     keep = good | (status == "bridged")
@@ -361,6 +368,21 @@ def finalize(
     )
 
 
+def unit_variance(
+    residual_m: FloatArray,
+    var_m2: FloatArray,
+    used: BoolArray,
+    clock_col: npt.NDArray[np.intp],
+    n_clk: int,
+) -> FloatArray:
+    """Per epoch, the a-posteriori variance of unit weight sum(v^2/var) / (n - p); NaN where
+    nothing is redundant. Times the a-priori covariance it is what the residuals say the
+    errors are: urban pseudoranges are far noisier than their weights claim (on tst2019 it
+    takes the 3-sigma coverage of WLS-EF's errors from 47-60 % to 93-98 %)."""
+    stat, dof = fde.chi_square(np.nan_to_num(residual_m), var_m2, used, clock_col, n_clk)
+    return np.where(dof >= 1, stat / np.maximum(dof, 1), np.nan)
+
+
 def variance_factor(
     residual_m: FloatArray,
     var_m2: FloatArray,
@@ -368,13 +390,45 @@ def variance_factor(
     clock_col: npt.NDArray[np.intp],
     n_clk: int,
 ) -> FloatArray:
-    """Per epoch, the a-posteriori variance of unit weight sum(v^2/var) / (n - p), at least 1
-    (1 where nothing is redundant): the a-priori covariance times it is what the residuals
-    say the errors are. Urban pseudoranges are far noisier than their weights claim: on
-    tst2019 it takes the 3-sigma coverage of the errors from 47-60 % to 93-98 % (WLS-EF)."""
-    stat, dof = fde.chi_square(np.nan_to_num(residual_m), var_m2, used, clock_col, n_clk)
-    f = np.where(dof >= 1, stat / np.maximum(dof, 1), 1.0)
+    """`unit_variance`, at least 1 (1 where nothing is redundant)."""
+    f = unit_variance(residual_m, var_m2, used, clock_col, n_clk)
     return np.asarray(np.maximum(np.nan_to_num(f, nan=1.0), 1.0))
+
+
+SIGMA_WINDOW_S = 120.0  # a graph's σ: the residuals' level over this window (`finalize`)
+
+
+def drive_variance_factor(
+    t_ns: npt.NDArray[np.int64], unit_var: FloatArray, window_s: float, causal: bool = False
+) -> FloatArray:
+    """Per epoch the factor a graph's marginal covariance is scaled by: the larger of 1, the
+    median `unit_var` of the drive and that of the epochs within `window_s` (`causal`: of
+    the drive so far and of the last `window_s`, for the online modes). A graph pools many
+    epochs, and its errors are what persists over them (NLOS biases over a stop or a block),
+    which one epoch's residuals neither show nor average out: scaling the marginals by each
+    epoch's own factor, as epoch methods do, left tst2019's batch errors within 3σ on
+    85/87/82 % (E/N/U) with 3σ at 5.4× the median error; the level over two minutes gives
+    99/100/100 % at 4.9/3.9/3.9× (tools/sigma_coverage.py)."""
+    t = (t_ns - t_ns[0]) / 1e9 if t_ns.size else np.zeros(0)
+    f = np.asarray(unit_var, dtype=np.float64)
+    good = np.isfinite(f)
+    out = np.ones(f.size)
+    lo = np.searchsorted(t, t - window_s, side="left")
+    hi = np.arange(1, f.size + 1) if causal else np.searchsorted(t, t + window_s, side="right")
+    whole = float(np.median(f[good])) if good.any() else 1.0
+    seen: list[float] = []  # causal: the drive's finite factors so far, sorted
+    for e in range(f.size):
+        w = f[lo[e] : hi[e]]
+        w = w[np.isfinite(w)]
+        level = float(np.median(w)) if w.size else 1.0
+        if causal:
+            if good[e]:
+                bisect.insort(seen, float(f[e]))
+            so_far = seen[len(seen) // 2] if seen else 1.0
+            out[e] = max(1.0, so_far, level)
+        else:
+            out[e] = max(1.0, whole, level)
+    return out
 
 
 def _cost(ev: Evaluation) -> float:

@@ -10,7 +10,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import Config
-from fgnss.gnss.epoch_solvers import EpochSolutions, finalize
+from fgnss.gnss.epoch_solvers import SIGMA_WINDOW_S, EpochSolutions, finalize
 from fgnss.gnss.model import EpochSolverOptions
 from fgnss.gnss.observables import EpochBatch
 from fgnss.gnss.weighting import ObsWeights
@@ -90,7 +90,8 @@ def solve_graph(
         log.warning(
             "%s: %d receiver clock jump(s) detected; the clock link was cut there", name, n_jump
         )
-    return to_solutions(run, batch, cfg, opts, weights, ref.status), run
+    causal = mode in ("isam2", "fixed-lag")  # their fixes (and σ) from the past only
+    return to_solutions(run, batch, cfg, opts, weights, ref.status, causal), run
 
 
 def check_yaw_convention(run: GraphRun, yaw_rad: FloatArray) -> str:
@@ -106,10 +107,13 @@ def to_solutions(
     opts: EpochSolverOptions,
     weights: ObsWeights | None = None,
     ref_status: npt.NDArray[np.str_] | None = None,
+    causal: bool = False,
 ) -> EpochSolutions:
     """Residuals, DOPs and per-satellite outputs at the graph's states (no GDOP gate: the
-    motion model carries weak geometry). Epochs the graph had not reached (waiting for a
-    WLS fix) say why: the reference's status (`ref_status`), else the epoch's own."""
+    motion model carries weak geometry), the marginals scaled by the drive's variance factor
+    (`drive_variance_factor`; `causal` for the online modes). Epochs the graph had not
+    reached (waiting for a WLS fix) say why: the reference's status (`ref_status`), else
+    the epoch's own."""
     status = run.status.copy()
     waiting = status == Status.NO_FIX_YET
     if ref_status is not None:
@@ -134,6 +138,8 @@ def to_solutions(
         cov_ecef_m2=run.cov_ecef_m2,
         gdop_gate=False,
         validate=False,
+        factor_window_s=SIGMA_WINDOW_S,
+        causal=causal,
     )
     sol.status = np.where(flagged & (sol.status == "ok"), run.status, sol.status)
     return sol
