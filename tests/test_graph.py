@@ -498,7 +498,7 @@ def test_the_drive_variance_factor_is_the_residuals_level_around_an_epoch() -> N
     factor is the median of those within the window (batch) or of those before it (causal),
     never below 1 nor below the drive's median; an epoch without redundancy (NaN) takes its
     neighbours'."""
-    from fgnss.gnss.epoch_solvers import drive_variance_factor
+    from fgnss.gnss.sigma import drive_variance_factor
 
     t_ns = (np.arange(480) * 1e9).astype(np.int64)
     f = np.r_[np.full(300, 0.5), np.full(180, 16.0)]

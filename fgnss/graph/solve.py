@@ -10,9 +10,10 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import Config
-from fgnss.gnss.epoch_solvers import SIGMA_WINDOW_S, EpochSolutions, finalize
+from fgnss.gnss.epoch_solvers import EpochSolutions, finalize
 from fgnss.gnss.model import EpochSolverOptions
 from fgnss.gnss.observables import EpochBatch
+from fgnss.gnss.sigma import SIGMA_WINDOW_S
 from fgnss.gnss.weighting import ObsWeights
 from fgnss.graph.factors import RelativePose
 from fgnss.graph.guards import yaw_verdict
