@@ -379,6 +379,7 @@ def live(
     TCP or a file replayed at real-time pace (with --bag: LiDAR detection and the NLOS gate
     per epoch too, i.e. isam2-ne / fixed-lag-ne); one line per fix with its latency."""
     from fgnss.config import load_config
+    from fgnss.gating.detectors import detector_of
     from fgnss.live import LivePositioner, run_live
     from fgnss.sources.stream import iter_epochs
 
@@ -395,7 +396,7 @@ def live(
             check_bag_source(obs)
             drive = BagDrive(Path(obs), list(nav or []), bag, lidar_topic, imu_topic)
             drive.validate()
-            if cfg.gating.detector == "none":
+            if detector_of(cfg).label is None:
                 raise FgnssError("--bag: set a detector, e.g. --set gating.detector=bus-ray")
         summary = run_live(
             pos,

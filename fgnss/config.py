@@ -149,9 +149,6 @@ class LidarConfig(_Model):
     top_beam_deg: Deg90 = 10.67  # the scanner's highest beam above its horizon (HDL-32E: 10.67)
 
 
-MAP_DETECTORS = ("map", "bus+map")  # the detectors that build and test the static map
-
-
 class GatingConfig(_Model):
     # bus (the paper), bus-ray (exact ray test on the tracked vehicles), panorama (one scan,
     # Kumar's image), map (the accumulated static map), bus+map (bus-ray + map), none

@@ -12,7 +12,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from fgnss.config import MAP_DETECTORS, Config
+from fgnss.config import Config
+from fgnss.gating.detectors import detector_of
 from fgnss.gnss.observables import EpochBatch
 from fgnss.io.figures import draw
 from fgnss.io.results import atomic_write
@@ -65,7 +66,7 @@ def write_frames_and_detections(
     from fgnss.sources.obstacles import FrameObstacles
 
     v_enu_mps = None
-    if ref is not None and cfg.gating.detector in MAP_DETECTORS:
+    if ref is not None and detector_of(cfg).builds_map:
         from fgnss.sources.odometry import epoch_velocities_enu
 
         v_enu_mps = epoch_velocities_enu(batch, ref)

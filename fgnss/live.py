@@ -20,8 +20,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from fgnss.config import MAP_DETECTORS, Config
+from fgnss.config import Config
 from fgnss.errors import ConfigError, FgnssError
+from fgnss.gating.detectors import detector_of
 from fgnss.gating.gate import EpochObstacles, NlosMemory, gate_drive
 from fgnss.gnss.ephemeris_types import NavData
 from fgnss.gnss.epoch_solvers import ref_fixes, solve_epochs
@@ -122,7 +123,7 @@ class LivePositioner:
             return LiveFix(t_ns, nan3, nan3, "no_ephemeris", 0, 0.0)
         ref = solve_epochs(batch, self.cfg.gnss, self.cfg.solver, self.opts)
         v_prev, r_prev = self.last_v_enu_mps, self.last_r_nav_body
-        if self.cfg.gating.detector in MAP_DETECTORS or self.cfg.graph.lidar_odometry:
+        if detector_of(self.cfg).builds_map or self.cfg.graph.lidar_odometry:
             from fgnss.sources.odometry import epoch_velocities_enu
 
             v = epoch_velocities_enu(batch, ref)[0]

@@ -15,6 +15,7 @@ import numpy.typing as npt
 
 from fgnss.config import Config
 from fgnss.errors import ConfigError
+from fgnss.gating.detectors import check_detector
 from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions
 from fgnss.status import FIX_STATUSES, Status, is_fix
 
@@ -96,26 +97,9 @@ def check_methods(
             hint = f"did you mean '{close[0]}'? " if close else ""
             raise ConfigError(f"unknown method '{name}'; {hint}available: {', '.join(known)}")
     gated = [m for m in methods if METHODS[m].gated]
-    if gated and cfg.gating.detector == "none":
-        raise ConfigError(
-            f"method(s) {', '.join(gated)} gate NLOS satellites but gating.detector is none: "
-            "set --set gating.detector=bus-ray (or bus, panorama) or leave them out"
-        )
-    if gated and have_obstacles is False:
-        raise ConfigError(
-            f"method '{gated[0]}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) or "
-            "--obstacles"
-        )
-    if gated and have_lidar is False and cfg.gating.detector in ("map", "panorama"):
-        raise ConfigError(
-            f"gating.detector {cfg.gating.detector} needs LiDAR scans (--bag or --pcd-dir): "
-            "--obstacles gives boxes only; use gating.detector=bus-ray"
-        )
-    if gated and have_lidar is False and cfg.gating.detector == "bus+map":
-        logging.getLogger(__name__).warning(
-            "gating.detector bus+map: the map part needs LiDAR scans; --obstacles gives boxes "
-            "only, so the boxes alone gate (as bus-ray)"
-        )
+    warning = check_detector(cfg, gated, have_obstacles, have_lidar)
+    if warning:
+        logging.getLogger(__name__).warning(warning)
 
 
 def fixes(sol: EpochSolutions) -> npt.NDArray[np.bool_]:

@@ -127,3 +127,21 @@ def test_tab_completion_lists_the_public_names() -> None:
     done = rlcompleter.Completer({"fgnss": fgnss})
     assert done.complete("fgnss.Pos", 0) == "fgnss.Positioner("
     assert done.complete("fgnss.sol", 0) == "fgnss.solve("
+
+
+def test_the_detector_is_read_in_one_module() -> None:
+    """`gating.detector` is compared in fgnss/gating/detectors.py only: everything else reads
+    the detector's record (what it needs, how it labels), so adding one is one entry."""
+    home = PKG / "gating" / "detectors.py"
+    readers = []
+    for name, path in modules().items():
+        if path == home:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if (
+                isinstance(node, ast.Attribute)
+                and node.attr == "detector"
+                and not (isinstance(node.value, ast.Name) and node.value.id == "self")
+            ):
+                readers.append(f"{name}:{node.lineno}")
+    assert not readers, readers

@@ -427,3 +427,37 @@ def test_the_figure_worker_ends_when_its_caller_is_killed(tmp_path: Path) -> Non
     while not _gone(worker) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert _gone(worker), f"figure worker {worker} outlived its killed caller"
+
+
+def test_compare_runs_masks_the_clock_and_nothing_else(geonet_run: Path, tmp_path: Path) -> None:
+    """tools/compare_runs.py (the refactors' check): a run folder and its copy are the same
+    run even with other latencies, timestamps and report times; one changed fix is not."""
+    import shutil
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
+    from compare_runs import differences
+
+    b = tmp_path / "b"
+    shutil.copytree(geonet_run, b)
+    assert differences(geonet_run, b) == []
+    marker = b / ".fgnss-run"
+    marker.write_text(marker.read_text().replace("20", "19", 1))  # the stamp's year
+    md = b / "report.md"
+    text = md.read_text()
+    assert "| time (s) |" in text
+    lines = text.splitlines()
+    head = next(i for i, ln in enumerate(lines) if "| time (s) |" in ln)
+    row = head + 2  # the first method under the header and its |---| line
+    cells = lines[row].split("|")
+    cells[3] = " 99.99 "  # the method's run time
+    lines[row] = "|".join(cells)
+    md.write_text("\n".join(lines) + "\n")
+    assert differences(geonet_run, b) == [], "a run's clock is not its behaviour"
+    pos = next(b.glob("*.pos"))
+    body = pos.read_text().splitlines()
+    k = next(i for i, ln in enumerate(body) if not ln.startswith("%"))
+    body[k] = body[k].replace("2", "3", 3)
+    pos.write_text("\n".join(body) + "\n")
+    diff = differences(geonet_run, b)
+    assert len(diff) == 1 and diff[0].startswith(f"{pos.name}:{k + 1}:"), diff

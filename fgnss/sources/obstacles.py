@@ -8,8 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from fgnss.config import MAP_DETECTORS, Config
+from fgnss.config import Config
 from fgnss.gating.criteria import box_corners, box_points, obstacles_to_enu, panorama_image
+from fgnss.gating.detectors import detector_of
 from fgnss.gating.gate import EpochObstacles
 from fgnss.gating.skyline import Skyline, behind_vehicles, skyline
 from fgnss.gating.skyplot import Extrinsics, to_enu
@@ -44,7 +45,8 @@ class FrameObstacles:
         )
         self.tracker = Tracker(cfg.lidar.track_gate_m, cfg.lidar.track_max_missed)
         self.prev_yaw = np.nan
-        self.map = MapStage(cfg) if cfg.gating.detector in MAP_DETECTORS else None
+        self.detector = detector_of(cfg)
+        self.map = MapStage(cfg) if self.detector.builds_map else None
 
     def step(self, fr: Frame, v_enu_mps: Any = None) -> FrameResult:
         """One frame; `v_enu_mps`: the ENU velocity (m/s) of the previous epoch, which seeds
@@ -76,9 +78,8 @@ class FrameObstacles:
             return FrameResult(None, tracked, res, status, view, n_facade)
         r, t = self.extr.lidar_to_antenna_enu(fr.roll_rad, fr.pitch_rad, yaw)
         boxes = obstacles_to_enu(tracked, r, t)
-        g = self.cfg.gating
         pano, sky, map_ok = None, None, False
-        if g.detector == "panorama":
+        if self.detector.scan_panorama:
             pano = panorama_image(_scan_enu(fr.scan, r, t))
         elif view is not None:
             pano, sky, map_ok = self._map_scene(view, fr.scan, r, t, boxes)
