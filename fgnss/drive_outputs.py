@@ -5,7 +5,6 @@ and the gated skyplots; written as the drive is read."""
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -13,7 +12,6 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import Config
-from fgnss.gating.detectors import detector_of
 from fgnss.gnss.observables import EpochBatch
 from fgnss.io.figures import draw
 from fgnss.io.results import atomic_write
@@ -57,22 +55,15 @@ def write_frames_and_detections(
     paired scan, tracked); a top-down plot of the scan with the most vehicles. Written as it
     goes; returns the fraction of epochs with a scan and the per-epoch obstacles (ENU boxes at
     the antenna, the panorama image or the map's skyline per `gating.detector`).
-    The ungated reference `ref` gives the map detectors' registration seeds: each scan the
-    previous epoch's Doppler velocity, as live has it."""
+    The ungated reference `ref` seeds the map detectors (`scan_pass`)."""
     from tqdm import tqdm
 
     from fgnss.lidar.plots import plot_scan
-    from fgnss.sources.drive import PairingStats, iter_frames
-    from fgnss.sources.obstacles import FrameObstacles
+    from fgnss.sources.drive import PairingStats
+    from fgnss.stages.lidar_pass import scan_pass
 
-    v_enu_mps = None
-    if ref is not None and detector_of(cfg).builds_map:
-        from fgnss.sources.odometry import epoch_velocities_enu
-
-        v_enu_mps = epoch_velocities_enu(batch, ref)
     per_epoch: list[EpochObstacles | None] = [None] * batch.n_epochs
     stats = PairingStats()
-    stage = FrameObstacles(cfg)
     best: tuple[int, Any, Any, str] | None = None
     with atomic_write(out / "frames.csv") as ff, atomic_write(out / "detections.csv") as fd:
         ff.write(
@@ -80,8 +71,8 @@ def write_frames_and_detections(
             "map_voxels,map_registration,facade_rejected\n"
         )
         fd.write(",".join(DETECTION_COLUMNS) + "\n")
-        frames = iter_frames(batch.t_ns, drive.scans(), drive.attitude(), tolerance_s, stats)
-        for fr in tqdm(
+        frames = scan_pass(batch, drive, cfg, tolerance_s, stats, ref)
+        for fr, res in tqdm(
             frames,
             total=batch.n_epochs,
             desc=f"{drive.name}: LiDAR scans",
@@ -89,10 +80,6 @@ def write_frames_and_detections(
             disable=not progress,
         ):
             week, tow = int(batch.week[fr.epoch]), float(batch.tow_s[fr.epoch])
-            v_prev = None
-            if v_enu_mps is not None and fr.epoch > 0:
-                v_prev = v_enu_mps[fr.epoch - 1]
-            res = stage.step(fr, v_prev)
             per_epoch[fr.epoch] = res.obstacles
             n_veh = len(res.tracked)
             for o in res.tracked:
@@ -146,7 +133,7 @@ def write_odometry(
     returns the graph's
     relative-pose inputs (None without scans)."""
     from fgnss.lidar.odometry import rpy_of
-    from fgnss.sources.odometry import drive_odometry
+    from fgnss.stages.odometry import drive_odometry
 
     if progress:
         from tqdm import tqdm
@@ -222,74 +209,6 @@ def plot_gated_skyplots(
         )
 
 
-def map_epochs(
-    batch: EpochBatch,
-    drive: DriveSource,
-    x_ecef_m: npt.NDArray[np.float64],
-    cfg: Config,
-    origin_llh: npt.ArrayLike,
-    tolerance_s: float,
-    obstacles: list[EpochObstacles | None] | None = None,
-) -> Iterator[tuple[int, float, npt.NDArray[np.float64], Any]]:
-    """The local map built epoch by epoch (`fgnss.lidar.localmap`): every paired scan, the
-    movable objects, the ego box, the road (unless `map.ground`: the fixes' errors between
-    epochs blur it upwards into the vehicles' volumes) and the epoch's tracked vehicles
-    (`obstacles`, grown by `map.vehicle_margin_m`) cut out, placed with the antenna fixes
-    `x_ecef_m`, the INS attitude and the extrinsics, in ENU at `origin_llh`; yields (epoch,
-    t_s, the body's ENU position, the map) after each scan placed."""
-    from fgnss.gnss.frames import ecef_to_enu, rot_rpy
-    from fgnss.lidar.localmap import LocalMap
-    from fgnss.lidar.odometry import body_T_lidar, cloud_xyz, scan_xyz
-    from fgnss.sources.drive import iter_frames
-
-    ex = cfg.extrinsics
-    btl = body_T_lidar(ex.lidar_xyz_m, ex.lidar_rpy_deg)
-    lever = np.asarray(ex.antenna_xyz_m, dtype=np.float64)
-    lm = LocalMap(cfg.map)
-    # every low object goes, whatever its length (a queue of buses is one long cluster)
-    cut = cfg.odometry.model_copy(
-        update={"movable_size_m": cfg.map.movable_size_m, "movable_top_m": cfg.map.movable_top_m}
-    )
-    have = np.all(np.isfinite(x_ecef_m), axis=1)
-    ant_enu = np.full((batch.n_epochs, 3), np.nan)
-    if np.any(have):
-        ant_enu[have] = ecef_to_enu(x_ecef_m[have], origin_llh)
-    t0 = int(batch.t_ns[0])
-    for fr in iter_frames(batch.t_ns, drive.scans(), drive.attitude(), tolerance_s):
-        e = fr.epoch
-        if fr.scan is None or not have[e] or not np.isfinite(fr.yaw_rad):
-            continue
-        r_nav_body = rot_rpy(np.nan_to_num(fr.roll_rad), np.nan_to_num(fr.pitch_rad), fr.yaw_rad)
-        body = ant_enu[e] - r_nav_body @ lever
-        sp = scan_xyz(fr.scan, cut, cfg.lidar)
-        xyz = sp.xyz if cfg.map.ground else sp.xyz[~sp.ground]
-        p_body = xyz @ btl[:3, :3].T + btl[:3, 3]
-        t_s = (int(batch.t_ns[e]) - t0) * 1e-9
-        p_map = p_body @ r_nav_body.T + body
-        ob = None if obstacles is None else obstacles[e]
-        if ob is not None and ob.boxes:
-            p_map = p_map[~_in_boxes(p_map - ant_enu[e], ob.boxes, cfg.map.vehicle_margin_m)]
-        # the whole scan (vehicles in it too) says where the beams went: carve first
-        r_map_lidar = r_nav_body @ btl[:3, :3]
-        beams = cloud_xyz(fr.scan)
-        beams = beams[np.all(np.isfinite(beams), axis=1) & (np.linalg.norm(beams, axis=1) > 1.0)]
-        lm.carve(r_nav_body @ btl[:3, 3] + body, r_map_lidar, beams)
-        lm.insert(p_map, t_s, body)
-        yield e, t_s, body, lm
-
-
-def _in_boxes(p_enu: npt.NDArray[np.float64], boxes: list[Any], grow_m: float) -> Any:
-    """Points (ENU at the antenna) inside any of the boxes (BoxENU) grown by `grow_m`."""
-    from fgnss.lidar.detect import in_oriented_box
-
-    inside = np.zeros(len(p_enu), dtype=bool)
-    for b in boxes:
-        half = (b.length_m / 2 + grow_m, b.width_m / 2 + grow_m)
-        zr = (b.z_bottom_m - grow_m, b.z_top_m + grow_m)
-        inside |= in_oriented_box(p_enu, (b.center[0], b.center[1]), b.yaw_rad, half, zr)
-    return inside
-
-
 def write_local_map(
     out: Path,
     batch: EpochBatch,
@@ -302,13 +221,14 @@ def write_local_map(
     progress: bool = False,
     obstacles: list[EpochObstacles | None] | None = None,
 ) -> dict[str, Any]:
-    """The local map (`map_epochs`) placed with method `name`'s fixes: map_<tow>.ply every
-    `map.export_every_s` (else at the last epoch placed) and plots/map_topdown.png; returns
-    map.json's summary."""
+    """The local map (`stages.lidar_pass.local_map_pass`) placed with method `name`'s fixes:
+    map_<tow>.ply every `map.export_every_s` (else at the last epoch placed) and
+    plots/map_topdown.png; returns map.json's summary."""
     from tqdm import tqdm
 
     from fgnss.eval.plots import plot_map_topdown
     from fgnss.io.pcd import write_ply
+    from fgnss.stages.lidar_pass import local_map_pass
 
     origin = np.asarray(origin_llh, dtype=np.float64)
     every = cfg.map.export_every_s
@@ -326,7 +246,7 @@ def write_local_map(
         write_ply(p, lm.points, f"{comment}\nmethod {name}, epoch tow {tow} s")
         exports.append(p.name)
 
-    steps = map_epochs(batch, drive, x_ecef_m, cfg, origin, tolerance_s, obstacles)
+    steps = local_map_pass(batch, drive, x_ecef_m, cfg, origin, tolerance_s, obstacles)
     for e, t_s, body, lm in tqdm(steps, total=batch.n_epochs, desc=f"{drive.name}: local map",
                                  unit="epoch", disable=not progress):  # fmt: skip
         peak = max(peak, lm.nbytes())

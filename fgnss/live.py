@@ -124,7 +124,7 @@ class LivePositioner:
         ref = solve_epochs(batch, self.cfg.gnss, self.cfg.solver, self.opts)
         v_prev, r_prev = self.last_v_enu_mps, self.last_r_nav_body
         if detector_of(self.cfg).builds_map or self.cfg.graph.lidar_odometry:
-            from fgnss.sources.odometry import epoch_velocities_enu
+            from fgnss.stages.odometry import epoch_velocities_enu
 
             v = epoch_velocities_enu(batch, ref)[0]
             self.last_v_enu_mps = v if np.all(np.isfinite(v)) else None
@@ -197,7 +197,7 @@ class LivePositioner:
     ) -> RelativePose | None:
         """The relative-pose input of an epoch's odometry: checked against the Doppler
         velocities of both epochs as batch checks it (`disagrees_with_doppler`)."""
-        from fgnss.sources.odometry import DOPPLER_GAP, disagrees_with_doppler, relative_pose
+        from fgnss.stages.odometry import DOPPLER_GAP, disagrees_with_doppler, relative_pose
 
         v_cur = self.last_v_enu_mps
         if (
@@ -230,8 +230,8 @@ def run_live(
     flushed) to `out/live-<name>.csv` at once, so an interrupted run keeps every fix so far;
     the latency summary goes to `out/live-<name>.json` at the end (also on Ctrl-C). `out`
     may not hold or be among the `inputs` (files the epochs are read from)."""
-    from fgnss.sources.obstacles import FrameObstacles
-    from fgnss.sources.odometry import OnlineOdometry, nav_r_body_rpy
+    from fgnss.stages.obstacles import FrameObstacles
+    from fgnss.stages.odometry import OnlineOdometry, nav_r_body_rpy
 
     name = name or pos.mode
     lat: list[float] = []

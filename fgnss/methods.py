@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import difflib
 import logging
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -16,12 +18,14 @@ import numpy.typing as npt
 from fgnss.config import Config
 from fgnss.errors import ConfigError
 from fgnss.gating.detectors import check_detector
-from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions
+from fgnss.gnss.epoch_solvers import EpochSolutions, EpochSolverOptions, solve_epochs
 from fgnss.status import FIX_STATUSES, Status, is_fix
 
 if TYPE_CHECKING:
+    from fgnss.gating.detectors import EpochObstacles
     from fgnss.gating.policy import GateResult
     from fgnss.gnss.observables import EpochBatch
+    from fgnss.graph.factors import RelativePose
     from fgnss.graph.smoothers import GraphRun
 
 
@@ -128,6 +132,129 @@ class SolveResult:
     obstacles: list[Any] | None = None  # per epoch the gate's EpochObstacles (LiDAR drives)
 
 
+class _BatchSolver:
+    """The methods of one batch (no I/O), sharing what they have in common: the epoch
+    references (`ref_of`) and one labelling per reference, a gate policy per family
+    (`gate_of`). Each family solves in its own method, dispatched from `solve`."""
+
+    def __init__(
+        self,
+        batch: EpochBatch,
+        cfg: Config,
+        obstacles: list[EpochObstacles | None] | None,
+        progress: bool,
+        odometry: list[RelativePose | None] | None,
+        refs: dict[str, EpochSolutions] | None,
+    ) -> None:
+        self.batch, self.cfg, self.obstacles = batch, cfg, obstacles
+        self.progress, self.odometry = progress, odometry
+        self.opts = {m: epoch_options(m, cfg) for m in METHODS}
+        self.n_excl = np.sum(batch.reason == "user_excluded", axis=1).astype(np.int64)
+        self.refs = dict(refs or {})
+        self.done: dict[str, MethodResult] = {}
+        self.gates: dict[tuple[str, bool], GateResult] = {}
+        self.labels: dict[str, Any] = {}
+
+    def ref_of(self, name: str) -> EpochSolutions:
+        if name not in self.refs:
+            self.refs[name] = (
+                self.done[name].sol
+                if name in self.done
+                else solve_epochs(self.batch, self.cfg.gnss, self.cfg.solver, self.opts[name])
+            )
+        return self.refs[name]
+
+    def gate_of(self, m: str, ref_name: str, graph: bool = False) -> GateResult:
+        from fgnss.gating.gate import gate_drive, label_epochs
+
+        if self.obstacles is None:
+            raise ConfigError(
+                f"method '{m}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) or --obstacles"
+            )
+        if (ref_name, graph) not in self.gates:  # one labelling per reference
+            ref = self.ref_of(ref_name)
+            if ref_name not in self.labels:
+                self.labels[ref_name] = label_epochs(self.batch, ref, self.obstacles, self.cfg)
+            self.gates[ref_name, graph] = gate_drive(
+                self.batch, ref, self.obstacles, self.cfg, graph, labels=self.labels[ref_name]
+            )
+        return self.gates[ref_name, graph]
+
+    def solve(self, m: str) -> MethodResult:
+        """Method `m`, timed; its excluded-satellite count: the user's, the gate's, FDE's."""
+        t0 = time.perf_counter()
+        spec = METHODS[m]
+        gate: GateResult | None = None
+        run: GraphRun | None = None
+        if spec.family == "graph":
+            sol, gate, run = self._graph(spec)
+        elif spec.gated:
+            sol, gate = self._gated_epoch(spec)
+        else:
+            sol = solve_epochs(self.batch, self.cfg.gnss, self.cfg.solver, self.opts[m])
+        n_ex = self.n_excl if gate is None else self.n_excl + gate.exclude.sum(axis=1)
+        res = MethodResult(m, sol, n_ex, time.perf_counter() - t0, gate, run)
+        if res.sol.fde_excluded is not None:
+            res.n_excluded = res.n_excluded + res.sol.fde_excluded.sum(axis=1)
+        self.done[m] = res
+        return res
+
+    def _gated_epoch(self, spec: Method) -> tuple[EpochSolutions, GateResult]:
+        from fgnss.gating.policy import solve_weighted
+
+        gate = self.gate_of(spec.name, spec.reference or REFERENCE)
+        return solve_weighted(self.batch, self.cfg, self.opts[spec.name], gate), gate
+
+    def _graph(self, spec: Method) -> tuple[EpochSolutions, GateResult | None, GraphRun | None]:
+        from fgnss.graph.solve import solve_graph
+
+        obstacles, cfg = self.obstacles, self.cfg
+        gate = self.gate_of(spec.name, REFERENCE, True) if spec.gated else None
+        yaw = None
+        if obstacles is not None and cfg.graph.heading_factor:
+            yaw = np.array([np.nan if o is None else o.yaw_rad for o in obstacles])
+        no_scan = None
+        if spec.gated and obstacles is not None:
+            no_scan = np.array([o is None or not o.available for o in obstacles])
+        sol, run = solve_graph(
+            self.batch,
+            cfg,
+            self.opts[REFERENCE],
+            self.ref_of(REFERENCE),
+            str(spec.graph_mode),
+            None if gate is None else gate.weights,
+            yaw,
+            no_scan,
+            self.progress,
+            spec.name,
+            self.odometry,
+        )
+        return sol, gate, run
+
+
+def solve_batch(
+    batch: EpochBatch,
+    cfg: Config,
+    methods: list[str],
+    on_method: Callable[[MethodResult], None] | None = None,
+    obstacles: list[EpochObstacles | None] | None = None,
+    progress: bool = False,
+    odometry: list[RelativePose | None] | None = None,
+    refs: dict[str, EpochSolutions] | None = None,
+) -> dict[str, MethodResult]:
+    """Run the methods on a prepared batch (no I/O). Gated methods (`-ne`) need the
+    per-epoch `obstacles`; their ungated reference gives the satellites' az/el. `odometry`
+    (per epoch) goes into the drive graphs; `refs` are epoch solutions already computed.
+    `on_method` gets each result as it is done (the ungated methods first)."""
+    run = _BatchSolver(batch, cfg, obstacles, progress, odometry, refs)
+    order = [m for m in methods if not METHODS[m].gated] + [m for m in methods if METHODS[m].gated]
+    for m in order:
+        res = run.solve(m)
+        if on_method is not None:
+            on_method(res)
+    return {m: run.done[m] for m in methods}
+
+
 __all__ = [
     "FIX_STATUSES",
     "METHODS",
@@ -140,4 +267,5 @@ __all__ = [
     "epoch_options",
     "fixes",
     "is_fix",
+    "solve_batch",
 ]

@@ -10,8 +10,7 @@ what it finished.
 from __future__ import annotations
 
 import logging
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -39,6 +38,7 @@ from fgnss.methods import (
     check_methods,
     epoch_options,
     fixes,
+    solve_batch,
 )
 from fgnss.outputs import (
     export_origin,
@@ -57,95 +57,10 @@ from fgnss.outputs import (
 
 if TYPE_CHECKING:  # imported where used: gtsam, rosbags and scipy.ndimage cost 0.3 s a run
     from fgnss.gating.gate import EpochObstacles
-    from fgnss.gating.policy import GateResult
     from fgnss.graph.factors import RelativePose
     from fgnss.sources.drive import Drive
 
 log = logging.getLogger(__name__)
-
-
-def solve_batch(
-    batch: EpochBatch,
-    cfg: Config,
-    methods: list[str],
-    on_method: Callable[[MethodResult], None] | None = None,
-    obstacles: list[EpochObstacles | None] | None = None,
-    progress: bool = False,
-    odometry: list[RelativePose | None] | None = None,
-    refs: dict[str, EpochSolutions] | None = None,
-) -> dict[str, MethodResult]:
-    """Run the methods on a prepared batch (no I/O). Gated methods (`-ne`) need the
-    per-epoch `obstacles`; their ungated reference gives the satellites' az/el. `odometry`
-    (per epoch) goes into the drive graphs; `refs` are epoch solutions already computed."""
-    opts = {m: epoch_options(m, cfg) for m in METHODS}
-    n_excl = np.sum(batch.reason == "user_excluded", axis=1).astype(np.int64)
-    out: dict[str, MethodResult] = {}
-    refs = dict(refs or {})
-    gates: dict[tuple[str, bool], GateResult] = {}
-    labels: dict[str, Any] = {}
-
-    def ref_of(name: str) -> EpochSolutions:
-        if name not in refs:
-            refs[name] = (
-                out[name].sol
-                if name in out
-                else solve_epochs(batch, cfg.gnss, cfg.solver, opts[name])
-            )
-        return refs[name]
-
-    def gate_of(m: str, ref_name: str, graph: bool = False) -> GateResult:
-        from fgnss.gating.gate import gate_drive, label_epochs
-
-        if obstacles is None:
-            raise ConfigError(
-                f"method '{m}' needs obstacles: a LiDAR drive (--bag or --pcd-dir) or --obstacles"
-            )
-        if (ref_name, graph) not in gates:  # one labelling per reference, a policy per family
-            ref = ref_of(ref_name)
-            if ref_name not in labels:
-                labels[ref_name] = label_epochs(batch, ref, obstacles, cfg)
-            lab = labels[ref_name]
-            gates[ref_name, graph] = gate_drive(batch, ref, obstacles, cfg, graph, labels=lab)
-        return gates[ref_name, graph]
-
-    order = [m for m in methods if not METHODS[m].gated] + [m for m in methods if METHODS[m].gated]
-    for m in order:
-        t0 = time.perf_counter()
-        spec = METHODS[m]
-        if spec.family == "graph":
-            mode, gated = str(spec.graph_mode), spec.gated
-            gate = gate_of(m, REFERENCE, True) if gated else None
-            yaw = None
-            if obstacles is not None and cfg.graph.heading_factor:
-                yaw = np.array([np.nan if o is None else o.yaw_rad for o in obstacles])
-            no_scan = None
-            if gated and obstacles is not None:
-                no_scan = np.array([o is None or not o.available for o in obstacles])
-            from fgnss.graph.solve import solve_graph
-
-            sol, run = solve_graph(
-                batch, cfg, opts[REFERENCE], ref_of(REFERENCE), mode,
-                None if gate is None else gate.weights, yaw, no_scan, progress, m, odometry,
-            )  # fmt: skip
-            n_ex = n_excl if gate is None else n_excl + gate.exclude.sum(axis=1)
-            res = MethodResult(m, sol, n_ex, time.perf_counter() - t0, gate, run)
-        elif spec.gated:
-            from fgnss.gating.policy import solve_weighted
-
-            gate = gate_of(m, spec.reference or REFERENCE)
-            sol = solve_weighted(batch, cfg, opts[m], gate)
-            res = MethodResult(
-                m, sol, n_excl + gate.exclude.sum(axis=1), time.perf_counter() - t0, gate
-            )
-        else:
-            sol = solve_epochs(batch, cfg.gnss, cfg.solver, opts[m])
-            res = MethodResult(m, sol, n_excl, time.perf_counter() - t0)
-        if res.sol.fde_excluded is not None:
-            res.n_excluded = res.n_excluded + res.sol.fde_excluded.sum(axis=1)
-        out[m] = res
-        if on_method is not None:
-            on_method(res)
-    return {m: out[m] for m in methods}
 
 
 def run_solve(
@@ -166,14 +81,32 @@ def run_solve(
     check_methods(methods, cfg, lidar or drive.obstacles is not None, lidar)
     drive.validate()
     with background_figures(cfg.output.report):
-        return _run(drive, cfg, methods, Path(out_dir), force, progress, report_title,
-                    paper_mae_m, [*drive.inputs, *inputs])  # fmt: skip
+        return _run(
+            drive,
+            cfg,
+            methods,
+            Path(out_dir),
+            force,
+            progress,
+            report_title,
+            paper_mae_m,
+            [*drive.inputs, *inputs],
+        )
 
 
-def _run(drive: Drive, cfg: Config, methods: list[str], out: Path, force: bool, progress: bool,
-         title: str | None, paper_mae_m: dict[str, float] | None,
-         inputs: list[Path]) -> SolveResult:  # fmt: skip
-    opts_ref = epoch_options(REFERENCE, cfg)
+def _run(
+    drive: Drive,
+    cfg: Config,
+    methods: list[str],
+    out: Path,
+    force: bool,
+    progress: bool,
+    title: str | None,
+    paper_mae_m: dict[str, float] | None,
+    inputs: list[Path],
+) -> SolveResult:
+    """read -> LiDAR -> solve -> map -> score -> write -> report, each method's files written
+    when it is done."""
     batch, nav, ubx, timings = read_drive(drive.obs, drive.navs, cfg)
     obstacles: list[EpochObstacles | None] | None = None
     if drive.obstacles is not None:
@@ -192,31 +125,21 @@ def _run(drive: Drive, cfg: Config, methods: list[str], out: Path, force: bool, 
         write_truth_tum(out, batch, truth_llh, writer.origin, cfg)
         refs: dict[str, EpochSolutions] = {}
         odometry = None
-        if drive.lidar is not None:  # the reference also seeds the map's and odometry's scans
-            ref = refs[REFERENCE] = solve_epochs(batch, cfg.gnss, cfg.solver, opts_ref)
-            timings["frames_with_scan"], obstacles = write_frames_and_detections(
-                out, batch, drive.lidar, cfg, drive.pairing_tolerance_s, progress, ref
-            )
+        if drive.lidar is not None:
+            obstacles, odometry = _lidar(out, batch, drive, cfg, refs, timings, progress)
+        else:
             if cfg.graph.lidar_odometry:
-                odometry = write_odometry(out, batch, drive.lidar, ref, cfg, progress)
-        elif cfg.graph.lidar_odometry:
-            log.warning("graph.lidar_odometry: this drive has no LiDAR; solved without odometry")
-        if cfg.map.enabled and drive.lidar is None:
-            log.warning("map.enabled: this drive has no LiDAR; no map")
+                log.warning(
+                    "graph.lidar_odometry: this drive has no LiDAR; solved without odometry"
+                )
+            if cfg.map.enabled:
+                log.warning("map.enabled: this drive has no LiDAR; no map")
         with writer:
             results = solve_batch(batch, cfg, methods, writer, obstacles, progress, odometry, refs)
         if obstacles is not None:
             plot_gated_skyplots(out, batch, results, obstacles)
-        if cfg.map.enabled and drive.lidar is not None and writer.origin is None:
-            log.warning("map.enabled: no fix to place the scans with; no map")
-        elif cfg.map.enabled and drive.lidar is not None:
-            m = _map_method(results, cfg)
-            fixes_m = results[m].sol.x_ecef_m
-            tol = drive.pairing_tolerance_s
-            summary = write_local_map(
-                out, batch, drive.lidar, fixes_m, cfg, writer.origin, tol, m, progress, obstacles
-            )
-            write_json(out / "map.json", summary)
+        if cfg.map.enabled and drive.lidar is not None:
+            _map(out, batch, drive, cfg, results, writer.origin, obstacles, progress)
         timings.update({f"{m}_s": r.seconds for m, r in results.items()})
         write_satellites_csv(out / "satellites.csv", batch, results)
         consistency = online_consistency(results)
@@ -228,10 +151,73 @@ def _run(drive: Drive, cfg: Config, methods: list[str], out: Path, force: bool, 
                 out, batch, results, drive.truth, cfg, rtk_subset
             )
         if cfg.output.report:
-            report(out, res, truth_llh, obstacles, [str(p) for p in drive.paths], consistency,
-                   title, paper_mae_m, writer.origin)  # fmt: skip
+            report(
+                out,
+                res,
+                truth_llh,
+                obstacles,
+                [str(p) for p in drive.paths],
+                consistency,
+                title,
+                paper_mae_m,
+                writer.origin,
+            )
     _check_scored(res, drive, out)
     return res
+
+
+def _lidar(
+    out: Path,
+    batch: EpochBatch,
+    drive: Drive,
+    cfg: Config,
+    refs: dict[str, EpochSolutions],
+    timings: dict[str, float],
+    progress: bool,
+) -> tuple[list[EpochObstacles | None], list[RelativePose | None] | None]:
+    """The LiDAR stages over the drive, written as they go: the obstacles per epoch, and the
+    odometry with `graph.lidar_odometry`. The ungated reference (kept in `refs`) seeds the
+    map's and the odometry's scan registration."""
+    assert drive.lidar is not None
+    ref = refs[REFERENCE] = solve_epochs(batch, cfg.gnss, cfg.solver, epoch_options(REFERENCE, cfg))
+    timings["frames_with_scan"], obstacles = write_frames_and_detections(
+        out, batch, drive.lidar, cfg, drive.pairing_tolerance_s, progress, ref
+    )
+    odometry = None
+    if cfg.graph.lidar_odometry:
+        odometry = write_odometry(out, batch, drive.lidar, ref, cfg, progress)
+    return obstacles, odometry
+
+
+def _map(
+    out: Path,
+    batch: EpochBatch,
+    drive: Drive,
+    cfg: Config,
+    results: dict[str, MethodResult],
+    origin: Any,
+    obstacles: list[EpochObstacles | None] | None,
+    progress: bool,
+) -> None:
+    """The local map placed with `map.method`'s fixes (map_<tow>.ply, map.json)."""
+    assert drive.lidar is not None
+    if origin is None:
+        log.warning("map.enabled: no fix to place the scans with; no map")
+        return
+    m = _map_method(results, cfg)
+    summary = write_local_map(
+        out,
+        batch,
+        drive.lidar,
+        results[m].sol.x_ecef_m,
+        cfg,
+        origin,
+        drive.pairing_tolerance_s,
+        m,
+        progress,
+        obstacles,
+    )
+    write_json(out / "map.json", summary)
 
 
 def _map_method(results: dict[str, MethodResult], cfg: Config) -> str:
@@ -269,8 +255,16 @@ class _MethodWriter:
         if self.origin is None and np.any(fixed):
             self.origin = ecef_to_geodetic(r.sol.x_ecef_m[fixed][0])
         cfg = self.cfg
-        write_method(self.out, self.batch, r, self.inputs, list(cfg.output.exports), self.origin,
-                     pos_header(cfg, r.name), cfg.output.tum_time)  # fmt: skip
+        write_method(
+            self.out,
+            self.batch,
+            r,
+            self.inputs,
+            list(cfg.output.exports),
+            self.origin,
+            pos_header(cfg, r.name),
+            cfg.output.tum_time,
+        )
         tdcp = None if r.graph is None else r.graph.tdcp
         # the ungated graph methods have the same pairs (one reference), the gated ones theirs
         # (the gate's weights hold for the phase too): each kind written once

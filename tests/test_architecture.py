@@ -16,7 +16,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("fgnss.pipeline",),
     ("fgnss.outputs", "fgnss.drive_outputs", "fgnss.inputs"),
     ("fgnss.methods",),
-    ("fgnss.sources", "fgnss.eval", "fgnss.sim"),
+    ("fgnss.sources", "fgnss.stages", "fgnss.eval", "fgnss.sim"),
     ("fgnss.gating", "fgnss.graph"),
     ("fgnss.io",),
     ("fgnss.lidar", "fgnss.gnss"),
@@ -145,3 +145,18 @@ def test_the_detector_is_read_in_one_module() -> None:
             ):
                 readers.append(f"{name}:{node.lineno}")
     assert not readers, readers
+
+
+def test_sources_import_no_stage() -> None:
+    """`fgnss.sources` says where data comes from: it imports no stage (`fgnss.stages`, the
+    gate, the graph, the LiDAR algorithms), so a new source cannot grow computing inside."""
+    stage_pkgs = ("fgnss.stages", "fgnss.gating", "fgnss.graph", "fgnss.lidar")
+    mods = modules()
+    bad = [
+        f"{name} imports {d}"
+        for name, path in mods.items()
+        if name.startswith("fgnss.sources")
+        for d in sorted(imports_of(path, name))
+        if d.startswith(stage_pkgs)
+    ]
+    assert not bad, bad

@@ -280,7 +280,7 @@ def test_batch_replay_and_live_give_identical_statuses(tmp_path: Path, detector:
     from fgnss.sim.run import simulate
     from fgnss.sim.scenario import load_scenario
     from fgnss.sources.drive import sim_drive, simulated
-    from fgnss.sources.obstacles import FrameObstacles
+    from fgnss.stages.obstacles import FrameObstacles
 
     sc = load_scenario("dynamic_drive", duration_s=60.0)
     sc = sc.model_copy(update={"faults": sc.faults.model_copy(update={"drop_scan_prob": 0.15})})
@@ -324,7 +324,7 @@ def test_online_odometry_in_the_live_replay(tmp_path: Path) -> None:
     from fgnss.outputs import truth_at_epochs
     from fgnss.pipeline import run_solve
     from fgnss.sources.drive import sim_drive, simulated
-    from fgnss.sources.odometry import OnlineOdometry, nav_r_body_rpy
+    from fgnss.stages.odometry import OnlineOdometry, nav_r_body_rpy
 
     d = ensure_dataset("hk_drive_dynamic")
     mae = {}

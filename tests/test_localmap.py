@@ -69,11 +69,11 @@ def test_map_of_the_embedded_drive_covers_the_facades(tmp_path: Path) -> None:
     import json
 
     from fgnss.datasets import ensure_dataset
-    from fgnss.drive_outputs import map_epochs
     from fgnss.eval.mapping import facade_coverage, load_scene_truth, share_in_vehicles
     from fgnss.gnss.frames import ecef_to_enu, geodetic_to_ecef
     from fgnss.pipeline import run_solve
     from fgnss.sources.drive import simulated
+    from fgnss.stages.lidar_pass import local_map_pass
 
     d = ensure_dataset("hk_drive_dynamic")
     drive = simulated(d)
@@ -90,7 +90,9 @@ def test_map_of_the_embedded_drive_covers_the_facades(tmp_path: Path) -> None:
     x = res.methods["fgo-ne"].sol.x_ecef_m
     true_enu = ecef_to_enu(geodetic_to_ecef(drive.truth.at(res.batch.t_ns)), origin)
     cover, inside = [], []
-    for e, t_s, _, lm in map_epochs(res.batch, drive.lidar, x, cfg, origin, 0.05, res.obstacles):
+    for e, t_s, _, lm in local_map_pass(
+        res.batch, drive.lidar, x, cfg, origin, 0.05, res.obstacles
+    ):
         pts = lm.points + (true_enu[e] - ecef_to_enu(x[e], origin))
         cover.append(facade_coverage(pts, truth, true_enu[e]))
         inside.append(share_in_vehicles(pts, truth, t_s))

@@ -11,7 +11,7 @@ import pytest
 
 from fgnss.gating.skyline import skyline, skyline_criterion
 from fgnss.lidar.detect import Obstacle
-from fgnss.sources.mapstage import facade_above, facade_in_line
+from fgnss.stages.mapstage import facade_above, facade_in_line
 
 
 def _wall(x_m: float, top_m: float, y_half_m: float = 30.0) -> tuple[np.ndarray, np.ndarray]:

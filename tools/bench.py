@@ -880,11 +880,11 @@ def bench_map(data: Path, repeat: int) -> dict[str, Any]:
 
     from fgnss.config import load_config
     from fgnss.datasets import DATASETS, ensure_dataset
-    from fgnss.drive_outputs import map_epochs
     from fgnss.eval.mapping import facade_coverage, load_scene_truth, share_in_vehicles
     from fgnss.gnss.frames import ecef_to_enu, geodetic_to_ecef
     from fgnss.pipeline import run_solve
     from fgnss.sources.drive import simulated
+    from fgnss.stages.lidar_pass import local_map_pass
 
     out: dict[str, Any] = {}
     for name in ("hk_drive_dynamic", "busstop_static"):
@@ -903,7 +903,7 @@ def bench_map(data: Path, repeat: int) -> dict[str, Any]:
         ok = np.all(np.isfinite(x_fix), axis=1)
         est_enu[ok] = ecef_to_enu(x_fix[ok], origin)
         tol = drive.pairing_tolerance_s
-        steps = map_epochs(res.batch, drive.lidar, x_fix, cfg, origin, tol, res.obstacles)  # type: ignore[arg-type]
+        steps = local_map_pass(res.batch, drive.lidar, x_fix, cfg, origin, tol, res.obstacles)  # type: ignore[arg-type]
         t_prev = time.perf_counter()
         for e, t_s, _body, lm in steps:
             times.append(time.perf_counter() - t_prev)
@@ -1030,8 +1030,8 @@ def bench_mapgate(data: Path, repeat: int) -> dict[str, Any]:
     from fgnss.gnss.epoch_solvers import solve_epochs
     from fgnss.methods import REFERENCE, epoch_options
     from fgnss.sources.drive import iter_frames
-    from fgnss.sources.obstacles import FrameObstacles
-    from fgnss.sources.odometry import epoch_velocities_enu
+    from fgnss.stages.obstacles import FrameObstacles
+    from fgnss.stages.odometry import epoch_velocities_enu
 
     d = ensure_dataset("canyon_drive")
     drive = simulated(d, "canyon_drive")

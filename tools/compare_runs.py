@@ -9,6 +9,7 @@ Prints each difference (file, line) and exits 1 if there is any.
     ... change the code ...
     tools/reference_runs.sh out/after
     python tools/compare_runs.py out/before out/after
+    python tools/compare_runs.py --replace /work/base=/work/main before after  # two checkouts
     python tools/compare_runs.py --list out/before out/after     # also the files compared
 
 Figures (PNG, SVG, PDF) are compared as bytes too: matplotlib writes them deterministically
@@ -97,14 +98,17 @@ def _mask_csv(text: str) -> str:
     return "\n".join(lines)
 
 
-def differences(a: Path, b: Path) -> list[str]:
-    """What differs between run folders `a` and `b` (empty: the same run)."""
+def differences(a: Path, b: Path, replace: tuple[str, str] | None = None) -> list[str]:
+    """What differs between run folders `a` and `b` (empty: the same run); `replace`: a
+    path in `a`'s files that is another in `b`'s (two checkouts' dataset caches)."""
     fa = {p.relative_to(a) for p in a.rglob("*") if p.is_file()}
     fb = {p.relative_to(b) for p in b.rglob("*") if p.is_file()}
     out = [f"only in {a}: {p}" for p in sorted(fa - fb)]
     out += [f"only in {b}: {p}" for p in sorted(fb - fa)]
     for rel in sorted(fa & fb):
         x, y = masked(a / rel), masked(b / rel)
+        if replace is not None:
+            x = x.replace(replace[0].encode(), replace[1].encode())
         if x == y:
             continue
         lx, ly = x.split(b"\n"), y.split(b"\n")
@@ -122,12 +126,17 @@ def main() -> int:
     ap.add_argument("a", type=Path)
     ap.add_argument("b", type=Path)
     ap.add_argument("--list", action="store_true", help="print the files compared")
+    ap.add_argument("--replace", metavar="OLD=NEW", help="a path in A's files that is NEW in B's")
     args = ap.parse_args()
     for d in (args.a, args.b):
         if not d.is_dir():
             print(f"{d}: not a folder", file=sys.stderr)
             return 2
-    diff = differences(args.a, args.b)
+    rep = None
+    if args.replace:
+        old, _, new = args.replace.partition("=")
+        rep = (old, new)
+    diff = differences(args.a, args.b, rep)
     if args.list:
         for p in sorted(q.relative_to(args.a) for q in args.a.rglob("*") if q.is_file()):
             print(p)

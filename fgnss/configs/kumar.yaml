@@ -1,5 +1,5 @@
 # Kumar, Sato, Oishi, Ikeuchi: NLOS exclusion with a 3D map built by the laser scanner.
-# The accumulated static map (fgnss.sources.mapstage) rendered at the antenna as an
+# The accumulated static map (fgnss.stages.mapstage) rendered at the antenna as an
 # elevation x azimuth occupancy image; a satellite is NLOS when the window about it is
 # occupied above the threshold; positioning by WLS (Gauss-Newton, Levenberg-Marquardt
 # when it does not converge), without and with the exclusion.

@@ -131,7 +131,7 @@ def score_simulated_drive(
     from fgnss.gnss.frames import ecef_to_enu, geodetic_to_ecef
     from fgnss.io.truth import read_truth
     from fgnss.sources.drive import sim_drive
-    from fgnss.sources.odometry import drive_odometry
+    from fgnss.stages.odometry import drive_odometry
 
     d = Path(folder)
     drive = sim_drive(d)

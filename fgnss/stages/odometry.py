@@ -34,7 +34,7 @@ from fgnss.lidar.odometry import (
     scan_xyz,
 )
 from fgnss.sources.drive import Attitude, DriveSource, Frame
-from fgnss.sources.mapstage import seed_motion
+from fgnss.stages.mapstage import seed_motion
 
 FloatArray = npt.NDArray[np.float64]
 log = logging.getLogger(__name__)

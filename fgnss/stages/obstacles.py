@@ -18,7 +18,7 @@ from fgnss.lidar.detect import Obstacle, detect
 from fgnss.lidar.odometry import cloud_xyz
 from fgnss.lidar.tracking import Tracker
 from fgnss.sources.drive import Frame
-from fgnss.sources.mapstage import MapStage, MapView, facade_above, facade_in_line
+from fgnss.stages.mapstage import MapStage, MapView, facade_above, facade_in_line
 
 
 @dataclass
@@ -34,7 +34,7 @@ class FrameResult:
 class FrameObstacles:
     """Detection, tracking across scans (rotated by the yaw change) and the projection to
     ENU at the antenna with the frame's attitude and `extrinsics.*`, one frame at a time;
-    with a map detector also the causal static map (`fgnss.sources.mapstage`): detections
+    with a map detector also the causal static map (`fgnss.stages.mapstage`): detections
     with the map's facade right above them dropped, the map's skyline (or panorama)."""
 
     def __init__(self, cfg: Config) -> None:
