@@ -202,8 +202,10 @@ class GraphConfig(_Model):
     jump_clock_sigma_s: Pos = 1e-2  # a cut clock link (3000 km): the clock after a jump is free
     lag_s: Pos = 10.0  # fixed-lag smoother window
     max_gap_s: Pos = 120.0  # a longer gap between epochs cuts the motion and clock links
-    relinearize_threshold: NonNeg = 5.0  # iSAM2 (m, m/s, rad): see docs/graph.md
-    relinearize_skip: PosInt = 10  # iSAM2: check for relinearisation every this many updates
+    # iSAM2: a state is relinearised when its update moved it this far, in metres of range:
+    # m (position), m/s (velocity), c*s (clocks), c*s/s (drift), 10 m per rad (attitude)
+    relinearize_threshold: NonNeg = 0.5
+    relinearize_skip: PosInt = 1  # iSAM2: check for relinearisation every this many updates
     online_extra_updates: NonNegInt = 0  # iSAM2: relinearisation passes per epoch after its update
     covariance: bool = True  # batch: marginal covariances per epoch
     batch_rel_tol: Pos = 1e-4  # LM stop: relative cost decrease (1e-10 for um agreement)

@@ -161,14 +161,17 @@ def test_gnc_on_tst2019_takes_big_continuation_steps(dataset) -> None:  # type: 
 @pytest.mark.slow
 def test_the_fixed_lag_window_solved_again_is_causal_and_close_to_the_batch(dataset) -> None:  # type: ignore[no-untyped-def]
     """tst2019: the fixed-lag smoother solves its 10 s window again at every epoch, so every
-    kernel weight follows the current estimate; its causal fixes (measured 11.1 m MAE) are
-    half iSAM2's (22.1 m: incremental updates keep the weights of the first guess through
-    an NLOS-heavy stop) and within 1.4x the batch smoother's (8.54 m)."""
+    kernel weight follows the current estimate, and iSAM2 relinearises every state its update
+    moved by 0.5 m of range (clocks included); both causal fixes within 1.4x the batch
+    smoother's MAE, iSAM2 within 1.1x fixed-lag's (measured on every truth epoch: fgo 6.92,
+    fixed-lag 8.82, iSAM2 9.20 m; it was 18.8 with one threshold that never relinearised the
+    clocks)."""
     cfg, b, d = _tst(dataset)
     res = solve_batch(b, cfg, ["fgo", "isam2", "fixed-lag"])
     m = evaluate_methods(b, res, read_truth(d / "groundTruth_TST.csv"), 1.5)
     mae = {k: m[k]["mae_3d_m"] for k in ("fgo", "isam2", "fixed-lag")}
-    assert mae["fixed-lag"] <= 0.6 * mae["isam2"] and mae["fixed-lag"] <= 1.4 * mae["fgo"], mae
+    assert mae["fixed-lag"] <= 1.4 * mae["fgo"] and mae["isam2"] <= 1.4 * mae["fgo"], mae
+    assert mae["isam2"] <= 1.1 * mae["fixed-lag"], mae
     lag = res["fixed-lag"].sol
     assert np.mean(lag.status == "ok") > 0.9
     ok = lag.status == "ok"  # the window's marginals give each causal fix its covariance
@@ -777,3 +780,35 @@ def test_the_keys_are_gtsams_symbols() -> None:
         assert gtsam.Symbol(key_pose(k)).index() == k
         assert [key_dim(f(k)) for f in (key_pos, key_vel, key_pose, key_drift)] == [3, 3, 6, 1]
         assert key_dim(key_clk(4, k)) == 1
+
+
+def test_isam2_follows_the_causal_bound_through_tst2019s_stop(dataset) -> None:  # type: ignore[no-untyped-def]
+    """iSAM2's causal fix at epochs of tst2019's long NLOS stop against the batch graph over
+    the epochs up to each (the causal bound there). With one relinearisation threshold of
+    5 for every state the clocks (kept in s) never relinearised, nor with them the
+    pseudoranges' Cauchy weights: iSAM2 was 23.8 m off the bound at epoch 900 and 64.2 m at
+    960 (now 1.7 and 1.7 m)."""
+    from dataclasses import replace
+
+    from fgnss.graph.smoothers import solve_batch_graph
+
+    cfg, b, _ = _tst(dataset, ["gnss.systems=[G,C]", "graph.covariance=false"])
+    opts = epoch_options(REFERENCE, cfg)
+    inputs = drive_inputs(b, cfg, opts, solve_epochs(b, cfg.gnss, cfg.solver, opts))
+    n_clk = len(b.clock_systems)
+    at = [900, 960]
+    eng = OnlineEngine(cfg, n_clk, "isam2", inputs.static)
+    online: dict[int, np.ndarray] = {}
+    for e, (inp, mask) in enumerate(zip(inputs.epochs, inputs.robust_masks, strict=True)):
+        fix = eng.step(inp, mask)
+        if e in at:
+            assert fix is not None
+            online[e] = fix.x_ecef_m
+        if e == at[-1]:
+            break
+    for e in at:
+        sub = replace(
+            inputs, epochs=inputs.epochs[: e + 1], robust_masks=inputs.robust_masks[: e + 1]
+        )
+        bound = solve_batch_graph(sub, cfg, n_clk).x_m[e, :3]
+        assert np.linalg.norm(online[e] - bound) < 2.5, (e, online[e] - bound)

@@ -326,8 +326,10 @@ def bench_graph(data: Path, repeat: int) -> dict[str, Any]:
     t_fgo, _ = _median_time(lambda: solve_graph(batch, cfg, opts, ref, "batch"), rep)
     t_isam, (_, run) = _median_time(lambda: solve_graph(batch, cfg, opts, ref, "isam2"), 1)
     lat = run.latency_s[np.isfinite(run.latency_s)] * 1e3
+    navs = [d / "hksc1180.19n", d / "hksc1180.19b"]
     return {
         "epochs": batch.n_epochs,
+        "rnx2rtkp_s": _rnx2rtkp_s(obs_path, navs, repeat),
         "wls_ef_s": t_wls,
         "fgo_batch_s": t_fgo,
         "fgo_vs_wls_ratio": t_fgo / t_wls,
@@ -562,12 +564,25 @@ def _wall(cmd: list[str], repeat: int, env: dict[str, str] | None = None) -> flo
     return statistics.median(times)
 
 
+def _rnx2rtkp_s(obs: Path, navs: list[Path], repeat: int) -> float | str:
+    """RTKLIB's rnx2rtkp (single point, GPS + BeiDou) on the files: the median wall time of
+    `repeat` runs, or why it was not run."""
+    import shutil
+    import tempfile
+
+    rtk = os.environ.get("RNX2RTKP") or shutil.which("rnx2rtkp")
+    if not rtk:
+        return "not found (set RNX2RTKP=/path/to/rnx2rtkp; Debian: rtklib)"
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [rtk, "-p", "0", "-sys", "G,C", "-o", str(Path(tmp) / "r.pos"), str(obs)]
+        return _wall([*cmd, *map(str, navs)], repeat)
+
+
 def bench_cli(data: Path, repeat: int) -> dict[str, Any]:
     """Issue 14: end to end through the CLI on tst2019 GC (1760 epochs): `fgnss --help`, wls-ef
     without and with the report, batch fgo and fgo-gnc; baselines in the same run: the
     interpreter's start, `import numpy`, and RTKLIB's rnx2rtkp on the same files when
     $RNX2RTKP names it (its figures are the issue's reference: rnx2rtkp 0.42 s)."""
-    import shutil
     import tempfile
 
     d = data / "tst2019"
@@ -592,12 +607,7 @@ def bench_cli(data: Path, repeat: int) -> dict[str, Any]:
         rep = max(1, min(repeat, 2))
         out["fgo_s"] = _wall([*exe, *args, "--methods", "fgo", *no_report], rep)
         out["fgo_gnc_s"] = _wall([*exe, *args, "--methods", "fgo-gnc", *no_report], 1)
-        rtk = os.environ.get("RNX2RTKP") or shutil.which("rnx2rtkp")
-        if rtk:
-            cmd = [rtk, "-p", "0", "-sys", "G,C", "-o", str(Path(tmp) / "r.pos"), str(obs)]
-            out["rnx2rtkp_s"] = _wall([*cmd, *map(str, navs)], repeat)
-        else:
-            out["rnx2rtkp_s"] = "not found (set RNX2RTKP=/path/to/rnx2rtkp; Debian: rtklib)"
+        out["rnx2rtkp_s"] = _rnx2rtkp_s(obs, navs, repeat)
     targets = {"help_s": 0.15, "wls_ef_s": 0.6, "wls_ef_report_s": 1.0, "fgo_s": 3.0,
                "fgo_gnc_s": 8.0}  # fmt: skip
     out["targets"] = {k: f"<= {v}" for k, v in targets.items()}
@@ -719,6 +729,33 @@ def bench_odometry_truth(data: Path, repeat: int) -> dict[str, Any]:
         "*_10hz_40s.segment_error_pct": "<= 1", "*_1hz.segment_error_pct": "<= 3",
         "*.yaw_drift_deg_per_100m": "|x| <= 0.5",
     }  # fmt: skip
+    return out
+
+
+def bench_causal(data: Path, repeat: int) -> dict[str, Any]:
+    """Issue 33: the online modes against the causal bound (tools/causal_bound.py: each
+    epoch's fix from the batch graph over the epochs up to it): tst2019 (every 15th truth
+    epoch, with and without `graph.tdcp`) and the embedded drives (fgo-ne, default
+    detector). Targets: isam2 <= 1.10x the bound, fixed-lag <= 1.05x."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from causal_bound import causal_bound
+
+    from fgnss.datasets import DATASETS, ensure_dataset
+    from fgnss.io.truth import read_truth
+    from fgnss.sources.drive import open_files, simulated
+
+    out: dict[str, Any] = {}
+    d = data / "tst2019"
+    if (d / "COM3_190428_124409.obs").exists():
+        for name, sets in (("tst2019", []), ("tst2019_tdcp", ["graph.tdcp=true"])):
+            navs = [d / "hksc1180.19n", d / "hksc1180.19b"]
+            truth = read_truth(d / "groundTruth_TST.csv")
+            drive = open_files(d / "COM3_190428_124409.obs", navs, truth=truth)
+            out[name] = causal_bound(drive, sets, "fgo", 15)
+    for name, spec in DATASETS.items():
+        drive = simulated(ensure_dataset(name), name)
+        out[name] = causal_bound(drive, list(spec.solve_sets), "fgo-ne", 1)
+    out["targets"] = {"isam2 / bound": "<= 1.10", "fixed-lag / bound": "<= 1.05"}
     return out
 
 
@@ -1094,6 +1131,7 @@ SECTIONS: dict[str, Callable[[Path, int], dict[str, Any]]] = {
     "sim": bench_sim,
     "ingest": bench_ingest,
     "graph": bench_graph,
+    "causal": bench_causal,
     "online_memory": bench_online_memory,
     "live": bench_live,
     "demo": bench_demo,

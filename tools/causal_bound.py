@@ -5,6 +5,8 @@ r"""How close can a causal estimator get to the batch? The causal bound of a dri
         --set graph.lidar_odometry=true
     python tools/causal_bound.py --obs OBS --nav NAV [--nav NAV] --truth CSV \
         --set gnss.systems=[G,C] --set graph.tdcp=true --every 15
+    python tools/causal_bound.py --dir SIMULATED_FOLDER --method fgo-ne      # fgnss simulate's
+    python tools/causal_bound.py --obs OBS --nav NAV --truth CSV --bag BAG --method fgo-ne
 
 For every `--every`-th epoch with truth, the batch graph of `--method` (fgo or fgo-ne) is
 solved over the epochs up to it and only that epoch's fix is kept: each fix uses the past
@@ -34,6 +36,8 @@ sys.path.insert(0, str(REPO))
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--sim", help="an embedded simulated drive (fgnss.datasets)")
+    ap.add_argument("--dir", help="a folder written by fgnss simulate")
+    ap.add_argument("--bag", help="the drive's ROS bag (LiDAR, IMU) with --obs")
     ap.add_argument("--obs")
     ap.add_argument("--nav", action="append", default=[])
     ap.add_argument("--truth")
@@ -42,10 +46,6 @@ def main() -> None:
     ap.add_argument("--set", dest="sets", action="append", default=[])
     args = ap.parse_args()
 
-    import fgnss.graph.solve as graph_solve
-    from fgnss.config import load_config
-    from fgnss.gnss.frames import geodetic_to_ecef
-    from fgnss.pipeline import run_solve
     from fgnss.sources.drive import Drive
 
     drive: Drive
@@ -54,16 +54,37 @@ def main() -> None:
         from fgnss.sources.drive import simulated
 
         drive = simulated(ensure_dataset(args.sim))
+        from fgnss.datasets import DATASETS
+
+        args.sets = [*DATASETS[args.sim].solve_sets, *args.sets]  # as the demo solves it
+    elif args.dir:
+        from fgnss.sources.drive import simulated
+
+        drive = simulated(args.dir)
     elif args.obs and args.truth:
         from fgnss.io.truth import read_truth
         from fgnss.sources.drive import open_files
 
-        drive = open_files(args.obs, args.nav, truth=read_truth(Path(args.truth)))
+        drive = open_files(args.obs, args.nav, truth=read_truth(Path(args.truth)), bag=args.bag)
     else:
-        ap.error("--sim NAME, or --obs, --nav and --truth")
-    gated = args.method.endswith("-ne")
+        ap.error("--sim NAME, --dir FOLDER, or --obs, --nav and --truth")
+    print(json.dumps(causal_bound(drive, args.sets, args.method, args.every), indent=2))
+
+
+def causal_bound(
+    drive: Any, sets: list[str], method: str = "fgo", every: int = 1
+) -> dict[str, Any]:
+    """The batch `method`, its causal bound and the online modes on `drive` (with truth):
+    3D MAE at every `every`-th epoch with truth, and each one's ratio to the batch and to
+    the bound."""
+    import fgnss.graph.solve as graph_solve
+    from fgnss.config import load_config
+    from fgnss.gnss.frames import geodetic_to_ecef
+    from fgnss.pipeline import run_solve
+
+    gated = method.endswith("-ne")
     online = ["isam2-ne", "fixed-lag-ne"] if gated else ["isam2", "fixed-lag"]
-    cfg = load_config(None, ["output.report=false", "graph.covariance=false", *args.sets])
+    cfg = load_config(None, ["output.report=false", "graph.covariance=false", *sets])
     full = graph_solve.solve_batch_graph
     picked: list[int] = []
 
@@ -81,29 +102,29 @@ def main() -> None:
 
     err: dict[str, np.ndarray] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        res = run_solve(drive, cfg, [args.method, *online], Path(tmp) / "all")
+        res = run_solve(drive, cfg, [method, *online], Path(tmp) / "all")
         assert drive.truth is not None
         x_true = geodetic_to_ecef(drive.truth.at(res.batch.t_ns))
         has = np.flatnonzero(np.all(np.isfinite(x_true), axis=1))
-        picked += has[:: args.every].tolist()
-        for m in (args.method, *online):
+        picked += has[::every].tolist()
+        for m in (method, *online):
             err[m] = np.linalg.norm(res.methods[m].sol.x_ecef_m - x_true, axis=1)
         graph_solve.solve_batch_graph = prefix_solves  # type: ignore[assignment]
         try:
-            bound = run_solve(drive, cfg, [args.method], Path(tmp) / "bound")
+            bound = run_solve(drive, cfg, [method], Path(tmp) / "bound")
         finally:
             graph_solve.solve_batch_graph = full
-        x_bound = bound.methods[args.method].sol.x_ecef_m
+        x_bound = bound.methods[method].sol.x_ecef_m
         err["causal_bound"] = np.linalg.norm(x_bound - x_true, axis=1)
     at = np.array(picked)
     ok = np.all([np.isfinite(e[at]) for e in err.values()], axis=0)
     mae = {m: float(np.mean(e[at][ok])) for m, e in err.items()}
-    out = {
+    return {
         "epochs": int(ok.sum()),
         "mae_3d_m": {m: round(v, 3) for m, v in mae.items()},
-        "vs_batch": {m: round(v / mae[args.method], 3) for m, v in mae.items()},
+        "vs_batch": {m: round(v / mae[method], 3) for m, v in mae.items()},
+        "vs_bound": {m: round(v / mae["causal_bound"], 3) for m, v in mae.items()},
     }
-    print(json.dumps(out, indent=2))
 
 
 if __name__ == "__main__":

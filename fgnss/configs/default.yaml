@@ -59,9 +59,9 @@ graph:
   jump_clock_sigma_s: 1.0e-2 # after a receiver clock jump the clock link is this loose (s)
   lag_s: 10.0                # fixed-lag-ne window (s)
   max_gap_s: 120.0          # a longer time gap restarts the graph (status gap_restart)
-  relinearize_threshold: 5.0 # iSAM2: relinearise a state that moved more (m, m/s, rad); pseudoranges
-                             # are linear to 1e-7 m over metres; 0.1 put tst2019's p99 update at 190 ms
-  relinearize_skip: 10       # iSAM2: relinearisation check every N updates
+  relinearize_threshold: 0.5 # iSAM2: relinearise a state that moved more, in metres of range
+                             # (m, m/s, clock and drift times c, 10 m per rad of attitude)
+  relinearize_skip: 1        # iSAM2: relinearisation check every N updates
   online_extra_updates: 0    # iSAM2: extra relinearisation passes per epoch
   covariance: true           # batch: per-epoch marginal covariances
   batch_rel_tol: 1.0e-4      # optimiser stop (relative cost decrease); 1e-10 for um agreement

@@ -2,8 +2,8 @@
 # and latency. Each epoch's fix is emitted when it is processed.
 graph:
   lag_s: 10.0                # fixed-lag window (s): memory and update time stay constant
-  relinearize_threshold: 5.0 # iSAM2: relinearise only states that moved more than 5 m
-  relinearize_skip: 10       # check every 10 updates (tst2019: median 1.9 ms, p99 15 ms)
+  relinearize_threshold: 0.5 # iSAM2: relinearise states that moved more (metres of range)
+  relinearize_skip: 1        # checked each update, from the newest states down (bounded time)
   online_extra_updates: 0    # extra passes per epoch cost latency for ~no accuracy
   covariance: false          # batch-only marginals off
   motion: dynamic            # no look-ahead: stops are detected causally from Doppler

@@ -15,6 +15,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import Config
+from fgnss.gnss.constants import CLIGHT_MPS
 from fgnss.gnss.tdcp import PairResult
 from fgnss.graph.builder import DriveGraphBuilder, EpochInput, Fix, TdcpLink
 from fgnss.graph.factors import key_dim, key_pose
@@ -365,12 +366,12 @@ class OnlineEngine:
 
     `mode="isam2"` keeps the whole drive in iSAM2 (smoothed estimates of every epoch at the
     end via `smoothed()`): each update adds only the new epoch's factors and relinearises
-    what moved past `graph.relinearize_threshold`. `mode="fixed-lag"` keeps the last
-    `graph.lag_s` (older states marginalised: bounded memory) and solves that window again
-    (Levenberg-Marquardt, every kernel's weight from the current estimate) at every epoch:
-    on tst2019 its causal fixes are 10.1 m MAE where iSAM2's are 19.6 (and GTSAM's
-    IncrementalFixedLagSmoother's 22.8): incremental updates leave a redescending kernel's
-    weights where the first guess put them, in an NLOS-heavy stop tens of metres off."""
+    the states it moved past `graph.relinearize_threshold` metres of range
+    (`relinearize_thresholds`; the kernels' weights follow only then). `mode="fixed-lag"`
+    keeps the last `graph.lag_s` (older states marginalised: bounded memory) and solves that
+    window again (Levenberg-Marquardt, every kernel's weight from the current estimate) at
+    every epoch. tst2019 causal MAE 3D: iSAM2 9.20 m, fixed-lag 8.82, batch 6.92 (iSAM2 was
+    18.8 while its clocks never relinearised; GTSAM's IncrementalFixedLagSmoother 22.8)."""
 
     def __init__(
         self, cfg: Config, n_clk: int, mode: str = "isam2", static_drive: bool = False
@@ -380,9 +381,14 @@ class OnlineEngine:
         self.keys: list[int] = []  # iSAM2: every state key in time order (smoothed())
         self.tdcp: list[TdcpLink] = []  # iSAM2: the displacement factors (index in iSAM2's)
         params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(cfg.graph.relinearize_threshold)
+        params.setRelinearizeThreshold(
+            relinearize_thresholds(cfg.graph.relinearize_threshold, n_clk)
+        )
         params.relinearizeSkip = cfg.graph.relinearize_skip
         params.setFactorization("QR")
+        # relinearisation checked from the newest clique down, only as deep as states moved:
+        # the whole-tree check each update grew with the drive (tst2019 median 11 -> 4 ms)
+        params.enablePartialRelinearizationCheck = True
         if mode == "isam2":
             self.isam: gtsam.ISAM2 | None = gtsam.ISAM2(params)
             self.lag: gtsam.BatchFixedLagSmoother | None = None
@@ -450,6 +456,25 @@ class OnlineEngine:
                                          chrono_ordering(self.keys))  # fmt: skip
         assert self.lag is not None
         return self.lag.calculateEstimate()
+
+
+ATTITUDE_RANGE_M_PER_RAD = 10.0  # iSAM2 thresholds: 0.1 rad of attitude weighs as 1 m
+
+
+def relinearize_thresholds(range_m: float, n_clk: int) -> gtsam.ISAM2ThresholdMap:
+    """iSAM2's relinearisation thresholds per kind of state, all `range_m` metres of range:
+    position (m), velocity (m/s), 1/10 rad of attitude, the clocks and the drift (kept in s
+    and s/s: one threshold of a few metres for all left them never relinearised, and with
+    them each epoch's pseudorange kernels' weights as the first guess set them; tst2019
+    iSAM2 18.7 m MAE, 9.3 with these)."""
+    th = gtsam.ISAM2ThresholdMap()
+    rot = range_m / ATTITUDE_RANGE_M_PER_RAD
+    th.insert(("p", np.array([[rot], [rot], [rot], [range_m], [range_m], [range_m]])))
+    th.insert(("v", np.full((3, 1), range_m)))
+    th.insert(("d", np.array([[range_m / CLIGHT_MPS]])))
+    for c in range(n_clk):
+        th.insert((chr(ord("A") + c), np.array([[range_m / CLIGHT_MPS]])))
+    return th
 
 
 def solve_online(
