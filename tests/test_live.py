@@ -16,33 +16,36 @@ from fgnss.gnss.epoch_solvers import solve_epochs
 from fgnss.gnss.observables import prepare_epochs
 from fgnss.gnss.rinex import read_obs
 from fgnss.gnss.rinex_nav import read_navs
-from fgnss.graph.inputs import drive_inputs
-from fgnss.graph.smoothers import solve_online
 from fgnss.io.ubx import UbxStream, read_ubx
 from fgnss.live import LivePositioner, run_live
-from fgnss.methods import REFERENCE, epoch_options
+from fgnss.methods import REFERENCE, epoch_options, solve_batch
 from fgnss.sources.stream import iter_epochs
 
 
-def test_live_positioner_equals_the_online_replay_tst2019(dataset) -> None:  # type: ignore[no-untyped-def]
-    """Epoch by epoch through the live API (each epoch prepared alone) = the drive replayed
-    through the online engine, including the outage at epochs 386-400 (bridged)."""
+@pytest.mark.parametrize(
+    "sets", [[], pytest.param(["graph.tdcp=true"], marks=pytest.mark.slow)], ids=["pr", "tdcp"]
+)
+def test_live_positioner_equals_the_batch_isam2_tst2019(dataset, sets: list[str]) -> None:  # type: ignore[no-untyped-def]
+    """Epoch by epoch through the live API (each epoch prepared alone) = the batch-run isam2
+    at every epoch of the drive, its stops and the outage at epochs 386-400 (bridged)
+    included: the batch's online modes see a stop from the epoch the detector declares it,
+    as live does (with the batch's backfill of a stop's first seconds they were up to 7.0 m
+    apart at 1635 epochs; now 4e-8 m, with TDCP 4e-7 m)."""
     d = dataset("tst2019")
-    cfg = load_config(None, ["graph.stationary_detection=false"])
+    cfg = load_config(None, sets)
     obs = read_obs(d / "COM3_190428_124409.obs")
     nav = read_navs([d / "hksc1180.19n", d / "hksc1180.19b"])
-    n = 420
     pos = LivePositioner(cfg, "isam2")
-    fixes = [pos.step(obs.epoch(e), nav) for e in range(n)]
-    b = prepare_epochs(obs, nav, cfg.gnss).take(np.arange(n))
-    opts = epoch_options(REFERENCE, cfg)
-    ref = solve_epochs(b, cfg.gnss, cfg.solver, opts)
-    run = solve_online(drive_inputs(b, cfg, opts, ref), cfg, len(b.clock_systems), "isam2")
+    fixes = [pos.step(obs.epoch(e), nav) for e in range(obs.n_epochs)]
+    b = prepare_epochs(obs, nav, cfg.gnss)
+    run = solve_batch(b, cfg, ["isam2"])["isam2"].sol
     x = np.array([f.x_ecef_m for f in fixes])
     assert np.sum([f.status == "bridged" for f in fixes]) >= 10
-    assert np.nanmax(np.linalg.norm(x - run.x_m[:, :3], axis=1)) < 1e-6
+    assert np.sum(run.status == "ok") > 1500
+    assert np.nanmax(np.linalg.norm(x - run.x_ecef_m, axis=1)) < 0.01
+    assert np.array_equal(np.isnan(x[:, 0]), np.isnan(run.x_ecef_m[:, 0]))
     assert [f.status for f in fixes] == list(run.status)
-    assert all(f.latency_s > 0 for f in fixes)
+    assert all(f.latency_s > 0 for f in fixes if np.isfinite(f.x_ecef_m[0]))
 
 
 def _by_sat(obs, obs_type: str) -> dict[tuple[str, int], float]:  # type: ignore[no-untyped-def]

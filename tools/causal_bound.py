@@ -10,8 +10,8 @@ r"""How close can a causal estimator get to the batch? The causal bound of a dri
 
 For every `--every`-th epoch with truth, the batch graph of `--method` (fgo or fgo-ne) is
 solved over the epochs up to it and only that epoch's fix is kept: each fix uses the past
-alone, converged as the batch converges (the inputs are prepared as the batch prepares them,
-so the stop detector's backfill of a stop's first epochs is the only look-ahead). Prints the
+alone, converged as the batch converges (the inputs prepared as the online modes prepare
+them: a stop from the epoch the detector declares it, not backfilled). Prints the
 3D MAE at those epochs of the batch, of that causal bound, and of the online modes (isam2,
 fixed-lag; -ne with fgo-ne), with their ratios to the batch: an online mode at the bound has
 nothing left to gain from its solver, only from the model.
@@ -109,11 +109,18 @@ def causal_bound(
         picked += has[::every].tolist()
         for m in (method, *online):
             err[m] = np.linalg.norm(res.methods[m].sol.x_ecef_m - x_true, axis=1)
+        inputs_of = graph_solve.drive_inputs
+
+        def causal_inputs(*a: Any, **kw: Any) -> Any:  # stops as the online modes see them
+            return inputs_of(*a, **{**kw, "causal": True})
+
         graph_solve.solve_batch_graph = prefix_solves  # type: ignore[assignment]
+        graph_solve.drive_inputs = causal_inputs
         try:
             bound = run_solve(drive, cfg, [method], Path(tmp) / "bound")
         finally:
             graph_solve.solve_batch_graph = full
+            graph_solve.drive_inputs = inputs_of
         x_bound = bound.methods[method].sol.x_ecef_m
         err["causal_bound"] = np.linalg.norm(x_bound - x_true, axis=1)
     at = np.array(picked)

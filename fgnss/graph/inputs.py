@@ -87,6 +87,7 @@ def drive_inputs(
     last_fix_m: FloatArray | None = None,
     odometry: list[RelativePose | None] | None = None,
     prev_phase: PhaseEpoch | None = None,
+    causal: bool = False,
 ) -> DriveInputs:
     """Measurements of every epoch under the gate's `weights`, evaluated at the WLS fix
     `ref` (or, without one, at the last fix: the elevation mask and delays hardly move over
@@ -94,7 +95,9 @@ def drive_inputs(
     live epoch-by-epoch use). The robust kernel wraps every pseudorange under
     `graph.robust_all`, else only those the weights mark (`gating.policy: robust`). With
     `graph.tdcp`, each epoch's carrier-phase displacement from the one before (`prev_phase`:
-    the epoch before the batch) at the same reference positions."""
+    the epoch before the batch) at the same reference positions. `causal` (the online
+    modes): a stop from the epoch the detector declares it, as live has it, not from the
+    slow run's start."""
     t0 = int(batch.t_ns[0])
     ok = ref_fixes(ref)
     # the model is evaluated at each epoch's WLS fix, or the last one before it
@@ -116,7 +119,7 @@ def drive_inputs(
         if m is not None:
             meas_of[e] = m
     vel = doppler_velocity(batch, ref.x_ecef_m, ok)
-    stationary = stationary_epochs(batch, ref, cfg, vel)
+    stationary = stationary_epochs(batch, ref, cfg, vel, causal)
     tdcp = None
     if cfg.graph.tdcp:
         x_ref = np.full((batch.n_epochs, 3), np.nan)
@@ -151,11 +154,15 @@ def drive_inputs(
 
 
 def stationary_epochs(
-    batch: EpochBatch, ref: EpochSolutions, cfg: Config, vel: DopplerVelocity | None = None
+    batch: EpochBatch,
+    ref: EpochSolutions,
+    cfg: Config,
+    vel: DopplerVelocity | None = None,
+    causal: bool = False,
 ) -> BoolArray:
     """Per epoch, whether the receiver stands still: every epoch of a static drive
     (`is_static`), else the epochs of every slow run `StopDetector` declares a stop, from the
-    run's start (a car at a light or a stop)."""
+    run's start (a car at a light or a stop; `causal`: from the epoch it is declared)."""
     n = batch.n_epochs
     if is_static(ref, cfg):
         return np.ones(n, bool)
@@ -169,7 +176,7 @@ def stationary_epochs(
     out = np.zeros(n, bool)
     for e in range(n):
         if det.update(e, float(t_s[e]), float(speed[e])) and det.run_start is not None:
-            out[det.run_start : e + 1] = True
+            out[e if causal else det.run_start : e + 1] = True
     return out
 
 

@@ -53,7 +53,8 @@ def solve_graph(
     name = name or mode
 
     def run_mode(yaw: FloatArray | None) -> GraphRun:
-        inp = drive_inputs(batch, cfg, opts, ref, weights, yaw, odometry=odometry)
+        inp = drive_inputs(batch, cfg, opts, ref, weights, yaw, odometry=odometry,
+                           causal=mode in ("isam2", "fixed-lag"))  # fmt: skip
         if mode in ("batch", "gnc"):
             r = solve_batch_graph(inp, cfg, n_clk, mode == "gnc", progress, name)
         else:
