@@ -15,10 +15,9 @@ import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import Config
-from fgnss.gnss.constants import CLIGHT_MPS
 from fgnss.gnss.tdcp import PairResult
 from fgnss.graph.builder import DriveGraphBuilder, EpochInput, Fix, TdcpLink
-from fgnss.graph.factors import key_dim, key_pose
+from fgnss.graph.factors import key_dim, key_pose, relinearize_thresholds
 from fgnss.graph.inputs import DriveInputs
 
 FloatArray = npt.NDArray[np.float64]
@@ -456,25 +455,6 @@ class OnlineEngine:
                                          chrono_ordering(self.keys))  # fmt: skip
         assert self.lag is not None
         return self.lag.calculateEstimate()
-
-
-ATTITUDE_RANGE_M_PER_RAD = 10.0  # iSAM2 thresholds: 0.1 rad of attitude weighs as 1 m
-
-
-def relinearize_thresholds(range_m: float, n_clk: int) -> gtsam.ISAM2ThresholdMap:
-    """iSAM2's relinearisation thresholds per kind of state, all `range_m` metres of range:
-    position (m), velocity (m/s), 1/10 rad of attitude, the clocks and the drift (kept in s
-    and s/s: one threshold of a few metres for all left them never relinearised, and with
-    them each epoch's pseudorange kernels' weights as the first guess set them; tst2019
-    iSAM2 18.7 m MAE, 9.3 with these)."""
-    th = gtsam.ISAM2ThresholdMap()
-    rot = range_m / ATTITUDE_RANGE_M_PER_RAD
-    th.insert(("p", np.array([[rot], [rot], [rot], [range_m], [range_m], [range_m]])))
-    th.insert(("v", np.full((3, 1), range_m)))
-    th.insert(("d", np.array([[range_m / CLIGHT_MPS]])))
-    for c in range(n_clk):
-        th.insert((chr(ord("A") + c), np.array([[range_m / CLIGHT_MPS]])))
-    return th
 
 
 def solve_online(
