@@ -53,14 +53,17 @@ def relinearize_thresholds(range_m: float, n_clk: int) -> gtsam.ISAM2ThresholdMa
     position (m), velocity (m/s), 1/10 rad of attitude, the clocks and the drift (kept in s
     and s/s: one threshold of a few metres for all left them never relinearised, and with
     them each epoch's pseudorange kernels' weights as the first guess set them; tst2019
-    iSAM2 18.7 m MAE, 9.3 with these)."""
-    th = gtsam.ISAM2ThresholdMap()
+    iSAM2 18.7 m MAE, 9.6 with these)."""
     rot = range_m / ATTITUDE_RANGE_M_PER_RAD
-    th.insert(("p", np.array([[rot], [rot], [rot], [range_m], [range_m], [range_m]])))
-    th.insert(("v", np.full((3, 1), range_m)))
-    th.insert(("d", np.array([[range_m / CLIGHT_MPS]])))
-    for c in range(n_clk):
-        th.insert((chr(ord("A") + c), np.array([[range_m / CLIGHT_MPS]])))
+    per_key = [
+        (key_pose(0), [rot] * 3 + [range_m] * 3),
+        (key_vel(0), [range_m] * 3),
+        (key_drift(0), [range_m / CLIGHT_MPS]),
+        *((key_clk(c, 0), [range_m / CLIGHT_MPS]) for c in range(n_clk)),
+    ]
+    th = gtsam.ISAM2ThresholdMap()
+    for key, limit in per_key:  # iSAM2 keys its thresholds by the symbol's character
+        th.insert((chr(key >> _CHR_SHIFT), np.array(limit, dtype=np.float64)[:, None]))
     return th
 
 

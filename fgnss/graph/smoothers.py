@@ -369,7 +369,7 @@ class OnlineEngine:
     (`relinearize_thresholds`; the kernels' weights follow only then). `mode="fixed-lag"`
     keeps the last `graph.lag_s` (older states marginalised: bounded memory) and solves that
     window again (Levenberg-Marquardt, every kernel's weight from the current estimate) at
-    every epoch. tst2019 causal MAE 3D: iSAM2 9.20 m, fixed-lag 8.82, batch 6.92 (iSAM2 was
+    every epoch. tst2019 causal MAE 3D: iSAM2 9.61 m, fixed-lag 9.34, batch 6.92 (iSAM2 was
     18.8 while its clocks never relinearised; GTSAM's IncrementalFixedLagSmoother 22.8)."""
 
     def __init__(

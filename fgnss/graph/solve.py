@@ -51,10 +51,10 @@ def solve_graph(
         return solve_epoch_graphs(batch, cfg, opts, ref, weights), None
     n_clk = len(batch.clock_systems)
     name = name or mode
+    causal = mode in ("isam2", "fixed-lag")  # their fixes, stops and σ from the past only
 
     def run_mode(yaw: FloatArray | None) -> GraphRun:
-        inp = drive_inputs(batch, cfg, opts, ref, weights, yaw, odometry=odometry,
-                           causal=mode in ("isam2", "fixed-lag"))  # fmt: skip
+        inp = drive_inputs(batch, cfg, opts, ref, weights, yaw, odometry=odometry, causal=causal)
         if mode in ("batch", "gnc"):
             r = solve_batch_graph(inp, cfg, n_clk, mode == "gnc", progress, name)
         else:
@@ -92,7 +92,6 @@ def solve_graph(
         log.warning(
             "%s: %d receiver clock jump(s) detected; the clock link was cut there", name, n_jump
         )
-    causal = mode in ("isam2", "fixed-lag")  # their fixes (and σ) from the past only
     return to_solutions(run, batch, cfg, opts, weights, ref.status, causal), run
 
 
