@@ -39,7 +39,7 @@ def config_reference() -> str:
     lines = [
         "# Configuration reference",
         "",
-        "Generated from the config models (`fgnss/config.py`) and the comments of",
+        "Generated from the config models (`fgnss/config*.py`) and the comments of",
         "`configs/default.yaml` by `python tools/gen_config_docs.py`; a test keeps it current.",
         "Override any key with `--set key=value` (YAML value) or a YAML file (`--config`).",
         "",

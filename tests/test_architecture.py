@@ -20,7 +20,14 @@ LAYERS: list[tuple[str, ...]] = [
     ("fgnss.gating", "fgnss.graph"),
     ("fgnss.io",),
     ("fgnss.lidar", "fgnss.gnss"),
-    ("fgnss.config", "fgnss.config_docs", "fgnss.errors", "fgnss.status"),
+    (
+        "fgnss.config",
+        "fgnss.config_docs",
+        "fgnss.config_lidar",
+        "fgnss.config_types",
+        "fgnss.errors",
+        "fgnss.status",
+    ),
 ]
 
 
