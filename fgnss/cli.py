@@ -13,6 +13,7 @@ import typer
 
 from fgnss import __version__
 from fgnss.errors import FgnssError
+from fgnss.sim.scenario import PRESETS
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -313,9 +314,7 @@ def _demo_drives(out: Path, index: list[str]) -> None:
 def simulate(
     scenario: Annotated[
         str,
-        typer.Option(
-            "--scenario", help="static_busstop | dynamic_drive | narrow_canyon | FILE.yaml"
-        ),
+        typer.Option("--scenario", help=f"{' | '.join(PRESETS)} | FILE.yaml"),
     ],
     out: Annotated[Path, typer.Option("--out", help="Output folder.")],
     seed: Annotated[int, typer.Option("--seed", help="Random seed (same seed, same files).")] = 0,

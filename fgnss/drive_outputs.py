@@ -113,7 +113,8 @@ def write_frames_and_detections(
 
 ODOMETRY_COLUMNS = (
     "gps_week", "tow_s", "dx_m", "dy_m", "dz_m", "droll_deg", "dpitch_deg", "dyaw_deg",
-    "quality", "n_scans", "status",
+    "quality", "n_scans", "status", "sigma_x_m", "sigma_y_m", "sigma_z_m", "plane_info_min",
+    "free_axes",
 )  # fmt: skip
 
 
@@ -123,14 +124,17 @@ def write_odometry(
     drive: DriveSource,
     ref: EpochSolutions,
     cfg: Config,
+    tolerance_s: float,
     progress: bool = False,
 ) -> list[RelativePose | None] | None:
     """odometry.csv: per GNSS epoch the LiDAR odometry since the previous epoch in the body
     frame of the previous one (dx, dy, dz, droll, dpitch, dyaw), its quality (the lowest
     share of scan points next to the map among the scans it rests on), how many scans and
     its status (`ok`, `no_odometry` at the first epoch or without scans, else the first
-    rejection: `poor_fit`, `far_from_prediction`, `few_points`, `disagrees_with_doppler`);
-    returns the graph's
+    rejection: `poor_fit`, `far_from_prediction`, `few_points`, `disagrees_with_doppler`),
+    the factor's translation sigma per body axis (m; NaN without a factor), the smallest
+    eigenvalue of the scans' point-to-plane information per point and how many directions
+    fall below `odometry.min_plane_information` (unconstrained); returns the graph's
     relative-pose inputs (None without scans)."""
     from fgnss.lidar.odometry import rpy_of
     from fgnss.stages.odometry import drive_odometry
@@ -139,27 +143,33 @@ def write_odometry(
         from tqdm import tqdm
 
         tqdm.write(f"{drive.name}: LiDAR odometry over every scan")
-    odo = drive_odometry(drive, batch, ref, cfg)
+    odo = drive_odometry(drive, batch, ref, cfg, tolerance_s)
     if odo is None:
         log.warning("graph.lidar_odometry: no LiDAR scan could be read; solved without odometry")
         return None
+    factors = odo.factors(cfg)
+    min_info = cfg.odometry.min_plane_information
     with atomic_write(out / "odometry.csv") as f:
         f.write(",".join(ODOMETRY_COLUMNS) + "\n")
-        for e, o in enumerate(odo.epochs):
+        for e, (o, rp) in enumerate(zip(odo.epochs, factors, strict=True)):
             week, tow = int(batch.week[e]), float(batch.tow_s[e])
             if o is None:
-                f.write(f"{week},{tow:.3f}," + "nan," * 7 + "0,no_odometry\n")
+                f.write(f"{week},{tow:.3f}," + "nan," * 7 + "0,no_odometry" + ",nan" * 4 + ",0\n")
                 continue
             t, rpy = o.rel[:3, 3], np.degrees(rpy_of(o.rel))
+            sig = np.full(3, np.nan) if rp is None else np.sqrt(np.diag(rp.translation_cov_m2()))
+            info = np.full(3, np.nan) if o.info is None else np.linalg.eigvalsh(o.info)
+            n_free = int(np.sum(info < min_info)) if min_info > 0 else 0
             f.write(
                 f"{week},{tow:.3f},{t[0]:.4f},{t[1]:.4f},{t[2]:.4f},{rpy[0]:.4f},{rpy[1]:.4f},"
-                f"{rpy[2]:.4f},{o.fitness:.3f},{o.n_scans},{o.status}\n"
+                f"{rpy[2]:.4f},{o.fitness:.3f},{o.n_scans},{o.status},{sig[0]:.4f},{sig[1]:.4f},"
+                f"{sig[2]:.4f},{info[0]:.5f},{n_free}\n"
             )
     n_bad = sum(1 for o in odo.epochs if o is not None and o.status != "ok")
     if n_bad:
         log.warning("LiDAR odometry rejected at %d of %d epochs (odometry.csv)", n_bad,
                     len(odo.epochs))  # fmt: skip
-    return odo.factors(cfg)
+    return factors
 
 
 def spread_epochs(count: npt.NDArray[np.int64], n: int) -> npt.NDArray[np.intp]:

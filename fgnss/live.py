@@ -15,7 +15,7 @@ from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -38,6 +38,9 @@ from fgnss.graph.smoothers import OnlineEngine
 from fgnss.lidar.odometry import OK, OdometryEpoch
 from fgnss.sources.drive import Frame
 from fgnss.status import flag_fixes
+
+if TYPE_CHECKING:
+    from fgnss.stages.odometry import CausalOdometry
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -83,6 +86,7 @@ class LivePositioner:
         self.last_v_enu_mps: FloatArray | None = None
         self.last_r_nav_body: FloatArray | None = None
         self.odometry_counts: Counter[str] = Counter()  # graph.lidar_odometry: per status
+        self.odometry: CausalOdometry | None = None  # graph.lidar_odometry with frames
         # the map detectors' held labels (one memory per stream, as batch has one per drive)
         self.nlos_memory = NlosMemory(cfg.gating.nlos_hold_s, cfg.gating.cn0_drop_db)
 
@@ -104,12 +108,15 @@ class LivePositioner:
         obstacles: EpochObstacles | None = None,
         odometry: OdometryEpoch | None = None,
         r_nav_body: FloatArray | None = None,
+        frame: Frame | None = None,
     ) -> LiveFix:
         """The causal fix of the one epoch in `obs` (an epoch that cannot be used becomes a
         status, never an exception). With `obstacles`, its pseudoranges are gated per
-        `gating.policy` and its yaw enters the heading factors. With `odometry` (the LiDAR
-        motion since the last epoch; `graph.lidar_odometry`) and the epoch's INS attitude
-        `r_nav_body`, a relative-pose factor where it agrees with the Doppler velocities."""
+        `gating.policy` and its yaw enters the heading factors. With `graph.lidar_odometry`,
+        a relative-pose factor where the LiDAR motion since the last epoch agrees with the
+        Doppler velocities: from the epoch's `frame` (its scans registered here, as the batch
+        registers them: `CausalOdometry`), or a given `odometry` with the epoch's INS attitude
+        `r_nav_body`."""
         t_start = time.perf_counter()
         t_ns = int(obs.epoch_time_ns[0])
         nan3 = np.full(3, np.nan)
@@ -119,6 +126,7 @@ class LivePositioner:
         try:
             batch = prepare_epochs(obs, nav, self.cfg.gnss)
         except FgnssError:  # e.g. no ephemeris decoded yet on a fresh stream
+            self._frame_odometry(frame, self.last_v_enu_mps, None)  # the chain goes on
             self.last_phase = self.last_v_enu_mps = None
             return LiveFix(t_ns, nan3, nan3, "no_ephemeris", 0, 0.0)
         ref = solve_epochs(batch, self.cfg.gnss, self.cfg.solver, self.opts)
@@ -142,7 +150,9 @@ class LivePositioner:
         if ref_fixes(ref)[0]:
             self.last_fix_m = np.concatenate([ref.x_ecef_m[0], np.nan_to_num(ref.clock_m[0])])
         inp, mask = inputs.epochs[0], inputs.robust_masks[0]
-        if odometry is not None and self.cfg.graph.lidar_odometry:
+        if frame is not None and odometry is None:
+            inp.odometry = self._frame_odometry(frame, v_prev, self.last_v_enu_mps)
+        elif odometry is not None and self.cfg.graph.lidar_odometry:
             dt = 0.0 if t_prev_ns is None else (t_ns - t_prev_ns) * 1e-9
             inp.odometry = self._odometry_factor(odometry, v_prev, r_prev, dt)
         if self.t0_ns is None:
@@ -188,6 +198,21 @@ class LivePositioner:
         llh = ecef_to_geodetic(fix.x_ecef_m[None])[0]
         return LiveFix(t_ns, fix.x_ecef_m, llh, status, n_sat, time.perf_counter() - t_start)
 
+    def _frame_odometry(
+        self, frame: Frame | None, v_prev: FloatArray | None, v_cur: FloatArray | None
+    ) -> RelativePose | None:
+        """`graph.lidar_odometry`: the frame's scans registered, the motion since the last
+        epoch read and checked (`CausalOdometry.at_frame`), counted per status."""
+        if frame is None or not self.cfg.graph.lidar_odometry:
+            return None
+        from fgnss.stages.odometry import CausalOdometry, relative_pose
+
+        self.odometry = self.odometry or CausalOdometry(self.cfg)
+        e = self.odometry.at_frame(frame, v_prev, v_cur)
+        if e is not None:
+            self.odometry_counts[e.status] += 1
+        return relative_pose(e, self.cfg)
+
     def _odometry_factor(
         self,
         e: OdometryEpoch,
@@ -195,8 +220,9 @@ class LivePositioner:
         r_prev: FloatArray | None,
         dt_s: float,
     ) -> RelativePose | None:
-        """The relative-pose input of an epoch's odometry: checked against the Doppler
-        velocities of both epochs as batch checks it (`disagrees_with_doppler`)."""
+        """The relative-pose input of an odometry given to `step`: checked against the
+        Doppler velocities of both epochs as the frames' odometry is
+        (`disagrees_with_doppler`)."""
         from fgnss.stages.odometry import DOPPLER_GAP, disagrees_with_doppler, relative_pose
 
         v_cur = self.last_v_enu_mps
@@ -231,14 +257,12 @@ def run_live(
     the latency summary goes to `out/live-<name>.json` at the end (also on Ctrl-C). `out`
     may not hold or be among the `inputs` (files the epochs are read from)."""
     from fgnss.stages.obstacles import FrameObstacles
-    from fgnss.stages.odometry import OnlineOdometry, nav_r_body_rpy
 
     name = name or pos.mode
     lat: list[float] = []
     n_ep = n_fix = 0
     f = None
     stage: FrameObstacles | None = None
-    odo: OnlineOdometry | None = None
     from fgnss.io.results import RunFolder, note_written, write_json
 
     folder = None if out is None else RunFolder(out, inputs=inputs)
@@ -253,20 +277,16 @@ def run_live(
                 note_written(csv_path)
                 f = csv_path.open("w")
                 f.write(LIVE_HEADER)
-            obstacles = odometry = r_nav_body = None
+            obstacles = None
             t_frame = time.perf_counter()
             if frame is not None:
                 stage = stage or FrameObstacles(pos.cfg)
                 obstacles = stage.step(frame, pos.last_v_enu_mps).obstacles
                 if obstacles is None:  # no scan or no yaw: the gate sees nothing here
                     obstacles = EpochObstacles([], available=False)
-                if pos.cfg.graph.lidar_odometry:
-                    odo = odo or OnlineOdometry(pos.cfg)
-                    odometry = odo.at_frame(frame, pos.last_v_enu_mps)
-                    r_nav_body = nav_r_body_rpy(frame.roll_rad, frame.pitch_rad, frame.yaw_rad)
             elif pos.cfg.graph.lidar_odometry and n_ep == 0:
                 log.warning("graph.lidar_odometry: this stream has no LiDAR; no odometry")
-            fix = pos.step(obs, nav, obstacles, odometry, r_nav_body)
+            fix = pos.step(obs, nav, obstacles, frame=frame)
             if frame is not None:  # the latency includes the LiDAR stage
                 fix.latency_s = time.perf_counter() - t_frame
             n_ep += 1

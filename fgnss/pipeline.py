@@ -185,7 +185,9 @@ def _lidar(
     )
     odometry = None
     if cfg.graph.lidar_odometry:
-        odometry = write_odometry(out, batch, drive.lidar, ref, cfg, progress)
+        odometry = write_odometry(
+            out, batch, drive.lidar, ref, cfg, drive.pairing_tolerance_s, progress
+        )
     return obstacles, odometry
 
 

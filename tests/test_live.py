@@ -42,7 +42,7 @@ def test_live_positioner_equals_the_batch_isam2_tst2019(dataset, sets: list[str]
     x = np.array([f.x_ecef_m for f in fixes])
     assert np.sum([f.status == "bridged" for f in fixes]) >= 10
     assert np.sum(run.status == "ok") > 1500
-    assert np.nanmax(np.linalg.norm(x - run.x_ecef_m, axis=1)) < 0.01
+    assert np.nanmax(np.linalg.norm(x - run.x_ecef_m, axis=1)) < 1e-5
     assert np.array_equal(np.isnan(x[:, 0]), np.isnan(run.x_ecef_m[:, 0]))
     assert [f.status for f in fixes] == list(run.status)
     assert all(f.latency_s > 0 for f in fixes if np.isfinite(f.x_ecef_m[0]))
@@ -315,50 +315,44 @@ def test_batch_replay_and_live_give_identical_statuses(tmp_path: Path, detector:
 
 
 @pytest.mark.slow
-def test_online_odometry_in_the_live_replay(tmp_path: Path) -> None:
-    """`graph.lidar_odometry` in `fgnss live`: every scan registered as it comes (seeded by
-    the last epoch's Doppler velocity), read at each epoch, checked against the Doppler
-    motion as batch checks it: the same relative motions as the batch odometry within 2 cm,
-    the same rejections, and live isam2-ne as far below its no-odometry MAE as batch."""
+@pytest.mark.parametrize("tdcp", ["false", "true"])
+def test_live_odometry_equals_the_batch_isam2(tmp_path: Path, tdcp: str) -> None:
+    """`graph.lidar_odometry` in `fgnss live`: every scan registered as it comes, seeded by the
+    Doppler velocities of the last two epochs, read at each epoch and checked against the
+    Doppler motion by the one procedure the batch replays (`CausalOdometry`): the live replay
+    of the bag equals the batch-run isam2-ne at every epoch (with and without TDCP), the same
+    odometry statuses, and odometry below the no-odometry error. Before the batch and live
+    odometry were one procedure they differed by 2 cm (median) per epoch's motion."""
     import csv
+    from collections import Counter
 
     from fgnss.datasets import ensure_dataset
     from fgnss.eval.metrics import enu_errors
     from fgnss.outputs import truth_at_epochs
     from fgnss.pipeline import run_solve
     from fgnss.sources.drive import sim_drive, simulated
-    from fgnss.stages.odometry import OnlineOdometry, nav_r_body_rpy
 
     d = ensure_dataset("hk_drive_dynamic")
-    mae = {}
-    for on in ("false", "true"):
-        cfg = load_config(None, ["output.report=false", f"graph.lidar_odometry={on}"])
-        epochs = iter_epochs(str(d / "rover.obs"), [d / "rover.nav"], pace=0, drive=sim_drive(d))
-        pos = LivePositioner(cfg)
-        summary = run_live(pos, epochs, tmp_path / on, name="isam2-ne")
-        a = np.genfromtxt(tmp_path / on / "live-isam2-ne.csv", delimiter=",", names=True,
-                          dtype=None, encoding=None)  # fmt: skip
-        x = np.stack([a["x_ecef_m"], a["y_ecef_m"], a["z_ecef_m"]], axis=1)
-        res = run_solve(simulated(d), cfg, ["wls-ef"], tmp_path / f"b{on}")
-        llh = truth_at_epochs(simulated(d).truth, res.batch, cfg)
-        mae[on] = float(np.nanmean(np.linalg.norm(enu_errors(x, llh), axis=1)))
-    assert summary["odometry"]["ok"] >= 250, summary
-    assert mae["true"] <= 0.8 * mae["false"], mae
-    # the relative motions, epoch by epoch, against the batch odometry's
-    batch_rows = list(csv.DictReader((tmp_path / "btrue" / "odometry.csv").open()))
-    odo = OnlineOdometry(cfg)
-    pos = LivePositioner(cfg)
-    gaps, same = [], 0
-    for k, (obs, nav, frame) in enumerate(
-        iter_epochs(str(d / "rover.obs"), [d / "rover.nav"], pace=0, drive=sim_drive(d))
-    ):
-        assert frame is not None
-        e = odo.at_frame(frame, pos.last_v_enu_mps)
-        r = nav_r_body_rpy(frame.roll_rad, frame.pitch_rad, frame.yaw_rad)
-        pos.step(obs, nav, None, e, r)
-        b = batch_rows[k]
-        same += (e.status if e is not None else "no_odometry") == b["status"]
-        if e is not None and b["status"] == "ok" and e.status == "ok":
-            db = np.array([float(b["dx_m"]), float(b["dy_m"]), float(b["dz_m"])])
-            gaps.append(float(np.linalg.norm(e.rel[:3, 3] - db)))
-    assert len(gaps) >= 250 and np.median(gaps) <= 0.02 and same >= 0.95 * len(batch_rows)
+    cfg = load_config(None, ["output.report=false", "graph.lidar_odometry=true",
+                             f"graph.tdcp={tdcp}"])  # fmt: skip
+    epochs = iter_epochs(str(d / "rover.obs"), [d / "rover.nav"], pace=0, drive=sim_drive(d))
+    summary = run_live(LivePositioner(cfg), epochs, tmp_path / "live", name="isam2-ne")
+    a = np.genfromtxt(tmp_path / "live" / "live-isam2-ne.csv", delimiter=",", names=True,
+                      dtype=None, encoding=None)  # fmt: skip
+    x_live = np.stack([a["x_ecef_m"], a["y_ecef_m"], a["z_ecef_m"]], axis=1)
+    res = run_solve(simulated(d), cfg, ["isam2-ne"], tmp_path / "batch")
+    x_batch = res.methods["isam2-ne"].sol.x_ecef_m
+    assert np.array_equal(np.isnan(x_live[:, 0]), np.isnan(x_batch[:, 0]))
+    assert np.sum(np.isfinite(x_live[:, 0])) >= 250
+    # live-*.csv writes ECEF to 0.1 mm: that rounding is all there is between them
+    assert np.nanmax(np.linalg.norm(x_live - x_batch, axis=1)) < 1e-4
+    rows = list(csv.DictReader((tmp_path / "batch" / "odometry.csv").open()))
+    batch_counts = Counter(r["status"] for r in rows if r["status"] != "no_odometry")
+    assert summary["odometry"] == dict(batch_counts) and batch_counts["ok"] >= 250
+    # the factors do something: the same batch without them (measured 1.33 against 1.93 m;
+    # with TDCP, which carries most of the relative motion already, 0.83 against 0.85 m)
+    without = solve_batch(res.batch, cfg, ["isam2-ne"], obstacles=res.obstacles)["isam2-ne"]
+    llh = truth_at_epochs(simulated(d).truth, res.batch, cfg)
+    mae = [np.nanmean(np.linalg.norm(enu_errors(x, llh), axis=1))
+           for x in (x_batch, without.sol.x_ecef_m)]  # fmt: skip
+    assert mae[0] <= (0.8 if tdcp == "false" else 1.0) * mae[1], mae

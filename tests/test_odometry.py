@@ -13,7 +13,6 @@ from fgnss.lidar.odometry import (
     OK,
     ScanOdometry,
     body_T_lidar,
-    epoch_odometry,
     interpolate_pose,
     pose_matrix,
     rpy_of,
@@ -114,30 +113,53 @@ def test_a_registration_far_from_the_prediction_is_rejected() -> None:
 
 def test_epoch_chaining_reads_the_scan_chain_at_epoch_times() -> None:
     """10 Hz scan poses (in the LiDAR frame, 2 m above and 0.5 m ahead of the body origin)
-    read at 1 Hz epochs offset by 37 ms: the body motion between epochs, exactly."""
+    read at 1 Hz epochs offset by 37 ms, each epoch's frame bringing the scans up to the one
+    just after it (as `iter_frames` pairs them): the body motion between epochs, exactly;
+    an epoch 137 ms past the last scan is read on the last motion continued."""
+    from fgnss.lidar.odometry import ScanResult
+    from fgnss.stages.odometry import CausalOdometry
+
     t_scan = np.arange(0.0, 10.01, 0.1)
+    cfg = load_config(None, ["extrinsics.lidar_xyz_m=[0.5, 0.0, 2.0]"])
     btl = body_T_lidar((0.5, 0.0, 2.0), (0.0, 0.0, 0.0))
     body = _truth_poses(t_scan)
     lidar = body @ btl
-    from fgnss.lidar.odometry import ScanResult
+    t_ep = ((np.arange(1.0, 9.5, 1.0) + 0.037) * 1e9).astype(np.int64)
 
-    scans = [ScanResult(int(t * 1e9), p, np.eye(4), OK, 0.9, 1000, 0.0)
-             for t, p in zip(t_scan, lidar, strict=True)]  # fmt: skip
-    t_ep = (np.arange(1.0, 9.5, 1.0) + 0.037) * 1e9
-    ep = epoch_odometry(t_ep.astype(np.int64), scans, btl, 2.0)
+    def run(bad: int | None = None, upto_ns: int = 100_000_000) -> list:
+        odo, out, j = CausalOdometry(cfg), [], 0
+        for t in t_ep:
+            while j < len(t_scan) and t_scan[j] * 1e9 <= t + upto_ns:
+                status = FAR if j == bad else OK
+                rel = np.linalg.inv(lidar[max(j - 1, 0)]) @ lidar[j]
+                odo.scans.append(ScanResult(int(t_scan[j] * 1e9), lidar[j], rel, status, 0.9,
+                                            1000, 0.0))  # fmt: skip
+                j += 1
+            out.append(odo.at_epoch(int(t)))
+        return out
+
+    ep = run()
     assert ep[0] is None
+    t_ns = np.int64(t_scan * 1e9)
     for k in range(1, len(t_ep)):
         e = ep[k]
         assert e is not None and e.status == OK and e.n_scans >= 10
-        b0 = interpolate_pose(np.int64(t_scan * 1e9), body, int(t_ep[k - 1]))
-        b1 = interpolate_pose(np.int64(t_scan * 1e9), body, int(t_ep[k]))
+        b0 = interpolate_pose(t_ns, body, int(t_ep[k - 1]))
+        b1 = interpolate_pose(t_ns, body, int(t_ep[k]))
         assert b0 is not None and b1 is not None
         np.testing.assert_allclose(e.rel, np.linalg.inv(b0) @ b1, atol=1e-4)  # interpolation
     # a scan that failed between two epochs marks that epoch only
-    scans[45].status = FAR
-    ep = epoch_odometry(t_ep.astype(np.int64), scans, btl, 2.0)
-    bad = [k for k, e in enumerate(ep) if e is not None and e.status != OK]
+    bad = [k for k, e in enumerate(run(bad=45)) if e is not None and e.status != OK]
     assert bad == [4]
+    # the frames end 137 ms before the epochs (within MAX_EXTRAPOLATION_S): extrapolated
+    ahead = run(upto_ns=-100_000_000)
+    assert all(e is not None and e.status == OK for e in ahead[1:])
+    b0, b1 = (interpolate_pose(t_ns, body, int(t_ep[k])) for k in (3, 4))
+    assert b0 is not None and b1 is not None and ahead[4] is not None
+    # measured 3.1 mm over 7 m where the acceleration stops
+    assert np.linalg.norm(ahead[4].rel[:3, 3] - (np.linalg.inv(b0) @ b1)[:3, 3]) < 0.01
+    # and 337 ms before: beyond it, no odometry rather than a guess
+    assert all(e is None for e in run(upto_ns=-250_000_000))
 
 
 def test_odometry_on_a_drive_without_lidar_changes_nothing(tmp_path, caplog) -> None:  # type: ignore[no-untyped-def]
@@ -303,3 +325,106 @@ def test_the_odometry_factor_is_looser_along_the_motion() -> None:
     assert cost([0.06, 0.08, 0.0]) == pytest.approx(0.5 * (0.1 / 0.10) ** 2, rel=1e-6)
     assert cost([-0.08, 0.06, 0.0]) == pytest.approx(0.5 * (0.1 / 0.05) ** 2, rel=1e-6)
     assert cost([0.0, 0.0, 0.1]) == pytest.approx(0.5 * (0.1 / 0.05) ** 2, rel=1e-6)
+
+
+_HDL32_ELEV_RAD = np.radians(np.linspace(-30.67, 10.67, 32))  # the HDL-32E's 32 rings
+
+
+def _corridor_scan(pose: np.ndarray, rng: np.random.Generator, half_width_m: float = 15.0):  # type: ignore[no-untyped-def]
+    """A scan of an infinite flat corridor (road z = 0, walls y = +-half_width_m) by a beam
+    pattern fixed to the sensor (32 rings, 0.4 deg steps; ranges 2-60 m, 2 cm noise): the
+    points in the sensor frame and which are road."""
+    el, az = np.meshgrid(_HDL32_ELEV_RAD, np.radians(np.arange(0, 360, 0.4)), indexing="ij")
+    d_loc = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
+    d_loc = d_loc.reshape(-1, 3)
+    d, o = d_loc @ pose[:3, :3].T, pose[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_road = np.where(d[:, 2] < 0, -o[2] / d[:, 2], np.inf)
+        t_wall = np.where(d[:, 1] != 0, (np.sign(d[:, 1]) * half_width_m - o[1]) / d[:, 1], np.inf)
+    t = np.minimum(t_road, t_wall)
+    keep = np.isfinite(t) & (t > 2.0) & (t < 60.0)
+    r = t[keep] + rng.normal(0, 0.02, int(keep.sum()))
+    return d_loc[keep] * r[:, None], o[2] + d[keep, 2] * r < 0.15
+
+
+@pytest.mark.parametrize("min_information", [0.0, 0.002])
+def test_a_flat_corridor_leaves_the_motion_along_it_to_the_seed(min_information: float) -> None:
+    """10 Hz scans of a flat corridor at 8 m/s, seeded 0.1 m off (per axis) as a Doppler
+    velocity would: the scans' surfaces face across and up only (the smallest eigenvalue of
+    the point-to-plane information, ~3e-4, along the street), and ICP's reading along it is
+    the beam pattern's, not the motion (0.20 m mean error per scan against the seed's 0.07:
+    the old factor took it at 5 cm + 1 % of the distance). With `odometry.min_plane_information`
+    the motion along the street is the seed's and the factor's sigma along it
+    `unconstrained_sigma_m`; across and up the registration holds within 0.5 % of the
+    distance (measured 1.6 and 1.1 mm per 0.8 m) either way."""
+    from fgnss.lidar.odometry import motion_between
+    from fgnss.stages.odometry import relative_pose
+
+    rng = np.random.default_rng(3)
+    cfg = load_config(None, [f"odometry.min_plane_information={min_information}"])
+    t = np.arange(0.0, 3.01, 0.1)
+    truth = [pose_matrix(np.eye(3), np.array([8.0 * tk, -1.75 + 0.3 * np.sin(tk / 3), 1.9]))
+             for tk in t]  # fmt: skip
+    odo = ScanOdometry(cfg.odometry)
+    err, seed_err, results = [], [], []
+    for k, p in enumerate(truth):
+        seed = None
+        if k:
+            rel = np.linalg.inv(truth[k - 1]) @ p
+            seed = rel @ pose_matrix(rot_rpy(0, 0, np.radians(rng.normal(0, 0.1))),
+                                     rng.normal(0, 0.1, 3))  # fmt: skip
+        pts, road = _corridor_scan(p, rng)
+        results.append(odo.step(pts, int(t[k] * 1e9), None, seed, road))
+        if k and seed is not None:
+            err.append(results[-1].rel[:3, 3] - rel[:3, 3])
+            seed_err.append(seed[:3, 3] - rel[:3, 3])
+    e, s = np.abs(np.array(err)), np.abs(np.array(seed_err))
+    assert all(r.status == OK for r in results[1:])
+    info = results[-1].info
+    assert info is not None
+    evals, evecs = np.linalg.eigh(info)
+    assert evals[0] < 1e-3 and abs(evecs[0, 0]) > 0.99  # the unconstrained axis: along x
+    assert np.all(e[:, 1:].mean(axis=0) < 0.005 * 0.8)
+    ep = motion_between(truth[0] @ np.eye(4), results[-1].pose, results[1:])
+    rp = relative_pose(ep, cfg)
+    assert rp is not None
+    sig = np.sqrt(np.diag(rp.translation_cov_m2()))
+    if min_information > 0:
+        np.testing.assert_allclose(e[:, 0], s[:, 0], atol=2e-3)  # along: the seed's (~1 mm)
+        assert sig[0] > cfg.odometry.unconstrained_sigma_m and sig[1] < 0.1 and sig[2] < 0.1
+    else:  # the failure this guards against: worse than the seed, with a tight sigma
+        assert e[:, 0].mean() > 2 * s[:, 0].mean()
+        assert sig[0] < 0.5
+
+
+@pytest.mark.slow
+def test_odometry_in_a_flat_corridor_does_not_make_fgo_worse(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The degenerate case of issue 36: 40 s of 10 Hz scans in the simulator's flat corridor
+    (continuous facades without relief, no poles or parked cars). Before the registration's
+    information entered the factor, ICP read the beam pattern along the street (3.2 % short
+    of the distance over 90 s) and the factor took it at 5 cm + 1 %: here fgo-ne's RMS
+    horizontal 0.71 -> 0.99 m (`odometry.min_plane_information=0`, `odometry.kernel=none`).
+    Now the motion along the street is the seed's with `odometry.unconstrained_sigma_m`:
+    0.71 -> 0.69 m, MAE 3D 2.18 -> 2.12 m, and odometry.csv says which axis was free."""
+    import csv
+
+    from fgnss.pipeline import run_solve
+    from fgnss.sim.run import simulate
+    from fgnss.sim.scenario import load_scenario
+    from fgnss.sources.drive import simulated
+
+    sc = load_scenario("flat_corridor", 40.0)
+    sc = sc.model_copy(update={"lidar": sc.lidar.model_copy(update={"rate_hz": 10.0})})
+    simulate(sc, 12, tmp_path / "sim", progress=False)
+    got = {}
+    for on in ("false", "true"):
+        cfg = load_config(None, ["output.report=false", f"graph.lidar_odometry={on}"])
+        res = run_solve(simulated(tmp_path / "sim"), cfg, ["fgo-ne"], tmp_path / on)
+        got[on] = res.metrics["fgo-ne"]
+    for k in ("mae_3d_m", "rmse_h_m"):
+        assert got["true"][k] <= 1.02 * got["false"][k], (k, got)
+    rows = list(csv.DictReader((tmp_path / "true" / "odometry.csv").open()))
+    ok = [r for r in rows if r["status"] == "ok"]
+    assert len(ok) >= 0.9 * len(rows)
+    assert all(r["free_axes"] == "1" and float(r["sigma_x_m"]) >= 10.0 for r in ok)
+    assert all(float(r["sigma_y_m"]) < 0.1 and float(r["sigma_z_m"]) < 0.1 for r in ok)

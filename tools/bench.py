@@ -708,11 +708,14 @@ def bench_odometry_truth(data: Path, repeat: int) -> dict[str, Any]:
     """Issue 15: LiDAR odometry against the simulator's truth on the embedded drives as
     they are (1 Hz scans) and re-simulated at 10 Hz for their first 40 s (same scenario and
     seed): per epoch the error in % of the distance, KITTI's sub-sequence error (50-800 m),
-    the yaw drift per 100 m; targets 1 % (10 Hz) / 3 % (1 Hz), 0.5 deg / 100 m."""
+    the yaw drift per 100 m; targets 1 % (10 Hz) / 3 % (1 Hz), 0.5 deg / 100 m. Issue 36: the
+    flat corridor at 1 and 10 Hz, the error per body axis and the factor sigmas' 3-sigma
+    coverage per axis (>= 95 %)."""
     import tempfile
 
     from fgnss.datasets import DATASETS, ensure_dataset
     from fgnss.sim.run import simulate
+    from fgnss.sim.scenario import load_scenario
 
     out: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -725,9 +728,18 @@ def bench_odometry_truth(data: Path, repeat: int) -> dict[str, Any]:
             d = Path(tmp) / name
             simulate(sc, spec.seed, d, progress=False)
             out[f"{name}_10hz_40s"] = _odometry_score(d, spec.solve_sets)
+        # issue 36: the degenerate corridor (flat facades, nothing along the street)
+        for rate, dur in ((1.0, 120.0), (10.0, 40.0)):
+            sc = load_scenario("flat_corridor", dur)
+            sc = sc.model_copy(update={"lidar": sc.lidar.model_copy(update={"rate_hz": rate})})
+            d = Path(tmp) / f"corridor_{rate:g}hz"
+            simulate(sc, 21, d, progress=False)
+            out[f"flat_corridor_{rate:g}hz_{dur:g}s"] = _odometry_score(d, ())
     out["targets"] = {
         "*_10hz_40s.segment_error_pct": "<= 1", "*_1hz.segment_error_pct": "<= 3",
         "*.yaw_drift_deg_per_100m": "|x| <= 0.5",
+        "flat_corridor_10hz_40s.axis_error_pct[1:]": "<= 1 (across, up: the constrained axes)",
+        "*.within_3sigma": ">= 0.95 per axis",
     }  # fmt: skip
     return out
 

@@ -5,7 +5,7 @@ translation error in % of the distance, KITTI's sub-sequence error, yaw drift pe
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +16,7 @@ from fgnss.gnss.epoch_solvers import EpochSolutions
 from fgnss.gnss.frames import rot_rpy
 from fgnss.gnss.observables import EpochBatch
 from fgnss.lidar.odometry import OK, OdometryEpoch, pose_matrix, rpy_of
+from fgnss.sources.drive import PAIRING_TOLERANCE_S
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -35,6 +36,10 @@ class OdometryScore:
     # of SEGMENTS_M along runs of consecutive ok epochs, per metre, averaged (%; NaN: none)
     segment_error_pct: float = float("nan")
     segments: int = 0
+    # per body axis (x forward, y left, z up): sum |error| / distance (%), and with the
+    # factor sigmas given, the share of the ok epochs whose error is within 3 sigma
+    axis_error_pct: FloatArray = field(default_factory=lambda: np.full(3, np.nan))
+    within_3sigma: FloatArray = field(default_factory=lambda: np.full(3, np.nan))
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -46,6 +51,8 @@ class OdometryScore:
             "yaw_drift_deg_per_100m": round(self.yaw_drift_deg_per_100m, 4),
             "segment_error_pct": round(self.segment_error_pct, 3),
             "segments": self.segments,
+            "axis_error_pct": [round(float(v), 3) for v in self.axis_error_pct],
+            "within_3sigma": [round(float(v), 4) for v in self.within_3sigma],
         }
 
 
@@ -81,12 +88,15 @@ def score_odometry(
     epochs: list[OdometryEpoch | None],
     enu_m: FloatArray,
     rpy_rad: FloatArray,
+    sigma_m: list[FloatArray | None] | None = None,
 ) -> OdometryScore:
     """`epochs[k]`: the odometry from epoch k-1 to k (body frame); `enu_m` (E, 3) the
     truth's body positions at the epochs in a local level frame and `rpy_rad` (E, 3) its
-    attitude (roll, pitch, yaw); NaN rows are epochs without truth."""
+    attitude (roll, pitch, yaw); NaN rows are epochs without truth; `sigma_m[k]` the factor's
+    translation sigma per body axis (m), for the 3-sigma coverage."""
     err_sum = dist = yaw_err = seg_sum = 0.0
-    net = np.zeros(3)
+    net, axis_sum = np.zeros(3), np.zeros(3)
+    within, n_sig = np.zeros(3), 0
     n_ok = n = n_seg = 0
     run_odo: list[FloatArray] = []
     run_true: list[FloatArray] = []
@@ -112,22 +122,33 @@ def score_odometry(
         d = e.rel[:3, 3] - d_true
         err_sum += float(np.linalg.norm(d))
         net += d
+        axis_sum += np.abs(d)
+        sig = None if sigma_m is None else sigma_m[k]
+        if sig is not None:
+            within += np.abs(d) <= 3.0 * sig
+            n_sig += 1
         dist += float(np.linalg.norm(d_true))
         dyaw_true = np.angle(np.exp(1j * (rpy_rad[k, 2] - rpy_rad[k - 1, 2])))
         yaw_err += float(np.degrees(rpy_of(e.rel)[2] - dyaw_true))
     pct = 100.0 * err_sum / dist if dist > 0 else float("nan")
     drift = 100.0 * yaw_err / dist if dist > 0 else float("nan")
     seg = 100.0 * seg_sum / n_seg if n_seg else float("nan")
-    return OdometryScore(n_ok, n, dist, pct, net, drift, seg, n_seg)
+    axis = 100.0 * axis_sum / dist if dist > 0 else np.full(3, np.nan)
+    cover = within / n_sig if n_sig else np.full(3, np.nan)
+    return OdometryScore(n_ok, n, dist, pct, net, drift, seg, n_seg, axis, cover)
 
 
 def score_simulated_drive(
-    folder: str | Path, batch: EpochBatch, ref: EpochSolutions, cfg: Config
+    folder: str | Path,
+    batch: EpochBatch,
+    ref: EpochSolutions,
+    cfg: Config,
+    tolerance_s: float = PAIRING_TOLERANCE_S,
 ) -> OdometryScore:
     """The odometry of a drive written by `fgnss simulate` (every scan registered, seeded
-    as `fgnss solve` seeds them: `ref`'s Doppler velocity, the reference method's fixes
-    of the drive's `batch`, and the INS attitude) against its truth.csv and the bag's
-    attitude (the simulator's own)."""
+    as `fgnss solve` seeds them: `ref`'s Doppler velocity, the reference method's fixes of
+    the drive's `batch`, and the INS attitude; scans paired within `tolerance_s`) against
+    its truth.csv and the bag's attitude (the simulator's own)."""
     from fgnss.gnss.frames import ecef_to_enu, geodetic_to_ecef
     from fgnss.io.truth import read_truth
     from fgnss.sources.drive import sim_drive
@@ -135,11 +156,14 @@ def score_simulated_drive(
 
     d = Path(folder)
     drive = sim_drive(d)
-    odo = drive_odometry(drive, batch, ref, cfg)
+    odo = drive_odometry(drive, batch, ref, cfg, tolerance_s)
     att = drive.attitude()
     if odo is None or att is None:
         raise ValueError(f"{d}: no LiDAR scan or no attitude in the bag")
     llh = read_truth(d / "truth.csv").at(batch.t_ns)
     first = int(np.flatnonzero(np.all(np.isfinite(llh), axis=1))[0])
     enu = ecef_to_enu(geodetic_to_ecef(llh), llh[first])
-    return score_odometry(odo.epochs, enu, np.column_stack(att.at(batch.t_ns)))
+    sig = [
+        None if f is None else np.sqrt(np.diag(f.translation_cov_m2())) for f in odo.factors(cfg)
+    ]
+    return score_odometry(odo.epochs, enu, np.column_stack(att.at(batch.t_ns)), sig)

@@ -206,6 +206,8 @@ class DriveGraphBuilder:
         self.kernel = (
             None if cfg.graph.robust_kernel == "none" or not kernels else cfg.graph.robust_kernel
         )
+        o = cfg.odometry  # the relative-pose factors' kernel
+        self.odo_kernel = (o.kernel if kernels and o.kernel != "none" else None, o.kernel_k)
         self.n_clk = n_clk
         self.isb = cfg.graph.isb_rw_m > 0
         self.prev_seen = np.zeros(n_clk, dtype=bool)  # clock systems the last epoch observed
@@ -312,7 +314,7 @@ class DriveGraphBuilder:
         if linked:
             self._clock_links(graph, values, k, dt, jump, seen)
             if inp.odometry is not None:
-                graph.add(odometry_factor(k, inp.odometry))
+                graph.add(odometry_factor(k, inp.odometry, *self.odo_kernel))
             if inp.tdcp is not None:
                 poses = (pose_prev, self.prev_pose_lin)  # the motion factors' points
                 tdcp = TdcpLink(graph.size(), k, inp.tdcp, poses, (arm_prev, self.prev_arm))

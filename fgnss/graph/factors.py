@@ -70,26 +70,29 @@ def relinearize_thresholds(range_m: float, n_clk: int) -> gtsam.ISAM2ThresholdMa
 ROBUST_KERNELS = ("huber", "cauchy", "dcs", "gm", "tukey")
 
 
-_ESTIMATORS: dict[str, gtsam.noiseModel.mEstimator.Base] = {}
+_ESTIMATORS: dict[tuple[str, float | None], gtsam.noiseModel.mEstimator.Base] = {}
 
 
-def robust(kernel: str, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
-    """Wrap a noise model in an M-estimator (tuning constants in sigma units: Huber 1.345,
-    Cauchy 0.1 as in GTSAM's examples is too tight for pseudoranges, so 2.385; DCS 1,
-    Geman-McClure 1, Tukey 4.685). One estimator object per kernel is shared."""
+def robust(
+    kernel: str, base: gtsam.noiseModel.Base, k: float | None = None
+) -> gtsam.noiseModel.Base:
+    """Wrap a noise model in an M-estimator (tuning constants in sigma units of the whitened
+    error's norm: Huber 1.345, Cauchy 0.1 as in GTSAM's examples is too tight for
+    pseudoranges, so 2.385; DCS 1, Geman-McClure 1, Tukey 4.685; or `k`). One estimator
+    object per kernel and constant is shared."""
     m = gtsam.noiseModel.mEstimator
     make = {
-        "huber": lambda: m.Huber.Create(1.345),
-        "cauchy": lambda: m.Cauchy.Create(2.385),
-        "dcs": lambda: m.DCS.Create(1.0),
-        "gm": lambda: m.GemanMcClure.Create(1.0),
-        "tukey": lambda: m.Tukey.Create(4.685),
+        "huber": lambda c: m.Huber.Create(c or 1.345),
+        "cauchy": lambda c: m.Cauchy.Create(c or 2.385),
+        "dcs": lambda c: m.DCS.Create(c or 1.0),
+        "gm": lambda c: m.GemanMcClure.Create(c or 1.0),
+        "tukey": lambda c: m.Tukey.Create(c or 4.685),
     }
     if kernel not in make:
         raise ValueError(f"unknown robust kernel {kernel!r}; known: {', '.join(make)}")
-    if kernel not in _ESTIMATORS:
-        _ESTIMATORS[kernel] = make[kernel]()
-    return gtsam.noiseModel.Robust.Create(_ESTIMATORS[kernel], base)
+    if (kernel, k) not in _ESTIMATORS:
+        _ESTIMATORS[kernel, k] = make[kernel](k)
+    return gtsam.noiseModel.Robust.Create(_ESTIMATORS[kernel, k], base)
 
 
 @dataclass
@@ -401,26 +404,41 @@ def isb_factor(
 class RelativePose:
     """A measured body motion from the previous epoch (4x4: previous <- this) with its
     sigmas (rotation rad; translation m across the motion, and along it), for a
-    BetweenFactorPose3."""
+    BetweenFactorPose3; or its translation covariance (3x3, m^2, the previous body frame)."""
 
     rel: FloatArray
     sigma_rot_rad: float
     sigma_m: float
     sigma_along_m: float | None = None  # None: sigma_m
+    cov_trans_m2: FloatArray | None = None  # given: replaces sigma_m and sigma_along_m
+
+    def translation_cov_m2(self) -> FloatArray:
+        """The translation covariance (3x3, m^2, the previous epoch's body frame):
+        `cov_trans_m2`, else `sigma_along_m` along the measured displacement and `sigma_m`
+        across it."""
+        if self.cov_trans_m2 is not None:
+            return np.asarray(self.cov_trans_m2)
+        cov = np.eye(3) * self.sigma_m**2
+        d = self.rel[:3, 3]
+        n = float(np.linalg.norm(d))
+        if self.sigma_along_m is not None and n > 0:
+            u = d / n
+            cov += (self.sigma_along_m**2 - self.sigma_m**2) * np.outer(u, u)
+        return cov
 
 
-def odometry_factor(k: int, odo: RelativePose) -> gtsam.NonlinearFactor:
+def odometry_factor(
+    k: int, odo: RelativePose, kernel: str | None = None, kernel_k: float | None = None
+) -> gtsam.NonlinearFactor:
     """BetweenFactorPose3 from p_{k-1} to p_k (GTSAM's tangent order: rotation, translation)
-    with `sigma_along_m` along the measured displacement and `sigma_m` across it."""
+    with the translation covariance `RelativePose.translation_cov_m2`, in the M-estimator
+    `kernel` (constant `kernel_k` on the 6-D whitened error's norm) unless None."""
     cov = np.zeros((6, 6))
     cov[:3, :3] = np.eye(3) * odo.sigma_rot_rad**2
-    cov[3:, 3:] = np.eye(3) * odo.sigma_m**2
-    d = odo.rel[:3, 3]
-    n = float(np.linalg.norm(d))
-    if odo.sigma_along_m is not None and n > 0:
-        u = d / n
-        cov[3:, 3:] += (odo.sigma_along_m**2 - odo.sigma_m**2) * np.outer(u, u)
-    noise = gtsam.noiseModel.Gaussian.Covariance(cov)
+    cov[3:, 3:] = odo.translation_cov_m2()
+    noise: gtsam.noiseModel.Base = gtsam.noiseModel.Gaussian.Covariance(cov)
+    if kernel is not None:
+        noise = robust(kernel, noise, kernel_k)
     return gtsam.BetweenFactorPose3(key_pose(k - 1), key_pose(k), gtsam.Pose3(odo.rel), noise)
 
 

@@ -85,6 +85,61 @@ class ScanResult:
     fitness: float  # share of the scan's points next to the map after alignment (NaN: none)
     n_points: int
     seconds: float
+    # the registration's point-to-plane information per point (3x3, LiDAR frame of this scan:
+    # the mean of n n^T over the registered points' surface normals, `plane_information`);
+    # an eigenvalue near 0 is a direction the scan's surfaces do not constrain; None: none
+    info: FloatArray | None = None
+
+
+PLANE_NEIGHBOURS = 10  # points per normal (`plane_information`)
+PLANE_RADIUS_M = 1.5  # a normal's neighbours lie within this of the point
+PLANARITY_MIN = 0.6  # (l2 - l3) / l1 of the neighbourhood's covariance: a surface, not a blob
+
+
+def plane_information(points: FloatArray, cloud: FloatArray) -> FloatArray | None:
+    """The translation information of point-to-plane alignment per point: the mean of
+    n n^T (3x3) over the `points` whose `PLANE_NEIGHBOURS` nearest in `cloud` (both (N, 3),
+    one frame) lie within PLANE_RADIUS_M on a plane (planarity >= PLANARITY_MIN), n its
+    unit normal; its trace is 1, its eigenvalues say how much of the scan's surface faces
+    each direction (a corridor of flat walls: ~0 along the street). None with fewer than
+    PLANE_NEIGHBOURS planar points."""
+    from scipy.spatial import cKDTree
+
+    if len(points) < PLANE_NEIGHBOURS or len(cloud) < PLANE_NEIGHBOURS:
+        return None
+    dist, idx = cKDTree(cloud).query(points, k=PLANE_NEIGHBOURS)
+    near = cloud[idx]  # (N, k, 3)
+    centred = near - near.mean(axis=1, keepdims=True)
+    evals, evecs = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))  # ascending
+    l1 = np.maximum(evals[:, 2], 1e-12)
+    planar = (dist[:, -1] <= PLANE_RADIUS_M) & ((evals[:, 1] - evals[:, 0]) / l1 >= PLANARITY_MIN)
+    if planar.sum() < PLANE_NEIGHBOURS:
+        return None
+    n = evecs[planar, :, 0]
+    return np.asarray(np.einsum("ni,nj->ij", n, n) / len(n))
+
+
+def unconstrained_directions(info: FloatArray, min_information: float) -> FloatArray:
+    """The unit directions (k, 3) along which the information `info` (`plane_information`,
+    one frame) is below `min_information`."""
+    evals, evecs = np.linalg.eigh(info)
+    return np.asarray(evecs[:, evals < min_information].T)
+
+
+def follow_seed_where_unconstrained(
+    rel: FloatArray, seed: FloatArray, info: FloatArray, min_information: float
+) -> FloatArray:
+    """The registered motion `rel` (4x4, last <- this) with its translation along the
+    directions its scan does not constrain (`info` in this scan's frame) taken from the
+    `seed`: ICP's reading there is the sampling pattern's, not the motion (a flat corridor at
+    10 Hz: 3.2 % short of the distance)."""
+    free = unconstrained_directions(rel[:3, :3] @ info @ rel[:3, :3].T, min_information)
+    if not len(free):
+        return rel
+    out = rel.copy()
+    gap = rel[:3, 3] - seed[:3, 3]
+    out[:3, 3] = rel[:3, 3] - free.T @ (free @ gap)
+    return out
 
 
 def cloud_xyz(points: npt.NDArray[Any]) -> FloatArray:
@@ -281,6 +336,10 @@ class ScanOdometry:
         if above is not None or tilt_seed is not None:
             rel = self._compose(rel, rel_height, tilt_seed)
             new = self.pose @ rel
+        info = plane_information(source, down)
+        if info is not None and cfg.min_plane_information > 0:
+            rel = follow_seed_where_unconstrained(rel, motion, info, cfg.min_plane_information)
+            new = self.pose @ rel
         fitness = self._fitness(source, new)
         status = OK
         if not fitness >= cfg.min_fitness:
@@ -310,7 +369,7 @@ class ScanOdometry:
         # epochs around it get no odometry; the map is not updated from it
         self.pose = new
         return ScanResult(t_ns, new.copy(), rel.copy(), status, fitness, n_frame,
-                          time.perf_counter() - t0)  # fmt: skip
+                          time.perf_counter() - t0, info)  # fmt: skip
 
 
 @dataclass
@@ -321,6 +380,9 @@ class OdometryEpoch:
     status: str  # ok, or the worst status among the scans between them
     fitness: float  # the lowest fitness among those scans
     n_scans: int
+    # the mean of those scans' `ScanResult.info` in the previous epoch's body frame (None:
+    # no scan had one)
+    info: FloatArray | None = None
 
 
 def interpolate_pose(t_ns: npt.NDArray[np.int64], poses: FloatArray, t: int) -> FloatArray | None:
@@ -347,42 +409,19 @@ def scaled_motion(rel: FloatArray, a: float) -> FloatArray:
 
 def motion_between(prev: FloatArray, cur: FloatArray, scans: list[ScanResult]) -> OdometryEpoch:
     """The body motion between two epochs' poses (odom <- body) and the quality of the
-    `scans` whose registrations it rests on: the worst status, the lowest fitness."""
+    `scans` whose registrations it rests on: the worst status, the lowest fitness, their
+    mean information in the body frame at `prev`."""
     bad = [s.status for s in scans if s.status not in (OK, FIRST)]
     fit = [s.fitness for s in scans if np.isfinite(s.fitness)]
+    infos = []
+    for s in scans:
+        if s.info is not None:
+            r = prev[:3, :3].T @ s.pose[:3, :3]  # body (previous epoch) <- this scan's LiDAR
+            infos.append(r @ s.info @ r.T)
     return OdometryEpoch(
         np.linalg.inv(prev) @ cur,
         bad[0] if bad else OK,
         float(min(fit)) if fit else float("nan"),
         len(scans),
+        np.mean(infos, axis=0) if infos else None,
     )
-
-
-def epoch_odometry(
-    epoch_t_ns: npt.NDArray[np.int64],
-    scans: list[ScanResult],
-    body_t_lidar: FloatArray,
-    max_chain_s: float,
-) -> list[OdometryEpoch | None]:
-    """Per GNSS epoch the body-frame motion since the previous epoch, read off the scan
-    chain at the epochs' times; None at the first epoch, outside the chain, across gaps
-    longer than `max_chain_s`, or where a scan between them was not registered."""
-    t_scan = np.array([s.t_ns for s in scans], dtype=np.int64)
-    poses = np.array([s.pose for s in scans]) if scans else np.zeros((0, 4, 4))
-    lidar_t_body = np.linalg.inv(body_t_lidar)
-    out: list[OdometryEpoch | None] = [None] * len(epoch_t_ns)
-    prev: FloatArray | None = None
-    for k, t in enumerate(epoch_t_ns.tolist()):
-        cur = interpolate_pose(t_scan, poses, t)
-        if cur is not None:
-            cur = cur @ lidar_t_body  # odom <- body
-        if k > 0 and cur is not None and prev is not None:
-            t0 = int(epoch_t_ns[k - 1])
-            if (t - t0) * 1e-9 <= max_chain_s:
-                # the scans whose registrations the motion t0 -> t rests on: those after
-                # the one at or before t0, up to the first at or after t
-                lo = int(np.searchsorted(t_scan, t0, side="right"))
-                hi = int(np.searchsorted(t_scan, t, side="left"))
-                out[k] = motion_between(prev, cur, scans[lo : min(hi, len(scans) - 1) + 1])
-        prev = cur
-    return out

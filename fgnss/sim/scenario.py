@@ -220,6 +220,37 @@ PRESETS: dict[str, dict[str, Any]] = {
         },
         "traffic": {"cars": 30, "poles_per_100m": 2.0},
     },
+    # LiDAR odometry's degenerate case: a straight corridor of continuous flat facades without
+    # relief or gaps, no poles, no parked cars: ICP sees planes parallel to the motion and
+    # nothing along it (the along-street translation is unobserved); buses optional
+    # (`buses.moving_count`, `buses.parked_per_stop`), 1 or 10 Hz (`lidar.rate_hz`)
+    "flat_corridor": {
+        "name": "flat_corridor",
+        "street": {
+            "length_m": 1500.0,
+            "width_m": 30.0,
+            "sidewalk_m": 4.0,
+            "building_height_m": [10.0, 25.0],
+            "gap_probability": 0.0,
+            "relief_depth_m": 0.0,
+            "azimuth_deg": 15.0,
+        },
+        "ego": {
+            "mode": "drive",
+            "start_x_m": 60.0,
+            "lane_y_m": -1.75,
+            "cruise_mps": 8.0,
+            "stops_x_m": [700.0],
+            "stop_s": 15.0,
+        },
+        "buses": {
+            "stops_x_m": [400.0, 900.0],
+            "parked_per_stop": 1,
+            "moving_count": 40,
+            "speed_mps": [5.0, 9.0],
+        },
+        "traffic": {"cars": 0, "poles_per_100m": 0.0},
+    },
 }
 
 
@@ -246,7 +277,8 @@ def _validate(data: dict[str, Any], source: str) -> Scenario:
 
 
 def load_scenario(name_or_path: str | Path, duration_s: float | None = None) -> Scenario:
-    """A preset name (`static_busstop`, `dynamic_drive`, `narrow_canyon`) or a YAML file
+    """A preset name (`static_busstop`, `dynamic_drive`, `narrow_canyon`, `flat_corridor`) or
+    a YAML file
     (merged onto defaults, or onto a preset named by its `preset:` key)."""
     key = str(name_or_path)
     if key in PRESETS:

@@ -72,6 +72,8 @@ class Frame:
 
 
 ScanLoader = Callable[[], npt.NDArray[Any]]
+PAIRING_TOLERANCE_S = 0.05  # a scan pairs with an epoch within this (s)
+SCANS_SINCE_S = 5.0  # the odometry gets the scans this far before an epoch (iter_frames)
 
 
 class DriveSource(Protocol):
@@ -255,7 +257,7 @@ class Drive:
     lidar: DriveSource | None = None
     obstacles: Path | None = None
     rtklib_pos: Path | None = None
-    pairing_tolerance_s: float = 0.05  # a scan pairs with an epoch within this (s)
+    pairing_tolerance_s: float = PAIRING_TOLERANCE_S
     name: str = ""
 
     @property

@@ -17,7 +17,7 @@ from fgnss.gnss.obsdata import ObsData, order_epochs
 from fgnss.gnss.rinex import read_obs
 from fgnss.gnss.rinex_nav import read_navs
 from fgnss.io.ubx import UbxStream, is_ubx
-from fgnss.sources.drive import DriveSource, Frame, iter_frames
+from fgnss.sources.drive import SCANS_SINCE_S, DriveSource, Frame, iter_frames
 
 log = logging.getLogger(__name__)
 
@@ -38,9 +38,6 @@ class _NavMerge:
         if self._cache is None or self._cache[0] is not nav:
             self._cache = (nav, NavData.merge([nav, self.files]))
         return self._cache[1]
-
-
-SCANS_SINCE_S = 5.0  # live replays hand the odometry the scans this far before an epoch
 
 
 def parse_tcp(source: str) -> tuple[str, int] | None:

@@ -1,13 +1,13 @@
 """The LiDAR odometry of a drive: every scan of its stream (10 Hz LiDARs included, not only
 the scans paired with GNSS epochs) registered in time order, each seeded with the motion the
 GNSS Doppler velocity and the INS attitude predict since the last scan, then read at the
-GNSS epochs (`fgnss.lidar.odometry`)."""
+GNSS epochs (`fgnss.lidar.odometry`). One causal procedure (`CausalOdometry`) for the batch
+and the live run, so that the two cannot differ."""
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -16,24 +16,23 @@ import numpy.typing as npt
 from fgnss.config import Config
 from fgnss.errors import InputError
 from fgnss.gnss.epoch_solvers import EpochSolutions, ref_fixes
-from fgnss.gnss.frames import rot_rpy
+from fgnss.gnss.frames import ecef_to_geodetic, enu_rotation, rot_rpy
 from fgnss.gnss.observables import EpochBatch
 from fgnss.gnss.velocity import doppler_velocity
 from fgnss.graph.factors import RelativePose
-from fgnss.graph.guards import enu_rotation_at
 from fgnss.lidar.odometry import (
     OK,
     OdometryEpoch,
     ScanOdometry,
     ScanResult,
     body_T_lidar,
-    epoch_odometry,
     interpolate_pose,
     motion_between,
     scaled_motion,
     scan_xyz,
+    unconstrained_directions,
 )
-from fgnss.sources.drive import Attitude, DriveSource, Frame
+from fgnss.sources.drive import SCANS_SINCE_S, DriveSource, Frame, iter_frames
 from fgnss.stages.mapstage import seed_motion
 
 FloatArray = npt.NDArray[np.float64]
@@ -43,11 +42,9 @@ DOPPLER_GAP = "disagrees_with_doppler"
 
 @dataclass
 class DriveOdometry:
-    """Per GNSS epoch the odometry since the previous epoch (None where there is none), and
-    every scan's registration."""
+    """Per GNSS epoch the odometry since the previous epoch (None where there is none)."""
 
     epochs: list[OdometryEpoch | None]
-    scans: list[ScanResult]
 
     def factors(self, cfg: Config) -> list[RelativePose | None]:
         """The graph's relative-pose inputs (`relative_pose` of each epoch)."""
@@ -58,12 +55,21 @@ def relative_pose(e: OdometryEpoch | None, cfg: Config) -> RelativePose | None:
     """An `ok` epoch's odometry as the graph's relative-pose input, with sigmas from
     `odometry.sigma_*`: translation `sigma_m` across the motion and, along it, plus the
     share `sigma_frac` of the distance (registration errs in scale along the street: hk
-    1 Hz RMS 6.6 cm along, 2.8 across, 2.5 vertical for 4.9 m per epoch)."""
+    1 Hz RMS 6.6 cm along, 2.8 across, 2.5 vertical for 4.9 m per epoch); along the
+    directions the scans do not constrain (`odometry.min_plane_information`)
+    `odometry.unconstrained_sigma_m`, so that the motion prior and the Doppler carry them."""
     if e is None or e.status != OK:
         return None
     o = cfg.odometry
     dist = float(np.linalg.norm(e.rel[:3, 3]))
-    return RelativePose(e.rel, np.radians(o.sigma_deg), o.sigma_m, o.sigma_m + o.sigma_frac * dist)
+    out = RelativePose(e.rel, np.radians(o.sigma_deg), o.sigma_m, o.sigma_m + o.sigma_frac * dist)
+    if e.info is None or o.min_plane_information <= 0:
+        return out
+    free = unconstrained_directions(e.info, o.min_plane_information)
+    if not len(free):
+        return out
+    cov = out.translation_cov_m2() + o.unconstrained_sigma_m**2 * (free.T @ free)
+    return replace(out, cov_trans_m2=cov)
 
 
 def disagrees_with_doppler(
@@ -84,14 +90,6 @@ def disagrees_with_doppler(
     return gap > o.max_doppler_gap_m + o.max_doppler_gap_frac * float(np.linalg.norm(d))
 
 
-def _nav_r_body(att: Attitude | None, t_ns: int) -> FloatArray:
-    """Body -> nav (ENU) rotation from the INS at a time; identity without a yaw there."""
-    if att is None:
-        return np.eye(3)
-    roll, pitch, yaw = (float(a[0]) for a in att.at(np.array([t_ns])))
-    return nav_r_body_rpy(roll, pitch, yaw)
-
-
 def nav_r_body_rpy(roll_rad: float, pitch_rad: float, yaw_rad: float) -> FloatArray:
     """Body -> nav (ENU) rotation from INS angles; identity without a yaw."""
     if not np.isfinite(yaw_rad):
@@ -100,7 +98,9 @@ def nav_r_body_rpy(roll_rad: float, pitch_rad: float, yaw_rad: float) -> FloatAr
 
 
 def epoch_velocities_enu(batch: EpochBatch, ref: EpochSolutions) -> FloatArray:
-    """Per epoch the ENU velocity (m/s) from the WLS fixes' Doppler (NaN where none)."""
+    """Per epoch the ENU velocity (m/s) from the WLS fixes' Doppler (NaN where none), in the
+    ENU frame at the epoch's own fix (where the INS attitude is given; one rotation for the
+    whole drive would make the batch's seeds depend on the epochs to come)."""
     ok = ref_fixes(ref)
     out = np.full((batch.n_epochs, 3), np.nan)
     if not np.any(ok):
@@ -108,93 +108,40 @@ def epoch_velocities_enu(batch: EpochBatch, ref: EpochSolutions) -> FloatArray:
     vel = doppler_velocity(batch, ref.x_ecef_m, ok)
     good = np.all(np.isfinite(vel.v_ecef_mps), axis=1) & ok
     if np.any(good):
-        out[good] = vel.v_ecef_mps[good] @ enu_rotation_at(ref.x_ecef_m[good]).T
+        llh = ecef_to_geodetic(ref.x_ecef_m[good])
+        rot = enu_rotation(llh[:, 0], llh[:, 1])  # (n, 3, 3) ECEF -> ENU
+        out[good] = np.einsum("nij,nj->ni", rot, vel.v_ecef_mps[good])
     return out
 
 
-def velocity_seed(batch: EpochBatch, ref: EpochSolutions) -> Callable[[int], FloatArray | None]:
-    """The ENU velocity (m/s) at a time (GPST ns) from the WLS fixes' Doppler velocities
-    (linear between epochs; None farther than 1.5 s from any)."""
-    v_all = epoch_velocities_enu(batch, ref)
-    good = np.all(np.isfinite(v_all), axis=1)
-    if not np.any(good):
-        return lambda t: None
-    v_enu = v_all[good]
-    t_ep = batch.t_ns[good]
-
-    def at(t_ns: int) -> FloatArray | None:
-        j = int(np.searchsorted(t_ep, t_ns))
-        near = min(
-            abs(int(t_ep[min(j, len(t_ep) - 1)]) - t_ns), abs(int(t_ep[max(j - 1, 0)]) - t_ns)
-        )
-        if near > 1.5e9:
-            return None
-        return np.array([np.interp(t_ns, t_ep, v_enu[:, i]) for i in range(3)])
-
-    return at
+MAX_EXTRAPOLATION_S = 0.2  # an epoch this far past the last scan reads it ahead
+MAX_SEED_GAP_S = 1.5  # a Doppler velocity seeds the scans this close to its epoch (s)
+Velocity = FloatArray | None  # an epoch's ENU velocity (m/s), None where there is none
 
 
-def drive_odometry(
-    drive: DriveSource, batch: EpochBatch, ref: EpochSolutions, cfg: Config
-) -> DriveOdometry | None:
-    """Register every scan of the drive, seeded by the Doppler velocity and the INS attitude
-    (body motion R_prev^T [R_cur, v dt] expressed in the LiDAR frame); None without scans."""
-    att = drive.attitude()
-    vel_at = velocity_seed(batch, ref)
-    ex = cfg.extrinsics
-    btl = body_T_lidar(ex.lidar_xyz_m, ex.lidar_rpy_deg)
-    odo = ScanOdometry(cfg.odometry, btl)
-    scans: list[ScanResult] = []
-    prev: tuple[int, FloatArray] | None = None
-    for t_ns, load in drive.scans():
-        try:
-            points = load()
-        except Exception as err:  # a damaged scan costs itself only (status in frames.csv)
-            log.debug("odometry: scan at %d not decoded: %s", t_ns, err)
-            continue
-        r_nav_body = _nav_r_body(att, t_ns)
-        seed = None
-        if prev is not None:
-            v = vel_at(t_ns)
-            if v is not None:
-                seed = seed_motion(prev[1], r_nav_body, v, (t_ns - prev[0]) * 1e-9, btl)
-        sp = scan_xyz(points, cfg.odometry, cfg.lidar)
-        scans.append(odo.step(sp.xyz, t_ns, sp.times, seed, sp.ground))
-        prev = (t_ns, r_nav_body)
-    if not scans:
+def seed_velocity(t_ns: int, prev: tuple[int, Velocity], cur: tuple[int, Velocity]) -> Velocity:
+    """The ENU velocity (m/s) at a scan's time from the last two epochs' (time, velocity):
+    linear between them, held past either end, None farther than MAX_SEED_GAP_S from both.
+    Causal: a scan up to the current epoch's frame uses no later epoch."""
+    gap_ns = MAX_SEED_GAP_S * 1e9
+    known = [(t, v) for t, v in (prev, cur) if v is not None and abs(t_ns - t) <= gap_ns]
+    if not known:
         return None
-    epochs = epoch_odometry(batch.t_ns, scans, btl, cfg.odometry.max_chain_s)
-    _check_against_doppler(epochs, batch.t_ns, vel_at, att, cfg)
-    return DriveOdometry(epochs, scans)
+    if len(known) == 1 or known[0][0] == known[1][0]:
+        return known[-1][1]
+    (t0, v0), (t1, v1) = known
+    a = min(max((t_ns - t0) / (t1 - t0), 0.0), 1.0)
+    return np.asarray(v0 + a * (v1 - v0))
 
 
-def _check_against_doppler(
-    epochs: list[OdometryEpoch | None],
-    t_ns: npt.NDArray[np.int64],
-    vel_at: Callable[[int], FloatArray | None],
-    att: Attitude | None,
-    cfg: Config,
-) -> None:
-    """Mark `disagrees_with_doppler` (in place) the epochs `disagrees_with_doppler` finds."""
-    for k, e in enumerate(epochs):
-        if e is None or e.status != OK or k == 0:
-            continue
-        v0, v1 = vel_at(int(t_ns[k - 1])), vel_at(int(t_ns[k]))
-        if v0 is None or v1 is None:
-            continue
-        r0 = _nav_r_body(att, int(t_ns[k - 1]))
-        if disagrees_with_doppler(e, v0, v1, r0, (t_ns[k] - t_ns[k - 1]) * 1e-9, cfg):
-            e.status = DOPPLER_GAP
-
-
-MAX_EXTRAPOLATION_S = 0.2  # online: an epoch this far past the last scan reads it ahead
-
-
-class OnlineOdometry:
-    """Causal LiDAR odometry for `fgnss live`: each scan registered as it arrives, seeded with
-    the last epoch's Doppler velocity and the INS attitude (the batch run interpolates the
-    velocity between epochs), read at each GNSS epoch; an epoch up to MAX_EXTRAPOLATION_S
-    after the last scan is read on the last scan-to-scan motion continued."""
+class CausalOdometry:
+    """The LiDAR odometry of a drive as it comes, the same for `fgnss solve` and `fgnss live`
+    (batch replays the frames through it): at each GNSS epoch's frame every scan since the
+    last one (`Frame.scans_since`) is registered, seeded with the motion the Doppler
+    velocities of the last two epochs (`seed_velocity`) and the INS attitude predict; the
+    chain is read at the epoch (up to MAX_EXTRAPOLATION_S past the last scan on the last
+    scan-to-scan motion continued) and checked against the Doppler displacement
+    (`disagrees_with_doppler`)."""
 
     def __init__(self, cfg: Config) -> None:
         ex = cfg.extrinsics
@@ -205,11 +152,12 @@ class OnlineOdometry:
         self.scans: list[ScanResult] = []  # since the scan before the last epoch
         self.prev_scan: tuple[int, FloatArray] | None = None  # time, nav <- body
         self.prev_epoch: tuple[int, FloatArray] | None = None  # time, odom <- body
+        self.prev_frame: tuple[int, Velocity, FloatArray] | None = None  # t, v, nav <- body
 
     def add_scan(
-        self, t_ns: int, points: npt.NDArray[Any], r_nav_body: FloatArray, v_enu: FloatArray | None
+        self, t_ns: int, points: npt.NDArray[Any], r_nav_body: FloatArray, v_enu: Velocity
     ) -> ScanResult:
-        """Register one scan (`v_enu`: the last epoch's Doppler velocity, m/s, or None)."""
+        """Register one scan (`v_enu`: the seed velocity at its time, m/s, or None)."""
         seed = None
         if self.prev_scan is not None and v_enu is not None:
             dt = (t_ns - self.prev_scan[0]) * 1e-9
@@ -220,10 +168,12 @@ class OnlineOdometry:
         self.prev_scan = (t_ns, r_nav_body)
         return res
 
-    def at_frame(self, frame: Frame, v_enu: FloatArray | None) -> OdometryEpoch | None:
-        """Register the frame's scans since the last one (`Frame.scans_since`; the paired
-        scan is not decoded twice, a scan that does not decode is skipped), then the motion
-        since the last epoch (`at_epoch`)."""
+    def at_frame(self, frame: Frame, v_prev: Velocity, v_cur: Velocity) -> OdometryEpoch | None:
+        """The frame's scans registered (the paired one not decoded twice; one that does not
+        decode is skipped), then the body motion since the last epoch (`at_epoch`) checked
+        against the Doppler velocities `v_prev` of the last epoch and `v_cur` of this one."""
+        last = self.prev_frame
+        t_prev = frame.t_ns if last is None else last[0]
         for t_ns, load, roll, pitch, yaw in frame.scans_since:
             try:
                 points = (
@@ -232,8 +182,17 @@ class OnlineOdometry:
             except InputError as err:  # one bad scan never aborts a drive
                 log.debug("odometry: scan at %d not decoded: %s", t_ns, err)
                 continue
-            self.add_scan(t_ns, points, nav_r_body_rpy(roll, pitch, yaw), v_enu)
-        return self.at_epoch(frame.t_ns)
+            v = seed_velocity(t_ns, (t_prev, v_prev), (frame.t_ns, v_cur))
+            self.add_scan(t_ns, points, nav_r_body_rpy(roll, pitch, yaw), v)
+        r_cur = nav_r_body_rpy(frame.roll_rad, frame.pitch_rad, frame.yaw_rad)
+        out = self.at_epoch(frame.t_ns)
+        self.prev_frame = (frame.t_ns, v_cur, r_cur)
+        if out is None or out.status != OK or last is None or v_prev is None or v_cur is None:
+            return out
+        if disagrees_with_doppler(out, v_prev, v_cur, last[2], (frame.t_ns - t_prev) * 1e-9,
+                                  self.cfg):  # fmt: skip
+            out.status = DOPPLER_GAP
+        return out
 
     def _pose_at(self, t_ns: int) -> FloatArray | None:
         """odom <- body at a time: on the chain, or a little past its end."""
@@ -257,3 +216,28 @@ class OnlineOdometry:
         keep = [i for i, s in enumerate(self.scans) if s.t_ns <= t_ns]
         self.scans = self.scans[keep[-1] :] if keep else self.scans  # the chain from t_ns on
         return out
+
+
+def drive_odometry(
+    drive: DriveSource, batch: EpochBatch, ref: EpochSolutions, cfg: Config, tolerance_s: float
+) -> DriveOdometry | None:
+    """The drive's odometry as `fgnss live` has it: its frames (scans paired within
+    `tolerance_s`, with the scans since the last frame) replayed through `CausalOdometry`
+    with the WLS fixes' Doppler velocities of `ref`; None when no scan was registered."""
+    v_enu = epoch_velocities_enu(batch, ref)
+    odo = CausalOdometry(cfg)
+    epochs: list[OdometryEpoch | None] = []
+    frames = iter_frames(batch.t_ns, drive.scans(), drive.attitude(), tolerance_s, load=False,
+                         since_s=SCANS_SINCE_S)  # fmt: skip
+    n_scans = 0
+    for fr in frames:
+        k = fr.epoch
+        v_prev = _velocity(v_enu[k - 1]) if k > 0 else None
+        epochs.append(odo.at_frame(fr, v_prev, _velocity(v_enu[k])))
+        n_scans += len(fr.scans_since)
+    return DriveOdometry(epochs) if n_scans and odo.prev_scan is not None else None
+
+
+def _velocity(v_enu_mps: FloatArray) -> Velocity:
+    """An epoch's velocity, None where it has none (NaN)."""
+    return v_enu_mps if bool(np.all(np.isfinite(v_enu_mps))) else None
