@@ -203,6 +203,7 @@ class TdcpConfig(_Model):
     clock_change: Literal["common", "per_system"] = "common"  # receiver clock's, over a pair
     min_redundancy: PosInt = 2  # satellites beyond the unknowns (3 + clock changes) a pair needs
     doppler_gate_m: Pos = 1.5  # a displacement this far from the Doppler's (same satellites): none
+    partial: bool = True  # too few satellites for the tested pair: the directions they constrain
 
 
 class Config(_Model):

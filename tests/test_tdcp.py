@@ -171,9 +171,9 @@ def test_ubx_phases_carry_lock_time_and_give_displacements(data_dir: Path) -> No
 
 def test_one_clock_change_for_all_systems_gives_a_few_satellites_pairs(data_dir: Path) -> None:
     """The F9P log (a static antenna) with GPS and BeiDou: 6 satellites keep their phase from
-    epoch to epoch. One clock change per system needs 3 + 2 + 2 spare = 7 (no pair); one for
-    both (the systems' offsets do not move within a second) passes every pair, and the
-    displacements are the truth's zero within centimetres."""
+    epoch to epoch. One clock change per system needs 3 + 2 + 2 spare = 7 (no tested pair);
+    one for both (the systems' offsets do not move within a second) passes every pair, and
+    the displacements are the truth's zero within centimetres."""
     from fgnss.inputs import read_inputs
 
     p = data_dir / "ubx" / "f9p_rawx_sfrbx.ubx"
@@ -189,8 +189,14 @@ def test_one_clock_change_for_all_systems_gives_a_few_satellites_pairs(data_dir:
         t = drive_tdcp(b, np.where(ok[:, None], ref.x_ecef_m, np.nan), ok, cfg.gnss, cfg.tdcp)
         disp[how] = np.array([q.disp.d_ecef_m for q in t.pairs if q.disp is not None])
         if how == "per_system":
+            assert {q.status for q in t.pairs[1:]} == {"partial"}
+            no_partial = cfg.tdcp.model_copy(update={"partial": False})
+            t = drive_tdcp(b, np.where(ok[:, None], ref.x_ecef_m, np.nan), ok, cfg.gnss,
+                           no_partial)  # fmt: skip
             assert {q.status for q in t.pairs[1:]} == {"few_satellites"}
-    assert len(disp["per_system"]) == 0
+    # without the redundancy for its outlier test, each pair is a partial one (6 satellites,
+    # 5 unknowns: the displacement whole, untested): the same zero within centimetres
+    assert np.median(np.linalg.norm(disp["per_system"], axis=1)) < 0.05
     d = disp["common"]
     assert len(d) == b.n_epochs - 1
     size = np.linalg.norm(d, axis=1)
@@ -334,3 +340,77 @@ def test_a_turned_pose_relinearises_the_displacement() -> None:
     assert graph.error(v) == pytest.approx(0.0, abs=1e-9)
     near = TdcpLink(0, 1, disp, (v.atPose3(key_pose(0)), v.atPose3(key_pose(1))), arms)
     assert not relinearise_tdcp(graph, v, builder, [near])
+
+
+def _pair_epochs(d_true: np.ndarray, slip_m: float = 0.0) -> tuple[PhaseEpoch, PhaseEpoch]:
+    """Three satellites of one clock seen from x_p and 1 s later from x_p + d_true: phases
+    equal to the geometric ranges (clock and atmosphere zero), range rates that agree with
+    them; `slip_m` added to the first satellite's later phase only (an unflagged slip)."""
+    from fgnss.gnss.tdcp import sagnac_m
+
+    x_p = geodetic_to_ecef(np.array([[22.3, 114.17, 10.0]]))[0]
+    sv = x_p + np.array([[1.2e7, 5e6, 2e7], [-1.5e7, 8e6, 1.6e7], [3e6, -1.7e7, 1.5e7]])
+    x_c = x_p + d_true
+    rho_p = np.linalg.norm(sv - x_p, axis=1) + sagnac_m(sv, x_p[None])
+    rho_c = np.linalg.norm(sv - x_c, axis=1) + sagnac_m(sv, x_c[None])
+    n, z = len(sv), np.zeros(len(sv))
+
+    def epoch(t_ns: int, phase: np.ndarray, x_ref: np.ndarray) -> PhaseEpoch:
+        return PhaseEpoch(t_ns, np.arange(n, dtype=np.int64), np.array(["C1C"] * n),
+                          np.ones(n, bool), phase, np.zeros(n, np.int8), np.full(n, 30.0), sv,
+                          z, rho_c - rho_p, z, np.full(n, 45.0), np.full(n, 45.0),
+                          np.zeros(n, np.intp), x_ref, True, np.ones(n))  # fmt: skip
+
+    slip = np.r_[slip_m, 0.0, 0.0]
+    return epoch(0, rho_p, x_p), epoch(1_000_000_000, rho_c + slip, x_p + d_true + 3.0)
+
+
+def test_a_pair_of_three_satellites_holds_the_two_directions_they_see() -> None:
+    """Three satellites, one clock change: two directions of the displacement, exactly (the
+    clock change eliminated), the third FREE_SIGMA_M loose; a 2.5 m slip the receiver did
+    not flag passes the per-satellite Doppler test (3 m) and is caught by the pair's."""
+    from fgnss.gnss.tdcp import FREE_SIGMA_M, tdcp_pair
+
+    cfg = load_config(None, []).tdcp
+    d_true = np.array([3.0, -4.0, 0.5])
+    res = tdcp_pair(*_pair_epochs(d_true), cfg)
+    assert res.status == "partial" and res.disp is not None
+    evals, evecs = np.linalg.eigh(res.disp.cov_ecef_m2)
+    held = evecs[:, evals < 1.0]
+    assert held.shape[1] == 2 and np.isclose(evals[-1], FREE_SIGMA_M**2)
+    np.testing.assert_allclose(held.T @ res.disp.d_ecef_m, held.T @ d_true, atol=1e-5)
+    assert np.all(np.sqrt(evals[:2]) < 0.1)  # centimetres where the satellites see
+    off = tdcp_pair(*_pair_epochs(d_true, slip_m=2.5), cfg)
+    assert off.status == "disagrees_with_doppler" and off.disp is None
+    none = tdcp_pair(*_pair_epochs(d_true), cfg.model_copy(update={"partial": False}))
+    assert none.status == "few_satellites"
+
+
+def test_tdcp_keeps_the_drives_displacements_on_tst2019(dataset) -> None:  # type: ignore[no-untyped-def]
+    """tst2019 with `graph.tdcp`: the output's epoch-to-epoch displacement against the truth's
+    over every consecutive pair of truth epochs. Where a tested pair is (260 of 483) the
+    smoothed trajectory keeps its precision (0.054 m median, the pairs' own 0.047); the rest
+    had none (751 of 1760 epochs with too few satellites for the outlier test: 0.48 m there).
+    Partial pairs (2-5 satellites, the directions they see) take the median 0.221 -> 0.186 m
+    and fgo's MAE 3D 5.96 -> 5.63 m; 52 of the 483 have at most one phase left (p90 0.74)."""
+    from fgnss.methods import solve_batch
+    from fgnss.outputs import truth_at_epochs
+    from fgnss.sources.drive import open_files
+
+    d = dataset("tst2019")
+    drive = open_files(d / "COM3_190428_124409.obs", [d / "hksc1180.19n", d / "hksc1180.19b"],
+                       truth=read_truth(d / "groundTruth_TST.csv"))  # fmt: skip
+    cfg = load_config(None, ["graph.tdcp=true"])
+    b = prepare_epochs(read_obs(drive.obs), read_navs(drive.navs), cfg.gnss)
+    res = solve_batch(b, cfg, ["fgo"])["fgo"]
+    assert res.graph is not None and res.graph.tdcp is not None
+    xt = geodetic_to_ecef(truth_at_epochs(drive.truth, b, cfg))
+    x = res.sol.x_ecef_m
+    ok = np.all(np.isfinite(xt), axis=1) & np.all(np.isfinite(x), axis=1)
+    pair = ok[1:] & ok[:-1] & (np.diff(b.t_ns) <= 1_500_000_000)
+    err = np.linalg.norm((x[1:] - x[:-1]) - (xt[1:] - xt[:-1]), axis=1)
+    status = np.array([p.status for p in res.graph.tdcp[1:]])
+    assert pair.sum() >= 480
+    assert np.median(err[pair]) <= 0.20
+    assert np.median(err[pair & (status == "ok")]) <= 0.07
+    assert np.sum(pair & (status == "partial")) >= 100

@@ -84,7 +84,8 @@ class Displacement:
 
 @dataclass
 class PairResult:
-    # ok | first_epoch | gap | few_satellites | failed_test | disagrees_with_doppler | no_reference
+    # ok | partial | first_epoch | gap | few_satellites | failed_test | disagrees_with_doppler |
+    # no_reference
     status: str
     disp: Displacement | None = None
     dropped: dict[int, str] = field(default_factory=dict)  # slot at epoch k -> slip reason
@@ -183,7 +184,7 @@ def tdcp_pair(prev: PhaseEpoch | None, cur: PhaseEpoch | None, cfg: TdcpConfig) 
             res.dropped[ic] = why
         else:
             keep.append((ip, ic))
-    if len(keep) < 4:
+    if len(keep) < (2 if cfg.partial else 4):
         return res
     ip_a = np.array([p for p, _ in keep])
     ic_a = np.array([c for _, c in keep])
@@ -213,6 +214,10 @@ def tdcp_pair(prev: PhaseEpoch | None, cur: PhaseEpoch | None, cfg: TdcpConfig) 
         + rho_p
     )
     sigma = np.hypot(_sigma(prev, ip_a, cfg), _sigma(cur, ic_a, cfg))
+    if len(y0) - 3 - len(np.unique(clk)) < cfg.min_redundancy:  # no outlier test possible
+        if cfg.partial:
+            return _partial_pair(res, y0, sv_c, x_p, d, clk, sigma, y0 - dphi + pred, ic_a, cfg)
+        return res
     active = np.ones(len(y0), dtype=bool)
     while True:
         n_par = 3 + len(np.unique(clk[active]))
@@ -248,6 +253,56 @@ def tdcp_pair(prev: PhaseEpoch | None, cur: PhaseEpoch | None, cfg: TdcpConfig) 
     res.disp = Displacement(
         d_hat, cov * max(vf, 1.0), int(active.sum()), float(np.sqrt(np.mean(r**2)))
     )
+    return res
+
+
+FREE_SIGMA_M = 100.0  # a partial pair's sigma along the directions its satellites leave free
+
+
+def _partial_pair(
+    res: PairResult,
+    y0: FloatArray,
+    sv: FloatArray,
+    x_p: FloatArray,
+    d0: FloatArray,
+    clk: npt.NDArray[np.intp],
+    sigma: FloatArray,
+    y_doppler: FloatArray,
+    ic: npt.NDArray[np.intp],
+    cfg: TdcpConfig,
+) -> PairResult:
+    """A pair with too few satellites for the redundancy its outlier test needs (2-5 of one
+    clock): the displacement in the directions they constrain (the clocks' change
+    eliminated: n - clocks of them, at most 3), FREE_SIGMA_M along the rest (where it stays
+    at the fixes' difference `d0`); status `partial`, or `disagrees_with_doppler` when the
+    same satellites' Doppler puts it more than `tdcp.doppler_gate_m` away there (the only
+    check such a pair has: a slip the receiver did not flag; tst2019 without it: MAE 3D
+    227 m)."""
+    n_clk = len(np.unique(clk))
+    if len(y0) < n_clk + 1:  # nothing left once the clock change is taken out
+        return res
+    d_hat, _, r, _ = _solve(y0, sv, x_p, d0, clk, sigma)
+    use = np.unique(clk)
+    x = x_p + d_hat
+    a = np.zeros((len(y0), 3 + n_clk))
+    a[:, :3] = -(sv - x) / np.linalg.norm(sv - x, axis=1)[:, None]
+    a[np.arange(len(y0)), 3 + np.searchsorted(use, clk)] = 1.0
+    aw = a / sigma[:, None]
+    n = aw.T @ aw
+    info = n[:3, :3] - n[:3, 3:] @ np.linalg.solve(n[3:, 3:], n[3:, :3])  # clocks eliminated
+    evals, evecs = np.linalg.eigh(info)
+    held = evals > 1e-9 * max(float(evals[-1]), 1e-30)
+    fin = np.isfinite(y_doppler)
+    if fin.all():
+        d_dop = _solve(y_doppler, sv, x_p, d0, clk, np.ones(len(y0)))[0]
+        if np.linalg.norm(evecs[:, held].T @ (d_dop - d_hat)) > cfg.doppler_gate_m:
+            res.status = "disagrees_with_doppler"
+            return res
+    var = np.where(held, 1.0 / np.maximum(evals, 1e-30), FREE_SIGMA_M**2)
+    res.status = "partial"
+    res.used = [int(c) for c in ic]
+    cov = np.asarray(evecs @ np.diag(var) @ evecs.T, dtype=np.float64)
+    res.disp = Displacement(d_hat, cov, len(y0), float(np.sqrt(np.mean(r**2))))
     return res
 
 
@@ -291,7 +346,7 @@ def _solve(
         np.linalg.norm(sv - x, axis=1) + sagnac_m(sv, x[None]) + clocks[np.searchsorted(use, clk)]
     )
     aw = a * w[:, None]
-    n_inv = np.linalg.inv(aw.T @ aw)
+    n_inv = np.linalg.pinv(aw.T @ aw)  # rank-deficient with too few satellites (partial pairs)
     cov = np.asarray(n_inv[:3, :3], dtype=np.float64)
     redundancy = 1.0 - np.einsum("ij,jk,ik->i", aw, n_inv, aw)  # 1 - diag of the hat matrix
     return d, cov, r, redundancy
