@@ -224,7 +224,7 @@ def tdcp_pair(prev: PhaseEpoch | None, cur: PhaseEpoch | None, cfg: TdcpConfig) 
         if active.sum() < n_par + 1:
             return res
         fit = _solve(y0[active], sv_c[active], x_p, d, clk[active], sigma[active])
-        d_hat, cov, r, redundancy = fit
+        d_hat, info, r, redundancy = fit
         # Baarda's w-test: residuals standardised by their own sigma (redundancy numbers), so
         # that an outlier the clocks and the height soak up still stands out
         z = np.abs(r) / (sigma[active] * np.sqrt(np.maximum(redundancy, 1e-3)))
@@ -250,9 +250,8 @@ def tdcp_pair(prev: PhaseEpoch | None, cur: PhaseEpoch | None, cfg: TdcpConfig) 
             return res
     res.status = "ok"
     res.used = [int(c) for c in ic_a[active]]
-    res.disp = Displacement(
-        d_hat, cov * max(vf, 1.0), int(active.sum()), float(np.sqrt(np.mean(r**2)))
-    )
+    cov = np.linalg.inv(info) * max(vf, 1.0)
+    res.disp = Displacement(d_hat, cov, int(active.sum()), float(np.sqrt(np.mean(r**2))))
     return res
 
 
@@ -281,15 +280,7 @@ def _partial_pair(
     n_clk = len(np.unique(clk))
     if len(y0) < n_clk + 1:  # nothing left once the clock change is taken out
         return res
-    d_hat, _, r, _ = _solve(y0, sv, x_p, d0, clk, sigma)
-    use = np.unique(clk)
-    x = x_p + d_hat
-    a = np.zeros((len(y0), 3 + n_clk))
-    a[:, :3] = -(sv - x) / np.linalg.norm(sv - x, axis=1)[:, None]
-    a[np.arange(len(y0)), 3 + np.searchsorted(use, clk)] = 1.0
-    aw = a / sigma[:, None]
-    n = aw.T @ aw
-    info = n[:3, :3] - n[:3, 3:] @ np.linalg.solve(n[3:, 3:], n[3:, :3])  # clocks eliminated
+    d_hat, info, r, _ = _solve(y0, sv, x_p, d0, clk, sigma)
     evals, evecs = np.linalg.eigh(info)
     held = evals > 1e-9 * max(float(evals[-1]), 1e-30)
     fin = np.isfinite(y_doppler)
@@ -325,8 +316,8 @@ def _solve(
     sigma: FloatArray,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Gauss-Newton (two steps) for y0 = |sv - (x_p + d)| + sagnac + c dt_rx[clk]: the
-    displacement d, its covariance (clocks marginalised), the residuals and their
-    redundancy numbers."""
+    displacement d, its information (3x3, m^-2, the clocks eliminated: singular with too few
+    satellites), the residuals and their redundancy numbers."""
     d = d0.copy()
     use = np.unique(clk)
     a = np.zeros((len(y0), 3 + len(use)))
@@ -346,10 +337,11 @@ def _solve(
         np.linalg.norm(sv - x, axis=1) + sagnac_m(sv, x[None]) + clocks[np.searchsorted(use, clk)]
     )
     aw = a * w[:, None]
-    n_inv = np.linalg.pinv(aw.T @ aw)  # rank-deficient with too few satellites (partial pairs)
-    cov = np.asarray(n_inv[:3, :3], dtype=np.float64)
+    n = aw.T @ aw
+    n_inv = np.linalg.pinv(n)  # rank-deficient with too few satellites (partial pairs)
+    info = n[:3, :3] - n[:3, 3:] @ np.linalg.solve(n[3:, 3:], n[3:, :3])  # Schur: clocks out
     redundancy = 1.0 - np.einsum("ij,jk,ik->i", aw, n_inv, aw)  # 1 - diag of the hat matrix
-    return d, cov, r, redundancy
+    return d, np.asarray(info, dtype=np.float64), r, redundancy
 
 
 @dataclass
