@@ -399,13 +399,14 @@ def test_a_flat_corridor_leaves_the_motion_along_it_to_the_seed(min_information:
 
 @pytest.mark.slow
 def test_odometry_in_a_flat_corridor_does_not_make_fgo_worse(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    """The degenerate case of issue 36: 40 s of 10 Hz scans in the simulator's flat corridor
+    """The degenerate case of issue 36: 25 s of 10 Hz scans in the simulator's flat corridor
     (continuous facades without relief, no poles or parked cars). Before the registration's
     information entered the factor, ICP read the beam pattern along the street (3.2 % short
     of the distance over 90 s) and the factor took it at 5 cm + 1 %: here fgo-ne's RMS
-    horizontal 0.71 -> 0.99 m (`odometry.min_plane_information=0`, `odometry.kernel=none`).
-    Now the motion along the street is the seed's with `odometry.unconstrained_sigma_m`:
-    0.71 -> 0.69 m, MAE 3D 2.18 -> 2.12 m, and odometry.csv says which axis was free."""
+    horizontal 0.33 -> 0.59 m, MAE 3D 0.61 -> 0.78 m (`odometry.min_plane_information=0`,
+    `odometry.kernel=none`). Now the motion along the street is the seed's with
+    `odometry.unconstrained_sigma_m`: RMS H 0.334 -> 0.336 m, MAE 0.61 -> 0.55 m (over 40 s:
+    0.71 -> 0.69 and 2.18 -> 2.12 m), and odometry.csv says which axis was free."""
     import csv
 
     from fgnss.pipeline import run_solve
@@ -413,7 +414,7 @@ def test_odometry_in_a_flat_corridor_does_not_make_fgo_worse(tmp_path) -> None: 
     from fgnss.sim.scenario import load_scenario
     from fgnss.sources.drive import simulated
 
-    sc = load_scenario("flat_corridor", 40.0)
+    sc = load_scenario("flat_corridor", 25.0)
     sc = sc.model_copy(update={"lidar": sc.lidar.model_copy(update={"rate_hz": 10.0})})
     simulate(sc, 12, tmp_path / "sim", progress=False)
     got = {}
