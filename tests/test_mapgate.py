@@ -181,9 +181,17 @@ def test_map_gate_on_the_narrow_canyon(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_kumar_preset_on_the_static_dataset(tmp_path: Path) -> None:
+def test_kumar_preset_on_the_static_dataset(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     """`--config kumar` (map panorama, vehicles at their extended height) at the bus stop:
-    the exclusion halves the error; Kumar's centroid measure is in metrics.json."""
+    the exclusion halves the error; Kumar's centroid measure is in metrics.json. The car's
+    HDL-32E (top beam 10.67 deg) does not see the facade tops: the panorama warns once that
+    most of its LOS verdicts are of satellites above what the scans saw (measured 2068 of
+    2709) and names the map gate."""
+    import logging
+    import re
+
     from fgnss.config import load_config
     from fgnss.datasets import DATASETS, ensure_dataset
     from fgnss.pipeline import run_solve
@@ -191,7 +199,12 @@ def test_kumar_preset_on_the_static_dataset(tmp_path: Path) -> None:
 
     d = ensure_dataset("busstop_static")
     cfg = load_config("kumar", list(DATASETS["busstop_static"].solve_sets))
-    run_solve(simulated(d, "busstop"), cfg, list(cfg.output.methods), tmp_path / "k")
+    with caplog.at_level(logging.WARNING, logger="fgnss.gating.gate"):
+        run_solve(simulated(d, "busstop"), cfg, list(cfg.output.methods), tmp_path / "k")
+    warned = [r.getMessage() for r in caplog.records if "above what the scans saw" in r.message]
+    assert len(warned) == 1 and "gating.detector=bus+map" in warned[0], warned
+    found = re.search(r"(\d+) of its (\d+) LOS verdicts", warned[0])
+    assert found is not None and int(found[1]) >= 0.5 * int(found[2]) > 0
     m = json.loads((tmp_path / "k" / "metrics.json").read_text())["methods"]
     assert m["wls-ef-ne"]["mae_3d_m"] <= 0.5 * m["wls-ef"]["mae_3d_m"]
     assert m["wls-ef"]["centroid_msd_h_m2"] > 0 and m["wls-ef-ne"]["centroid_msd_h_m2"] > 0
@@ -228,3 +241,22 @@ def test_nlos_memory_holds_a_facade_label_for_its_hold_time() -> None:
     lab2 = np.array(["los"], dtype="<U13")
     off.apply(["C06"], 1.0, np.array([30.0]), lab2, np.array([""], dtype="<U14"))
     assert lab2[0] == "los"
+
+
+def test_the_panorama_knows_where_it_saw_the_top() -> None:
+    """A panorama whose facade in one azimuth goes on above the scanner's top beam (its top
+    cell is a cut point) has its ceiling there; where a roof's top was seen, none. A
+    satellite above the ceiling is unseen, one below it or elsewhere is not."""
+    from fgnss.gating.detectors import EpochObstacles, panorama_ceiling, unseen_sky
+
+    img = np.zeros((90, 360), dtype=bool)
+    cut = np.zeros_like(img)
+    img[:12, 100] = True  # a facade seen up to 11-12 deg: the scanner's top beam
+    cut[11, 100] = True
+    img[:30, 200] = True  # a roof seen whole, up to 29-30 deg
+    ceiling = panorama_ceiling(img, cut)
+    assert ceiling[100] == 12.0 and np.isnan(ceiling[200]) and np.isnan(ceiling[0])
+    ob = EpochObstacles([], img, ceiling_deg=ceiling)
+    az = np.array([100.5, 100.5, 200.5, 10.0])
+    el = np.array([40.0, 8.0, 40.0, 40.0])
+    assert list(unseen_sky(ob, az, el)) == [True, False, False, False]

@@ -35,6 +35,33 @@ class EpochObstacles:
     yaw_rad: float = float("nan")  # INS yaw (ENU, counter-clockwise from East) at the epoch
     skyline: Skyline | None = None  # map detectors: the static scene's top per azimuth
     map_ok: bool = False  # map detectors: the map was there to test against
+    # panorama detectors: per azimuth cell of `panorama` the elevation (deg) up to which the
+    # scene is seen where its top there is a surface cut by the scanner's top beam (what is
+    # above is unknown, not sky), NaN where the top was seen (`panorama_ceiling`)
+    ceiling_deg: npt.NDArray[np.float64] | None = None
+
+
+def panorama_ceiling(
+    img: npt.NDArray[np.bool_], cut_img: npt.NDArray[np.bool_]
+) -> npt.NDArray[np.float64]:
+    """Per azimuth cell the top elevation (deg) of the panorama `img` where that top is in
+    `cut_img` (the panorama of the points at the scanner's top beam), NaN elsewhere."""
+    n_el = img.shape[0]
+    cell = 90.0 / n_el
+    top = np.where(img.any(axis=0), n_el - 1 - np.argmax(img[::-1], axis=0), -1)
+    cut_top = np.where(cut_img.any(axis=0), n_el - 1 - np.argmax(cut_img[::-1], axis=0), -2)
+    return np.where((top >= 0) & (cut_top >= top - 1), (top + 1) * cell, np.nan)
+
+
+def unseen_sky(ob: EpochObstacles, az_deg: FloatArray, el_deg: FloatArray) -> npt.NDArray[np.bool_]:
+    """The satellites above the panorama's ceiling in their azimuth (`ceiling_deg`): the
+    scans cannot have seen whether the surface there reaches them."""
+    if ob.ceiling_deg is None:
+        return np.zeros(az_deg.shape, dtype=bool)
+    n_az = len(ob.ceiling_deg)
+    ia = np.floor(np.asarray(az_deg) / (360.0 / n_az)).astype(int) % n_az
+    ceil = ob.ceiling_deg[ia]
+    return np.asarray(np.isfinite(ceil) & (np.asarray(el_deg) >= ceil))
 
 
 @dataclass(frozen=True)

@@ -3,14 +3,18 @@ the policy's weights (`fgnss.gating.policy`), as inputs to the solvers."""
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import numpy.typing as npt
 
 from fgnss.config import Config
-from fgnss.gating.detectors import EpochObstacles, detector_of
+from fgnss.gating.detectors import EpochObstacles, detector_of, unseen_sky
 from fgnss.gating.policy import GateResult, apply_policy
 from fgnss.gnss.epoch_solvers import EpochSolutions
 from fgnss.gnss.observables import EpochBatch
+
+log = logging.getLogger(__name__)
 
 
 class NlosMemory:
@@ -61,6 +65,7 @@ def label_epochs(
     reason = np.full(batch.valid.shape, "", dtype="<U14")
     if det.label is None:  # `none`: every observation stays `unknown`
         return label, reason
+    n_los = n_unseen = 0  # the panorama's LOS verdicts, and those above its ceiling
     for e in range(batch.n_epochs):
         ob = obstacles[e] if e < len(obstacles) else None
         m = batch.valid[e] & np.isfinite(ref.el_deg[e])
@@ -71,12 +76,25 @@ def label_epochs(
         if out is None:
             continue
         lab, why = out
+        if ob.ceiling_deg is not None:
+            n_los += int(np.sum(lab == "los"))
+            n_unseen += int(np.sum((lab == "los") & unseen_sky(ob, az, el)))
         if det.holds_labels:
             names = [
                 f"{a}{int(b):02d}" for a, b in zip(batch.sys[e, m], batch.prn[e, m], strict=True)
             ]
             memory.apply(names, float(batch.t_ns[e]) * 1e-9, cn0, lab, why)
         label[e, m], reason[e, m] = lab, why
+    if n_unseen and batch.n_epochs > 1:  # a drive (live epochs one by one: not each time)
+        log.warning(
+            "gating.detector=%s (panorama): %d of its %d LOS verdicts are of satellites above "
+            "what the scans saw (the surface in their azimuth goes on above the scanner's top "
+            "beam, lidar.top_beam_deg=%.2f): there the panorama cannot know whether a facade "
+            "blocks them. A car's LiDAR does not see the facade tops; the map gate "
+            "(gating.detector=bus+map) extends the facades and uses C/N0 where the map has not "
+            "seen (docs/gating.md)",
+            det.name, n_unseen, n_los, cfg.lidar.top_beam_deg,
+        )  # fmt: skip
     return label, reason
 
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from fgnss.config import Config
 from fgnss.gating.criteria import box_corners, box_points, obstacles_to_enu, panorama_image
-from fgnss.gating.detectors import detector_of
+from fgnss.gating.detectors import detector_of, panorama_ceiling
 from fgnss.gating.gate import EpochObstacles
 from fgnss.gating.skyline import Skyline, behind_vehicles, skyline
 from fgnss.gating.skyplot import Extrinsics, to_enu
@@ -78,35 +78,46 @@ class FrameObstacles:
             return FrameResult(None, tracked, res, status, view, n_facade)
         r, t = self.extr.lidar_to_antenna_enu(fr.roll_rad, fr.pitch_rad, yaw)
         boxes = obstacles_to_enu(tracked, r, t)
-        pano, sky, map_ok = None, None, False
+        pano, sky, map_ok, ceiling = None, None, False, None
         if self.detector.scan_panorama:
-            pano = panorama_image(_scan_enu(fr.scan, r, t))
+            scan_enu, top = self._scan_top(fr.scan, r, t)
+            pano = panorama_image(scan_enu)
+            ceiling = panorama_ceiling(pano, panorama_image(scan_enu[top]))
         elif view is not None:
-            pano, sky, map_ok = self._map_scene(view, fr.scan, r, t, boxes)
-        ob = EpochObstacles(boxes, pano, yaw_rad=float(yaw), skyline=sky, map_ok=map_ok)
+            pano, sky, map_ok, ceiling = self._map_scene(view, fr.scan, r, t, boxes)
+        ob = EpochObstacles(boxes, pano, yaw_rad=float(yaw), skyline=sky, map_ok=map_ok,
+                            ceiling_deg=ceiling)  # fmt: skip
         return FrameResult(ob, tracked, res, status, view, n_facade)
+
+    def _scan_top(self, scan: Any, r: Any, t: Any) -> tuple[Any, Any]:
+        """A scan's finite points in ENU at the antenna, and which are at its top beam
+        (`lidar.top_beam_deg` less `gating.top_beam_tol_deg`, in the LiDAR frame): where
+        the surfaces went on above the view."""
+        xyz = cloud_xyz(scan)
+        xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
+        el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+        top = el >= self.cfg.lidar.top_beam_deg - self.cfg.gating.top_beam_tol_deg
+        return to_enu(xyz, r, t), top
 
     def _map_scene(
         self, view: MapView, scan: Any, r: Any, t: Any, boxes: list[Any]
-    ) -> tuple[Any, Skyline | None, bool]:
+    ) -> tuple[Any, Skyline | None, bool, Any]:
         """The map detectors' view at the antenna: Kumar's panorama (the map, the scan as it
         is and the vehicles at their extended height: this scanner does not see a bus's top)
         or the skyline (with the sky behind near vehicles unknown); and whether the map is
-        big enough to trust."""
+        big enough to trust; with the panorama its ceiling (`panorama_ceiling`)."""
         g = self.cfg.gating
         p_enu = to_enu(view.points_lidar, r, t)
         map_ok = len(p_enu) >= g.map_min_voxels
         if g.map_test == "panorama":
-            parts = [p_enu, _scan_enu(scan, r, t), *(box_points(b) for b in boxes)]
-            return panorama_image(np.vstack(parts), max_range_m=g.map_range_m), None, map_ok
+            scan_enu, top = self._scan_top(scan, r, t)
+            parts = [p_enu, scan_enu, *(box_points(b) for b in boxes)]
+            img = panorama_image(np.vstack(parts), max_range_m=g.map_range_m)
+            cut = panorama_image(np.vstack([p_enu[view.cut], scan_enu[top]]),
+                                 max_range_m=g.map_range_m)  # fmt: skip
+            return img, None, map_ok, panorama_ceiling(img, cut)
         sky = skyline(p_enu, view.cut, g.map_cell_m, g.facade_extension_m, g.map_az_bin_deg,
                       g.map_range_m)  # fmt: skip
         if boxes and g.occlusion_range_m > 0:
             sky = behind_vehicles(sky, [box_corners(b) for b in boxes], g.occlusion_range_m)
-        return None, sky, map_ok
-
-
-def _scan_enu(scan: Any, r: Any, t: Any) -> Any:
-    """A scan's finite points in ENU at the antenna (m)."""
-    xyz = cloud_xyz(scan)
-    return to_enu(xyz[np.all(np.isfinite(xyz), axis=1)], r, t)
+        return None, sky, map_ok, None
