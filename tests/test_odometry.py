@@ -429,3 +429,17 @@ def test_odometry_in_a_flat_corridor_does_not_make_fgo_worse(tmp_path) -> None: 
     assert len(ok) >= 0.9 * len(rows)
     assert all(r["free_axes"] == "1" and float(r["sigma_x_m"]) >= 10.0 for r in ok)
     assert all(float(r["sigma_y_m"]) < 0.1 and float(r["sigma_z_m"]) < 0.1 for r in ok)
+
+
+def test_the_seed_velocity_uses_the_last_two_epochs_only() -> None:
+    """Linear between the last epoch and the current one, held past the current one (a scan
+    just after the epoch: no later epoch is known online), the one known where the other has
+    no velocity, none farther than 1.5 s from both."""
+    from fgnss.stages.odometry import seed_velocity
+
+    v0, v1 = np.array([1.0, 0.0, 0.0]), np.array([3.0, 2.0, 0.0])
+    prev, cur = (0, v0), (1_000_000_000, v1)
+    np.testing.assert_allclose(seed_velocity(250_000_000, prev, cur), [1.5, 0.5, 0.0])  # type: ignore[arg-type]
+    np.testing.assert_allclose(seed_velocity(1_040_000_000, prev, cur), v1)  # type: ignore[arg-type]
+    np.testing.assert_allclose(seed_velocity(500_000_000, (0, None), cur), v1)  # type: ignore[arg-type]
+    assert seed_velocity(3_000_000_000, prev, cur) is None

@@ -47,6 +47,8 @@ def upstream_epochs(
 
     drive = sim_drive(folder)
     att = drive.attitude()
+    if att is None:
+        raise ValueError(f"{folder}: the bag has no attitude")
     t_scan, poses = [], []
     r_prev = None
     for t_ns, load in drive.scans():

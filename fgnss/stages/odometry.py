@@ -229,13 +229,11 @@ def drive_odometry(
     epochs: list[OdometryEpoch | None] = []
     frames = iter_frames(batch.t_ns, drive.scans(), drive.attitude(), tolerance_s, load=False,
                          since_s=SCANS_SINCE_S)  # fmt: skip
-    n_scans = 0
     for fr in frames:
         k = fr.epoch
         v_prev = _velocity(v_enu[k - 1]) if k > 0 else None
         epochs.append(odo.at_frame(fr, v_prev, _velocity(v_enu[k])))
-        n_scans += len(fr.scans_since)
-    return DriveOdometry(epochs) if n_scans and odo.prev_scan is not None else None
+    return DriveOdometry(epochs) if odo.prev_scan is not None else None
 
 
 def _velocity(v_enu_mps: FloatArray) -> Velocity:
