@@ -94,6 +94,7 @@ class ScanResult:
 PLANE_NEIGHBOURS = 10  # points per normal (`plane_information`)
 PLANE_RADIUS_M = 1.5  # a normal's neighbours lie within this of the point
 PLANARITY_MIN = 0.6  # (l2 - l3) / l1 of the neighbourhood's covariance: a surface, not a blob
+PLANE_SAMPLE = 1500  # at most this many points (evenly strided) estimate the mean
 
 
 def plane_information(points: FloatArray, cloud: FloatArray) -> FloatArray | None:
@@ -102,11 +103,12 @@ def plane_information(points: FloatArray, cloud: FloatArray) -> FloatArray | Non
     one frame) lie within PLANE_RADIUS_M on a plane (planarity >= PLANARITY_MIN), n its
     unit normal; its trace is 1, its eigenvalues say how much of the scan's surface faces
     each direction (a corridor of flat walls: ~0 along the street). None with fewer than
-    PLANE_NEIGHBOURS planar points."""
+    PLANE_NEIGHBOURS planar points. A mean: PLANE_SAMPLE of the points estimate it."""
     from scipy.spatial import cKDTree
 
     if len(points) < PLANE_NEIGHBOURS or len(cloud) < PLANE_NEIGHBOURS:
         return None
+    points = points[:: max(1, -(-len(points) // PLANE_SAMPLE))]
     dist, idx = cKDTree(cloud).query(points, k=PLANE_NEIGHBOURS)
     near = cloud[idx]  # (N, k, 3)
     centred = near - near.mean(axis=1, keepdims=True)
