@@ -136,7 +136,7 @@ def write_odometry(
     eigenvalue of the scans' point-to-plane information per point and how many directions
     fall below `odometry.min_plane_information` (unconstrained); returns the graph's
     relative-pose inputs (None without scans)."""
-    from fgnss.lidar.odometry import rpy_of
+    from fgnss.lidar.odometry import rpy_of, unconstrained_directions
     from fgnss.stages.odometry import drive_odometry
 
     if progress:
@@ -159,7 +159,9 @@ def write_odometry(
             t, rpy = o.rel[:3, 3], np.degrees(rpy_of(o.rel))
             sig = np.full(3, np.nan) if rp is None else np.sqrt(np.diag(rp.translation_cov_m2()))
             info = np.full(3, np.nan) if o.info is None else np.linalg.eigvalsh(o.info)
-            n_free = int(np.sum(info < min_info)) if min_info > 0 else 0
+            n_free = 0
+            if o.info is not None and min_info > 0:
+                n_free = len(unconstrained_directions(o.info, min_info))
             f.write(
                 f"{week},{tow:.3f},{t[0]:.4f},{t[1]:.4f},{t[2]:.4f},{rpy[0]:.4f},{rpy[1]:.4f},"
                 f"{rpy[2]:.4f},{o.fitness:.3f},{o.n_scans},{o.status},{sig[0]:.4f},{sig[1]:.4f},"

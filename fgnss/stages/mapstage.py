@@ -113,6 +113,14 @@ def facade_in_line(
     return False
 
 
+def at_top_beam(xyz_lidar_m: FloatArray, cfg: Config) -> BoolArray:
+    """The points (LiDAR frame) at the scanner's top beam (`lidar.top_beam_deg` less
+    `gating.top_beam_tol_deg`): where a surface goes on above what the scan saw."""
+    xyz = np.asarray(xyz_lidar_m)
+    el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+    return np.asarray(el >= cfg.lidar.top_beam_deg - cfg.gating.top_beam_tol_deg)
+
+
 @dataclass
 class MapView:
     """The map at one epoch in the current LiDAR frame (m), with the voxels' cut flags."""
@@ -186,8 +194,7 @@ class MapStage:
         beams = beams[np.all(np.isfinite(beams), axis=1) & (np.linalg.norm(beams, axis=1) > 1.0)]
         if facades:
             xyz = np.vstack([xyz, beams[in_vehicles(beams, list(facades), 0.3)]])
-        el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
-        cut = el >= cfg.lidar.top_beam_deg - cfg.gating.top_beam_tol_deg
+        cut = at_top_beam(xyz, cfg)
         self.map.carve(pose[:3, 3], pose[:3, :3], beams)
         t_s = (self.scan.t_ns - self.t0_ns) * 1e-9
         self.map.insert(xyz @ pose[:3, :3].T + pose[:3, 3], t_s, pose[:3, 3], cut)

@@ -18,7 +18,7 @@ from fgnss.lidar.detect import Obstacle, detect
 from fgnss.lidar.odometry import cloud_xyz
 from fgnss.lidar.tracking import Tracker
 from fgnss.sources.drive import Frame
-from fgnss.stages.mapstage import MapStage, MapView, facade_above, facade_in_line
+from fgnss.stages.mapstage import MapStage, MapView, at_top_beam, facade_above, facade_in_line
 
 
 @dataclass
@@ -95,9 +95,7 @@ class FrameObstacles:
         the surfaces went on above the view."""
         xyz = cloud_xyz(scan)
         xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
-        el = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
-        top = el >= self.cfg.lidar.top_beam_deg - self.cfg.gating.top_beam_tol_deg
-        return to_enu(xyz, r, t), top
+        return to_enu(xyz, r, t), at_top_beam(xyz, self.cfg)
 
     def _map_scene(
         self, view: MapView, scan: Any, r: Any, t: Any, boxes: list[Any]
