@@ -93,7 +93,8 @@ def check_methods(
 ) -> None:
     """Known method names, and a gated method only with a detector that gates and (when
     `have_obstacles` / `have_lidar` are known) something to gate with: the map detectors
-    need the scans (`map` refuses without; `bus+map` warns and gates with the boxes)."""
+    need the scans (`map` refuses without; `bus+map` warns and gates with the boxes); a
+    warning when there are obstacles and no gated method to use them."""
     known = list(METHODS)
     for name in methods:
         if name not in METHODS:
@@ -102,6 +103,12 @@ def check_methods(
             raise ConfigError(f"unknown method '{name}'; {hint}available: {', '.join(known)}")
     gated = [m for m in methods if METHODS[m].gated]
     warning = check_detector(cfg, gated, have_obstacles, have_lidar)
+    if have_obstacles and not gated:  # a LiDAR or --obstacles given to gate nothing
+        warning = (
+            f"this drive has obstacles (a LiDAR or --obstacles) but none of the methods "
+            f"({','.join(methods)}) is gated: they gate nothing; add the -ne methods, e.g. "
+            "--methods wls-ef,wls-ef-ne,fgo-ne"
+        )
     if warning:
         logging.getLogger(__name__).warning(warning)
 

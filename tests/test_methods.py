@@ -42,3 +42,17 @@ def test_every_status_a_drive_gives_is_in_the_vocabulary() -> None:
         assert set(r.sol.status.tolist()) <= vocab, m
         fix = is_fix(r.sol.status)
         assert np.all(np.isfinite(r.sol.x_ecef_m[fix])), m
+
+
+def test_obstacles_without_a_gated_method_are_said_to_gate_nothing(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """A LiDAR drive solved with the default methods (ls, ls-ef, wls-ef) detects vehicles
+    and gates nothing: a warning naming the -ne methods; none once one is asked for."""
+    cfg = load_config(None, [])
+    check_methods(["ls", "wls-ef"], cfg, have_obstacles=True, have_lidar=True)
+    assert "gate nothing" in caplog.text and "wls-ef-ne" in caplog.text
+    caplog.clear()
+    check_methods(["wls-ef", "wls-ef-ne"], cfg, have_obstacles=True, have_lidar=True)
+    check_methods(["wls-ef"], cfg, have_obstacles=False, have_lidar=False)
+    assert "gate nothing" not in caplog.text
